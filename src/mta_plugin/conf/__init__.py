@@ -1,0 +1,1 @@
+"""Hydra configuration groups shipped with mta_plugin (importable as ``mta_plugin.conf``)."""
