@@ -1,3 +1,43 @@
-"""mta_plugin: Multimodal Task Alignment (BLA + DCA) for BEV detection + captioning stacks."""
+"""mta_plugin: Multimodal Task Alignment (BLA + DCA, ICCV 2025) for BEV detection + captioning stacks.
+
+The public API, imported lazily so that ``import mta_plugin`` stays cheap:
+
+* :class:`MTA` — attach taps and heads to any ``nn.Module`` (no Lightning needed).
+* :class:`MTAConfig` — the typed ``mta`` config.
+* :class:`MTACallback`, :class:`MTAMixin` — the Lightning integration.
+* :func:`detached`, :func:`inference_state_dict`, :func:`export_program`,
+  :func:`export_onnx`, :func:`compare_to_bare` — bare-model export.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0.dev0"
+
+_EXPORTS = {
+    "MTA": "mta_plugin.core",
+    "get_mta": "mta_plugin.core",
+    "AlignmentOutput": "mta_plugin.core",
+    "MTAConfig": "mta_plugin.config",
+    "TapSpec": "mta_plugin.taps",
+    "TapSet": "mta_plugin.taps",
+    "BLAHead": "mta_plugin.heads",
+    "DCAHead": "mta_plugin.heads",
+    "MTACallback": "mta_plugin.lightning",
+    "MTAMixin": "mta_plugin.lightning",
+    "detached": "mta_plugin.export",
+    "inference_state_dict": "mta_plugin.export",
+    "export_program": "mta_plugin.export",
+    "export_onnx": "mta_plugin.export",
+    "compare_to_bare": "mta_plugin.export",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'mta_plugin' has no attribute {name!r}")

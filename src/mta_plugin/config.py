@@ -1,0 +1,149 @@
+"""Typed MTA configuration, built from a plain dict or an OmegaConf node.
+
+The same keys appear under ``mta:`` in the Hydra configs (``conf/mta/*.yaml``).
+Unknown keys are errors (a typo never vanishes silently).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from mta_plugin.errors import MTAConfigError
+from mta_plugin.losses import check_objective
+from mta_plugin.taps import TapSpec
+
+
+@dataclass
+class BLAConfig:
+    """BLA settings. ``tap.module`` may contain ``{layer}`` (1-based ℓ) or ``{layer_index}`` (ℓ − 1)."""
+
+    enabled: bool = True
+    weight: float = 1.0
+    tap: Any = None
+    layer: int = 4
+    objective: str = "mse"
+    in_dim: int | None = None
+    hidden_dim: int | None = None
+    num_layers: int = 2
+    temperature_init: float = 0.07
+
+    def tap_spec(self) -> TapSpec:
+        if self.tap is None:
+            raise MTAConfigError(
+                "Expected `mta.bla.tap` to name the Q-Former block output, e.g. "
+                "{module: 'caption_head.visual_blocks.{layer_index}', select: '[:, 0]'}, got None"
+            )
+        spec = TapSpec.coerce(self.tap, "mta.bla.tap")
+        if not isinstance(self.layer, int) or self.layer < 1:
+            raise MTAConfigError(f"Expected `mta.bla.layer` to be an int >= 1 (1-based ℓ), got {self.layer!r}")
+        try:
+            module = spec.module.format(layer=self.layer, layer_index=self.layer - 1)
+        except (KeyError, IndexError) as err:
+            raise MTAConfigError(
+                f"Expected `mta.bla.tap.module` placeholders to be {{layer}} or {{layer_index}}, got {err}"
+            ) from None
+        return TapSpec(module, spec.select)
+
+
+@dataclass
+class DCAConfig:
+    """DCA settings: three taps (class scores, box codes, caption logits) and the head's shape."""
+
+    enabled: bool = True
+    weight: float = 1e-2
+    cls_tap: Any = None
+    box_tap: Any = None
+    caption_tap: Any = None
+    num_prompts: int = 16
+    dim: int = 256
+    hidden_dim: int | None = None
+    num_layers: int = 2
+    objective: str = "clip"
+    temperature_init: float = 0.07
+    max_logit_scale: float = 100.0
+    gather_distributed: bool = False
+    cls_activation: str = "none"
+    num_classes: int | None = None
+    box_dim: int | None = None
+    caption_dim: int | None = None
+
+    def tap_specs(self) -> dict[str, TapSpec]:
+        specs = {}
+        for key in ("cls_tap", "box_tap", "caption_tap"):
+            value = getattr(self, key)
+            if value is None:
+                raise MTAConfigError(f"Expected `mta.dca.{key}` to name a module output, got None")
+            specs["dca_" + key.removesuffix("_tap")] = TapSpec.coerce(value, f"mta.dca.{key}")
+        return specs
+
+
+@dataclass
+class MTAConfig:
+    """Top-level MTA settings (the ``mta:`` block of a run config).
+
+    Example:
+        >>> cfg = MTAConfig.from_dict({"bla": {"tap": "qformer.3|[:, 0]"}, "dca": {"enabled": False}})
+        >>> cfg.bla.tap_spec(), cfg.dca.enabled
+        (TapSpec(module='qformer.3', select='[:, 0]'), False)
+    """
+
+    enabled: bool = True
+    bla: BLAConfig = field(default_factory=BLAConfig)
+    dca: DCAConfig = field(default_factory=DCAConfig)
+    text_encoder: Any = None
+    text_cache_dir: str | None = None
+    on_nonfinite: str = "raise"
+    lr: float | None = None
+    weight_decay: float | None = None
+    log_prefix: str = "train/mta"
+    attribute: str = "mta"
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
+        if isinstance(data, MTAConfig):
+            return data
+        if data is None:
+            return cls()
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(data, DictConfig):
+                data = OmegaConf.to_container(data, resolve=True)
+        except ImportError:  # pragma: no cover - omegaconf is a core dependency
+            pass
+        if not isinstance(data, Mapping):
+            raise MTAConfigError(f"Expected the `mta` config to be a mapping, got {type(data).__name__}")
+        data = dict(data)
+        bla = _build(BLAConfig, data.pop("bla", None) or {}, "mta.bla")
+        dca = _build(DCAConfig, data.pop("dca", None) or {}, "mta.dca")
+        cfg = _build(cls, data, "mta", bla=bla, dca=dca)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.on_nonfinite not in ("raise", "skip"):
+            raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
+        check_objective(self.bla.objective, "mta.bla.objective")
+        check_objective(self.dca.objective, "mta.dca.objective")
+        for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):
+            if not isinstance(value, int | float) or value < 0:
+                raise MTAConfigError(f"Expected `{name}` to be a number >= 0, got {value!r}")
+        if self.enabled and self.bla.enabled:
+            self.bla.tap_spec()
+        if self.enabled and self.dca.enabled:
+            self.dca.tap_specs()
+
+    @property
+    def active(self) -> bool:
+        return self.enabled and (self.bla.enabled or self.dca.enabled)
+
+
+def _build(kind: type, data: Mapping[str, Any], where: str, **fixed: Any) -> Any:
+    names = {f.name for f in dataclasses.fields(kind)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise MTAConfigError(f"Unknown key(s) {unknown} in `{where}`; expected some of {sorted(names)}")
+    return kind(**{**data, **fixed})

@@ -1,0 +1,450 @@
+"""The MTA controller: taps + heads + text targets for one model, with no Lightning in sight.
+
+:class:`MTA` validates everything (tap paths, selectors, dimensions) before it
+touches the model, then registers the forward hooks and adds the heads to the
+model as one submodule (``model.mta`` by default) so that whatever trains,
+syncs and checkpoints the model also trains, syncs and checkpoints the heads.
+:meth:`MTA.detach` removes hooks and heads, leaving exactly the bare model;
+:meth:`MTA.reattach` puts the same objects back.
+
+Example (a stack without Lightning):
+    >>> from torch import nn
+    >>> class Stack(nn.Module):
+    ...     def __init__(self):
+    ...         super().__init__()
+    ...         self.qformer = nn.Sequential(nn.Linear(6, 8), nn.Linear(8, 8))
+    ...     def forward(self, x):
+    ...         return self.qformer(x)
+    >>> model = Stack()
+    >>> cfg = {"bla": {"tap": "qformer.{layer_index}", "layer": 1, "in_dim": 8}, "dca": {"enabled": False}}
+    >>> mta = MTA.attach(model, cfg, text_encoder=HashTextEncoder(dim=4))
+    >>> with mta.step():
+    ...     _ = model(torch.randn(3, 6))
+    ...     out = mta.compute(captions=["a car", "a bus", "a car"])
+    >>> out.loss.requires_grad, out.num_objects
+    (True, 3)
+    >>> mta.detach(); hasattr(model, "mta")
+    False
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from mta_plugin.config import MTAConfig
+from mta_plugin.errors import MTAConfigError, MTAError, NonFiniteLossError, ShapeError, TapError
+from mta_plugin.heads import BLAHead, DCAHead, masked_mean_over_tokens
+from mta_plugin.taps import TapSet, TapSpec
+from mta_plugin.text_targets import TextTargets, build_text_encoder
+
+_CONTROLLER_ATTR = "_mta_controller"
+
+
+class MTAHeads(nn.Module):
+    """Container of the training-only heads; the one submodule MTA adds to a model."""
+
+    def __init__(self, bla: BLAHead | None, dca: DCAHead | None) -> None:
+        super().__init__()
+        self.bla = bla
+        self.dca = dca
+
+
+@dataclass
+class AlignmentOutput:
+    """Result of :meth:`MTA.compute`: the weighted loss to add, its parts and diagnostics."""
+
+    loss: torch.Tensor
+    bla: torch.Tensor | None = None
+    dca: torch.Tensor | None = None
+    num_objects: int = 0
+    skipped: bool = False
+    metrics: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class HashTextEncoder:
+    """A deterministic stand-in text encoder (hash of the caption → unit vector). For tests and docs only."""
+
+    def __init__(self, dim: int = 16) -> None:
+        self.dim = dim
+        self.identity = f"hash-{dim}"
+
+    def encode(self, captions: Sequence[str]) -> torch.Tensor:
+        rows = []
+        for caption in captions:
+            seed = int.from_bytes(hashlib.sha256(caption.encode()).digest()[:8], "little")
+            g = torch.Generator().manual_seed(seed)
+            rows.append(torch.nn.functional.normalize(torch.randn(self.dim, generator=g), dim=0))
+        return torch.stack(rows) if rows else torch.zeros(0, self.dim)
+
+
+def _is_compiled(model: nn.Module) -> bool:
+    return getattr(model, "_compiled_call_impl", None) is not None or hasattr(model, "_orig_mod")
+
+
+class MTA:
+    """Taps, heads and text targets attached to one model. Build it with :meth:`attach`."""
+
+    def __init__(self) -> None:  # use MTA.attach
+        self.model: nn.Module
+        self.config: MTAConfig
+        self.taps: TapSet
+        self.heads: MTAHeads
+        self.text: TextTargets | None = None
+        self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0}
+
+    # ------------------------------------------------------------------ attach
+    @classmethod
+    def attach(
+        cls,
+        model: nn.Module,
+        config: MTAConfig | Mapping[str, Any],
+        text_encoder: Any = None,
+        probe: Callable[[], Any] | None = None,
+    ) -> MTA:
+        """Validate the config against ``model``, register hooks and add the heads.
+
+        Attaching a model that already carries an attached controller returns that
+        controller (idempotent); a detached one is re-attached.
+
+        Args:
+            model: the user's stack (an ``nn.Module``; a LightningModule works as-is).
+            config: an :class:`MTAConfig` or the ``mta`` mapping of a run config.
+            text_encoder: a frozen encoder with ``encode``/``dim``; default from ``config.text_encoder``.
+            probe: a callable running one training-like forward of ``model``; used to
+                infer head dimensions left ``None`` in the config.
+        """
+        existing = getattr(model, _CONTROLLER_ATTR, None)
+        if isinstance(existing, MTA):
+            existing.reattach()
+            return existing
+        cfg = MTAConfig.from_dict(config)
+        if not cfg.active:
+            raise MTAConfigError("MTA is disabled (`mta.enabled: false` or both heads off): nothing to attach")
+        if _is_compiled(model):
+            raise MTAError(
+                "Expected MTA to attach before `torch.compile`: forward hooks added after the first "
+                "compiled call are silently ignored. HINT: attach in `setup` (the MTA callback does) "
+                "and compile afterwards."
+            )
+        if hasattr(model, cfg.attribute):
+            raise MTAConfigError(
+                f"Expected `{type(model).__name__}` to have no attribute `{cfg.attribute}` (MTA stores its heads "
+                "there); set `mta.attribute` to another name"
+            )
+        self = cls()
+        self.model, self.config = model, cfg
+        specs: dict[str, TapSpec] = {}
+        if cfg.bla.enabled:
+            specs["bla"] = cfg.bla.tap_spec()
+        if cfg.dca.enabled:
+            specs.update(cfg.dca.tap_specs())
+        self.taps = TapSet(model, specs)  # resolves every path; raises before any hook exists
+        if cfg.bla.enabled:
+            encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
+            self.text = TextTargets(encoder, cfg.text_cache_dir)
+        dims = self._dimensions(probe)
+        self.heads = self._build_heads(dims)
+        try:
+            self._place_heads()
+            self.taps.attach()
+            object.__setattr__(model, _CONTROLLER_ATTR, self)
+        except Exception:
+            self.detach()
+            raise
+        return self
+
+    def _dimensions(self, probe: Callable[[], Any] | None) -> dict[str, int]:
+        cfg = self.config
+        dims = {
+            "bla_in": cfg.bla.in_dim,
+            "num_classes": cfg.dca.num_classes,
+            "box_dim": cfg.dca.box_dim,
+            "caption_dim": cfg.dca.caption_dim,
+        }
+        needed = {k for k, v in dims.items() if v is None}
+        if not cfg.bla.enabled:
+            needed.discard("bla_in")
+        if not cfg.dca.enabled:
+            needed -= {"num_classes", "box_dim", "caption_dim"}
+        if needed:
+            if probe is None:
+                raise MTAConfigError(
+                    f"Cannot infer head dimensions {sorted(needed)}: set them in the config "
+                    "(`mta.bla.in_dim`, `mta.dca.num_classes`, `mta.dca.box_dim`, `mta.dca.caption_dim`) "
+                    "or give a probe (a LightningModule method `mta_probe_forward` or `example_input_array`)"
+                )
+            dims.update({k: v for k, v in self._probe(probe).items() if k in needed})
+        return {k: int(v) for k, v in dims.items() if v is not None}
+
+    def _probe(self, probe: Callable[[], Any]) -> dict[str, int]:
+        self.taps.attach()
+        try:
+            with self.taps.step(), torch.enable_grad():
+                probe()
+                got = {}
+                if "bla" in self.taps.taps:
+                    got["bla_in"] = _last_dim(self.taps["bla"].get(), "bla", 2)
+                if "dca_cls" in self.taps.taps:
+                    got["num_classes"] = _last_dim(self.taps["dca_cls"].get(), "dca.cls_tap")
+                    got["box_dim"] = _last_dim(self.taps["dca_box"].get(), "dca.box_tap")
+                    got["caption_dim"] = _last_dim(self.taps["dca_caption"].get(), "dca.caption_tap", 3)
+        finally:
+            self.taps.detach()
+        return got
+
+    def _build_heads(self, dims: dict[str, int]) -> MTAHeads:
+        cfg = self.config
+        bla = dca = None
+        if cfg.bla.enabled:
+            assert self.text is not None
+            b = cfg.bla
+            bla = BLAHead(dims["bla_in"], self.text.dim, b.hidden_dim, b.num_layers, b.objective, b.temperature_init)
+        if cfg.dca.enabled:
+            d = cfg.dca
+            dca = DCAHead(
+                dims["num_classes"],
+                dims["box_dim"],
+                dims["caption_dim"],
+                d.dim,
+                d.num_prompts,
+                d.hidden_dim,
+                d.num_layers,
+                d.objective,
+                d.temperature_init,
+                d.max_logit_scale,
+                d.gather_distributed,
+                d.cls_activation,
+            )
+        heads = MTAHeads(bla, dca)
+        param = next((p for p in self.model.parameters()), None)
+        if param is not None:
+            heads.to(device=param.device)
+        return heads
+
+    def _place_heads(self) -> None:
+        setattr(self.model, self.config.attribute, self.heads)
+
+    # ------------------------------------------------------------- lifecycle
+    @property
+    def attached(self) -> bool:
+        return self.taps.attached
+
+    def detach(self) -> None:
+        """Remove every hook and the heads: the model is exactly the bare model again."""
+        self.taps.detach()
+        attr = self.config.attribute
+        if getattr(self.model, attr, None) is self.heads:
+            delattr(self.model, attr)
+
+    def reattach(self) -> None:
+        """Undo :meth:`detach` with the very same head objects (optimizers keep working)."""
+        if self.attached:
+            return
+        if _is_compiled(self.model):
+            warnings.warn(
+                "Re-attaching MTA hooks to a compiled model: hooks added after the first compiled call "
+                "are ignored by torch.compile.",
+                stacklevel=2,
+            )
+        self._place_heads()
+        self.taps.attach()
+
+    def remove(self) -> None:
+        """Detach for good: also forget the controller, so a new :meth:`attach` starts afresh."""
+        self.detach()
+        if getattr(self.model, _CONTROLLER_ATTR, None) is self:
+            object.__delattr__(self.model, _CONTROLLER_ATTR)
+
+    @contextmanager
+    def detached(self) -> Iterator[nn.Module]:
+        """The bare model for the duration of the block; restored afterwards, also on error."""
+        was_attached = self.attached
+        self.detach()
+        try:
+            yield self.model
+        finally:
+            if was_attached:
+                self.reattach()
+
+    @contextmanager
+    def step(self) -> Iterator[MTA]:
+        """Capture the taps for one training step (the Lightning callback does this for you)."""
+        with self.taps.step():
+            yield self
+
+    # --------------------------------------------------------------- compute
+    def compute(
+        self,
+        captions: Sequence[str] | None = None,
+        text_embeddings: torch.Tensor | None = None,
+        query_index: torch.Tensor | None = None,
+        caption_mask: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> AlignmentOutput:
+        """Build ``λ1·L_BLA + λ2·L_DCA`` from this step's captures and targets.
+
+        Args:
+            captions: the GT caption of each captioned object (row order of the
+                caption head's batch). Not needed when ``text_embeddings`` is given.
+            text_embeddings: ``[M, text_dim]`` precomputed targets, instead of captions.
+            query_index: which detection query each captioned object is: ``[M, 2]``
+                (batch, query) for ``[B, Q, C]`` outputs, or ``[M]`` for ``[N, C]``.
+            caption_mask: ``[M, T]`` True at the logits positions of each caption's tokens.
+            valid: optional ``[M]`` bool, False for padded/repeated rows to leave out.
+        """
+        cfg = self.config
+        self.stats["steps"] += 1
+        metrics: dict[str, torch.Tensor] = {}
+        parts: dict[str, torch.Tensor] = {}
+        rows = self._rows(captions, text_embeddings, query_index, caption_mask)
+        keep = self._keep_mask(valid, rows)
+        if cfg.bla.enabled:
+            tokens = self.taps["bla"].get()
+            _expect_rows(tokens, rows, "bla", self.taps["bla"].spec)
+            if text_embeddings is None:
+                if captions is None:
+                    raise MTAError("Expected `captions` or `text_embeddings` for BLA, got neither")
+                assert self.text is not None
+                text_embeddings = self.text(list(captions))
+            target = text_embeddings.to(tokens.device)
+            out = self.heads.bla(tokens[keep], target[keep])
+            parts["bla"], metrics["bla_cosine"] = out.loss, out.cosine
+        if cfg.dca.enabled:
+            cls_rows, box_rows = self._detection_rows(query_index, rows)
+            logits = self.taps["dca_caption"].get()
+            _expect_rows(logits, rows, "dca_caption", self.taps["dca_caption"].spec, ndim=3)
+            if caption_mask is None:
+                raise MTAError("Expected `caption_mask` [M, T] for DCA, got None")
+            features = masked_mean_over_tokens(logits, caption_mask.to(logits.device))
+            out = self.heads.dca(cls_rows[keep], box_rows[keep], features[keep])
+            parts["dca"], metrics["dca_top1"] = out.loss, out.top1
+        num = int(keep.sum()) if keep.dtype == torch.bool else rows
+        if num == 0:
+            self.stats["empty_steps"] += 1
+        total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
+        result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics)
+        return self._check_finite(result)
+
+    def _rows(self, captions, text_embeddings, query_index, caption_mask) -> int:
+        counts = {}
+        if captions is not None:
+            counts["captions"] = len(captions)
+        if text_embeddings is not None:
+            counts["text_embeddings"] = int(text_embeddings.shape[0])
+        if query_index is not None:
+            counts["query_index"] = int(query_index.shape[0])
+        if caption_mask is not None:
+            counts["caption_mask"] = int(caption_mask.shape[0])
+        if "bla" in self.taps.taps:
+            counts[f"rows of tap `{self.taps['bla'].spec.module}`"] = int(self.taps["bla"].get().shape[0])
+        if "dca_caption" in self.taps.taps:
+            counts[f"rows of tap `{self.taps['dca_caption'].spec.module}`"] = int(
+                self.taps["dca_caption"].get().shape[0]
+            )
+        if len(set(counts.values())) > 1:
+            raise ShapeError(
+                "Expected one row per captioned object everywhere, got "
+                + ", ".join(f"{k}={v}" for k, v in counts.items())
+            )
+        if not counts:
+            raise MTAError("Expected at least one target (captions, query_index, caption_mask), got none")
+        return next(iter(counts.values()))
+
+    def _keep_mask(self, valid: torch.Tensor | None, rows: int) -> torch.Tensor:
+        device = next(self.heads.parameters()).device
+        if valid is None:
+            return torch.ones(rows, dtype=torch.bool, device=device)
+        if valid.shape != (rows,) or valid.dtype != torch.bool:
+            raise ShapeError(
+                f"Expected `valid` to be a bool tensor of shape [{rows}], got {valid.dtype} {tuple(valid.shape)}"
+            )
+        return valid.to(device)
+
+    def _detection_rows(self, query_index: torch.Tensor | None, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if query_index is None:
+            raise MTAError("Expected `query_index` (which detection query each captioned object is) for DCA")
+        out = []
+        for name in ("dca_cls", "dca_box"):
+            value = self.taps[name].get()
+            spec = self.taps[name].spec
+            if not isinstance(value, torch.Tensor):
+                raise TapError(
+                    f"Expected tap `{name}` on `{spec.module}{spec.select}` to select a tensor, got {type(value).__name__}"
+                )
+            qi = query_index.to(value.device).long()
+            if value.dim() == 3 and qi.dim() == 2 and qi.shape[-1] == 2:
+                _check_index(qi[:, 0], value.shape[0], "query_index[:, 0] (batch)")
+                _check_index(qi[:, 1], value.shape[1], "query_index[:, 1] (query)")
+                out.append(value[qi[:, 0], qi[:, 1]])
+            elif value.dim() == 2 and qi.dim() == 1:
+                _check_index(qi, value.shape[0], "query_index")
+                out.append(value[qi])
+            else:
+                raise ShapeError(
+                    f"Expected tap `{name}` ({spec.module}{spec.select}) to give [B, Q, C] with query_index [M, 2], "
+                    f"or [N, C] with query_index [M]; got {tuple(value.shape)} and {tuple(query_index.shape)}"
+                )
+        return out[0], out[1]
+
+    def _check_finite(self, result: AlignmentOutput) -> AlignmentOutput:
+        if bool(torch.isfinite(result.loss.detach())):
+            return result
+        if self.config.on_nonfinite == "raise":
+            raise NonFiniteLossError(
+                f"Non-finite alignment loss (bla={_item(result.bla)}, dca={_item(result.dca)}). "
+                "HINT: set `mta.on_nonfinite: skip` to skip such steps (they are counted and logged)."
+            )
+        self.stats["skipped_nonfinite"] += 1
+        zero = sum(p.sum() for p in self.heads.parameters()) * 0.0
+        return AlignmentOutput(zero, None, None, result.num_objects, True, {})
+
+    def state_dict(self) -> dict[str, int]:
+        return dict(self.stats)
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        self.stats.update({k: int(v) for k, v in state.items() if k in self.stats})
+
+
+def get_mta(model: nn.Module) -> MTA | None:
+    """The controller attached to ``model`` (also after :meth:`MTA.detach`), or None."""
+    found = getattr(model, _CONTROLLER_ATTR, None)
+    return found if isinstance(found, MTA) else None
+
+
+def _item(x: torch.Tensor | None) -> str:
+    return "n/a" if x is None else f"{x.detach().float().item():.4g}"
+
+
+def _last_dim(value: Any, name: str, ndim: int | None = None) -> int:
+    if not isinstance(value, torch.Tensor):
+        raise TapError(f"Expected tap `{name}` to select a tensor, got {type(value).__name__}")
+    if ndim is not None and value.dim() != ndim:
+        raise ShapeError(f"Expected tap `{name}` to give a {ndim}-d tensor, got shape {tuple(value.shape)}")
+    return int(value.shape[-1])
+
+
+def _expect_rows(value: Any, rows: int, name: str, spec: TapSpec, ndim: int = 2) -> None:
+    if not isinstance(value, torch.Tensor) or value.dim() != ndim:
+        got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        hint = (
+            " HINT: select the object token, e.g. `[:, 0]`."
+            if name == "bla" and getattr(value, "dim", lambda: 0)() == 3
+            else ""
+        )
+        raise ShapeError(
+            f"Expected tap `{name}` on `{spec.module}{spec.select}` to give a {ndim}-d tensor "
+            f"with {rows} rows, got {got}.{hint}"
+        )
+
+
+def _check_index(index: torch.Tensor, size: int, name: str) -> None:
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+        raise ShapeError(f"Expected `{name}` in [0, {size}), got values in [{int(index.min())}, {int(index.max())}]")

@@ -1,0 +1,6 @@
+"""The two training-only alignment heads. Plain ``nn.Module``s: they know nothing of Lightning or hooks."""
+
+from mta_plugin.heads.bla import BLAHead, BLAOutput
+from mta_plugin.heads.dca import DCAHead, DCAOutput, PromptPool, masked_mean_over_tokens
+
+__all__ = ["BLAHead", "BLAOutput", "DCAHead", "DCAOutput", "PromptPool", "masked_mean_over_tokens"]

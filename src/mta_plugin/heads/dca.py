@@ -1,0 +1,177 @@
+"""DCA — Detection-Captioning Alignment.
+
+N learnable prompt tokens ``P ∈ R^{N×D}`` are shared by both sides. The
+detection side embeds ``x_det = [Φ^cls(ĉ), Φ^box(b̂)]`` (each ``D/2``), the
+captioning side ``x_cap = Φ^cap(ô)``, where ô is the object's caption logits
+reduced by a masked mean over its caption tokens. Both are pooled over the
+prompts by attention, ``p = Σ_i softmax_i(x · p_i) p_i``, and the two pooled
+vectors are aligned with a CLIP contrastive loss (``mse`` and ``cosine`` are the
+ablations). Nothing is detached: gradients reach the detector and the captioner
+through ĉ, b̂ and ô.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mta_plugin.errors import MTAConfigError, ShapeError
+from mta_plugin.heads._mlp import projection_mlp
+from mta_plugin.losses import (
+    ClipContrastiveLoss,
+    check_objective,
+    negative_cosine_loss,
+    squared_l2_loss,
+)
+
+
+def masked_mean_over_tokens(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``logits [M, T, V]`` over the positions where ``mask [M, T]`` is True → ``[M, V]``.
+
+    Computed as one batched matrix product, so no ``[M, T, V]`` temporary is made.
+    Rows with an empty mask give zeros.
+
+    Example:
+        >>> lg = torch.arange(12.0).view(1, 3, 4)
+        >>> masked_mean_over_tokens(lg, torch.tensor([[True, False, True]]))
+        tensor([[4., 5., 6., 7.]])
+    """
+    if logits.dim() != 3 or mask.shape != logits.shape[:2]:
+        raise ShapeError(
+            f"Expected caption logits [M, T, V] and a token mask [M, T], got "
+            f"{tuple(logits.shape)} and {tuple(mask.shape)}"
+        )
+    weights = mask.to(logits.dtype)
+    counts = weights.sum(dim=1, keepdim=True).clamp_min(1.0)
+    summed = torch.bmm((weights / counts).unsqueeze(1), logits).squeeze(1)
+    return summed
+
+
+class PromptPool(nn.Module):
+    """Attention pooling over N learnable prompts: ``Σ_i softmax_i(x · p_i) p_i``.
+
+    Example:
+        >>> pool = PromptPool(num_prompts=2, dim=2)
+        >>> with torch.no_grad(): _ = pool.prompts.copy_(torch.eye(2))
+        >>> pool(torch.tensor([[0.0, 0.0]]))
+        tensor([[0.5000, 0.5000]], grad_fn=<MmBackward0>)
+    """
+
+    def __init__(self, num_prompts: int, dim: int, init_std: float = 0.02) -> None:
+        super().__init__()
+        if num_prompts < 1:
+            raise MTAConfigError(f"Expected `dca.num_prompts` >= 1, got {num_prompts}")
+        self.prompts = nn.Parameter(torch.randn(num_prompts, dim) * init_std)
+
+    def attention(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(x @ self.prompts.t(), dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.attention(x) @ self.prompts
+
+
+@dataclass
+class DCAOutput:
+    """Loss and detached diagnostics of one DCA step."""
+
+    loss: torch.Tensor
+    top1: torch.Tensor
+    num_objects: int
+
+
+class DCAHead(nn.Module):
+    """Φ^cls, Φ^box, Φ^cap, the shared prompts and the DCA objective.
+
+    Args:
+        num_classes: width of the class scores ĉ (10 for nuScenes).
+        box_dim: width of the box code b̂ (10 for BEVFormer).
+        caption_dim: width of the caption logits ô (the LM vocabulary size).
+        dim: D, the prompt width; Φ^cls and Φ^box each give D/2 (D must be even).
+        num_prompts: N.
+        hidden_dim, num_layers: shape of the Φ MLPs.
+        objective: ``"clip"`` (paper), ``"mse"`` or ``"cosine"``.
+        temperature_init, max_logit_scale, gather_distributed: CLIP loss settings.
+        cls_activation: ``"none"`` (use ĉ as given), ``"sigmoid"`` or ``"softmax"``.
+
+    Example:
+        >>> head = DCAHead(num_classes=10, box_dim=10, caption_dim=50, dim=8, num_prompts=4)
+        >>> out = head(torch.randn(3, 10), torch.randn(3, 10), torch.randn(3, 50))
+        >>> out.loss.shape, out.num_objects
+        (torch.Size([]), 3)
+    """
+
+    def __init__(
+        self,
+        num_classes: int,
+        box_dim: int,
+        caption_dim: int,
+        dim: int = 256,
+        num_prompts: int = 16,
+        hidden_dim: int | None = None,
+        num_layers: int = 2,
+        objective: str = "clip",
+        temperature_init: float = 0.07,
+        max_logit_scale: float = 100.0,
+        gather_distributed: bool = False,
+        cls_activation: str = "none",
+    ) -> None:
+        super().__init__()
+        self.objective = check_objective(objective, "dca.objective")
+        if dim < 2 or dim % 2:
+            raise MTAConfigError(f"Expected `dca.dim` to be an even int >= 2, got {dim}")
+        if cls_activation not in ("none", "sigmoid", "softmax"):
+            raise MTAConfigError(
+                f"Expected `dca.cls_activation` to be one of ('none', 'sigmoid', 'softmax'), got {cls_activation!r}"
+            )
+        self.num_classes, self.box_dim, self.caption_dim = num_classes, box_dim, caption_dim
+        self.cls_activation = cls_activation
+        half = dim // 2
+        self.cls_proj = projection_mlp(num_classes, half, hidden_dim, num_layers, "dca.cls_proj")
+        self.box_proj = projection_mlp(box_dim, half, hidden_dim, num_layers, "dca.box_proj")
+        self.cap_proj = projection_mlp(caption_dim, dim, hidden_dim, num_layers, "dca.cap_proj")
+        self.prompts = PromptPool(num_prompts, dim)
+        self.clip = (
+            ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)
+            if objective == "clip"
+            else None
+        )
+
+    def _check(self, name: str, x: torch.Tensor, width: int, rows: int) -> None:
+        if x.dim() != 2 or x.shape != (rows, width):
+            raise ShapeError(f"Expected DCA `{name}` of shape [{rows}, {width}], got {tuple(x.shape)}")
+
+    def embed_detection(self, cls_scores: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+        """``p_det`` for ``cls_scores [M, C]`` and ``boxes [M, box_dim]``."""
+        dtype = self.prompts.prompts.dtype
+        c = cls_scores.to(dtype)
+        if self.cls_activation == "sigmoid":
+            c = c.sigmoid()
+        elif self.cls_activation == "softmax":
+            c = c.softmax(dim=-1)
+        x_det = torch.cat([self.cls_proj(c), self.box_proj(boxes.to(dtype))], dim=-1)
+        return self.prompts(x_det)
+
+    def embed_caption(self, caption_features: torch.Tensor) -> torch.Tensor:
+        """``p_cap`` for token-reduced caption logits ``[M, caption_dim]``."""
+        return self.prompts(self.cap_proj(caption_features.to(self.prompts.prompts.dtype)))
+
+    def forward(
+        self, cls_scores: torch.Tensor, boxes: torch.Tensor, caption_features: torch.Tensor
+    ) -> DCAOutput:
+        rows = cls_scores.shape[0] if cls_scores.dim() == 2 else -1
+        self._check("cls_scores", cls_scores, self.num_classes, rows)
+        self._check("boxes", boxes, self.box_dim, rows)
+        self._check("caption_features", caption_features, self.caption_dim, rows)
+        p_det = self.embed_detection(cls_scores, boxes)
+        p_cap = self.embed_caption(caption_features)
+        top1 = p_det.new_zeros(())
+        if self.objective == "clip":
+            assert self.clip is not None
+            loss, top1 = self.clip(p_det, p_cap)
+        elif self.objective == "mse":
+            loss = squared_l2_loss(p_det, p_cap)
+        else:
+            loss = negative_cosine_loss(p_det, p_cap)
+        return DCAOutput(loss=loss, top1=top1, num_objects=rows)

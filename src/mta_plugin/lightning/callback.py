@@ -1,0 +1,156 @@
+"""``MTACallback``: attaches MTA in ``setup`` and arms the taps for every training batch."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch.utilities import rank_zero_info
+from typing_extensions import override
+
+from mta_plugin.config import MTAConfig
+from mta_plugin.core import MTA, get_mta
+from mta_plugin.errors import MTAError
+from mta_plugin.export import inference_state_dict
+
+
+class MTACallback(pl.Callback):
+    """Attach the BLA/DCA heads to a LightningModule and run their taps.
+
+    * ``setup`` (every stage, before ``configure_optimizers`` and DDP/FSDP
+      wrapping): resolve the taps, build the heads on ``pl_module.<mta.attribute>``,
+      register the hooks. Idempotent: a second ``setup`` re-uses the controller.
+    * ``on_fit_start``: check that the optimizers hold every head parameter.
+    * ``on_train_batch_start`` / ``on_train_batch_end``: arm / clear the taps.
+    * ``on_train_end``: optionally write an inference checkpoint without MTA keys.
+
+    Args:
+        config: the ``mta`` config (mapping or :class:`~mta_plugin.config.MTAConfig`).
+        text_encoder: a frozen text encoder object overriding ``config.text_encoder``.
+        inference_checkpoint: path of a checkpoint of the bare model written at the end of fit.
+
+    Example:
+        >>> cb = MTACallback({"enabled": False})
+        >>> cb.config.active
+        False
+    """
+
+    def __init__(
+        self,
+        config: MTAConfig | Mapping[str, Any] | None = None,
+        text_encoder: Any = None,
+        inference_checkpoint: str | os.PathLike | None = None,
+    ) -> None:
+        self.config = MTAConfig.from_dict(config)
+        self.text_encoder = text_encoder
+        self.inference_checkpoint = inference_checkpoint
+        self._pending_state: dict[str, int] = {}
+        self._mta: MTA | None = None
+
+    @property
+    def state_key(self) -> str:
+        return "MTACallback"
+
+    @override
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        if not self.config.active:
+            rank_zero_info("MTA is disabled: no hooks, no heads (baseline run).")
+            return
+        existing = get_mta(pl_module)
+        if existing is not None:
+            existing.reattach()
+            self._mta = existing
+            return
+        self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
+        self._mta.load_state_dict(self._pending_state)
+        heads = sum(p.numel() for p in self._mta.heads.parameters())
+        rank_zero_info(f"MTA attached: taps {self._mta.taps.describe()}; {heads:,} head parameters.")
+
+    @override
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._mta is None:
+            return
+        in_optimizer = {id(p) for opt in trainer.optimizers for g in opt.param_groups for p in g["params"]}
+        missing = [n for n, p in self._mta.heads.named_parameters() if p.requires_grad and id(p) not in in_optimizer]
+        if trainer.optimizers and missing:
+            raise MTAError(
+                f"Expected the optimizer to train the MTA heads, but {len(missing)} head parameter(s) are in no "
+                f"param group (e.g. `{missing[0]}`). HINT: build the optimizer from `self.parameters()` inside "
+                "`configure_optimizers` (it runs after MTA attaches), or use `self.mta_optimizer_param_groups(lr)`."
+            )
+
+    @override
+    def on_train_batch_start(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        if self._mta is not None:
+            self._mta.taps.arm()
+
+    @override
+    def on_train_batch_end(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if self._mta is not None:
+            self._mta.taps.disarm()
+
+    @override
+    def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:
+        if self._mta is not None:
+            self._mta.taps.disarm()
+
+    @override
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.inference_checkpoint is not None and trainer.is_global_zero:
+            save_inference_checkpoint(pl_module, self.inference_checkpoint)
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"stats": self._mta.state_dict() if self._mta is not None else dict(self._pending_state)}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._pending_state = dict(state_dict.get("stats", {}))
+        if self._mta is not None:
+            self._mta.load_state_dict(self._pending_state)
+
+
+def _probe_for(pl_module: pl.LightningModule) -> Any:
+    probe = getattr(pl_module, "mta_probe_forward", None)
+    if callable(probe):
+        return probe
+    example = getattr(pl_module, "example_input_array", None)
+    if example is None:
+        return None
+
+    def run_example() -> Any:
+        if isinstance(example, Mapping):
+            return pl_module(**example)
+        if isinstance(example, tuple):
+            return pl_module(*example)
+        return pl_module(example)
+
+    return run_example
+
+
+def save_inference_checkpoint(pl_module: torch.nn.Module, path: str | os.PathLike) -> Path:
+    """Write ``{"state_dict": bare state_dict, "hyper_parameters": ...}`` atomically; no MTA key inside."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"state_dict": inference_state_dict(pl_module)}
+    hparams = getattr(pl_module, "hparams", None)
+    if hparams:
+        payload["hyper_parameters"] = dict(hparams)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path

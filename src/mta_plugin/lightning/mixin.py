@@ -1,0 +1,113 @@
+"""``MTAMixin``: the few methods a LightningModule needs to add the alignment loss and export bare.
+
+Put it before ``LightningModule`` in the bases::
+
+    class MyStack(MTAMixin, L.LightningModule):
+        def training_step(self, batch, batch_idx):
+            out = self.stack.forward_train(batch)
+            loss = out.loss_det + out.loss_lm
+            return loss + self.mta_loss(captions=..., query_index=..., caption_mask=...)
+
+The heads are attached by :class:`~mta_plugin.lightning.MTACallback` (in
+``setup``); without it, or with ``mta.enabled: false``, :meth:`mta_loss` returns
+an exact zero and the run is the baseline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mta_plugin.core import MTA, get_mta
+from mta_plugin.export import detached, export_program, inference_state_dict
+
+
+class MTAMixin:
+    """Adds :meth:`mta_loss`, optimizer parameter groups and bare export to a LightningModule."""
+
+    @property
+    def mta_controller(self) -> MTA | None:
+        """The attached :class:`~mta_plugin.core.MTA` controller, or None when MTA is off."""
+        return get_mta(self)  # type: ignore[arg-type]
+
+    def mta_loss(
+        self,
+        captions: Sequence[str] | None = None,
+        text_embeddings: torch.Tensor | None = None,
+        query_index: torch.Tensor | None = None,
+        caption_mask: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+        batch_size: int | None = None,
+    ) -> torch.Tensor:
+        """``λ1·L_BLA + λ2·L_DCA`` for this training step, logged through the configured logger.
+
+        Args are those of :meth:`mta_plugin.core.MTA.compute`; ``batch_size`` is
+        passed to ``self.log`` (default: the number of captioned objects).
+        Returns an exact zero when MTA is not attached (baseline runs).
+        """
+        mta = self.mta_controller
+        device = self.device  # type: ignore[attr-defined]
+        if mta is None or not mta.attached:
+            return torch.zeros((), device=device)
+        out = mta.compute(captions, text_embeddings, query_index, caption_mask, valid)
+        prefix = mta.config.log_prefix
+        size = batch_size if batch_size is not None else max(out.num_objects, 1)
+        values: dict[str, Any] = {"loss": out.loss.detach()}
+        if out.bla is not None:
+            values["bla"] = out.bla.detach()
+        if out.dca is not None:
+            values["dca"] = out.dca.detach()
+        for key, value in out.metrics.items():
+            values[key] = value
+        values["num_objects"] = float(out.num_objects)
+        values["skipped_nonfinite"] = float(mta.stats["skipped_nonfinite"])
+        self.log_dict(  # type: ignore[attr-defined]
+            {f"{prefix}/{k}": v for k, v in values.items()}, batch_size=size, on_step=True, on_epoch=True
+        )
+        return out.loss
+
+    def mta_parameters(self) -> list[torch.nn.Parameter]:
+        """The heads' parameters (empty when MTA is off)."""
+        mta = self.mta_controller
+        return [] if mta is None else list(mta.heads.parameters())
+
+    def mta_optimizer_param_groups(
+        self, lr: float, weight_decay: float = 0.0, params: Sequence[torch.nn.Parameter] | None = None
+    ) -> list[dict[str, Any]]:
+        """Parameter groups: the model's trainable parameters, then the heads with ``mta.lr`` / ``mta.weight_decay``.
+
+        ``params`` defaults to every trainable parameter of the module; head
+        parameters are moved out of it into their own group (or kept in the first
+        group's settings when ``mta.lr`` is unset).
+        """
+        base = [p for p in (params if params is not None else self.parameters()) if p.requires_grad]  # type: ignore[attr-defined]
+        heads = self.mta_parameters()
+        head_ids = {id(p) for p in heads}
+        groups: list[dict[str, Any]] = [
+            {"params": [p for p in base if id(p) not in head_ids], "lr": lr, "weight_decay": weight_decay}
+        ]
+        if heads:
+            cfg = self.mta_controller.config  # type: ignore[union-attr]
+            groups.append({
+                "params": heads,
+                "lr": cfg.lr if cfg.lr is not None else lr,
+                "weight_decay": cfg.weight_decay if cfg.weight_decay is not None else weight_decay,
+                "name": "mta",
+            })
+        return groups
+
+    def mta_inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """State dict of the bare model: loads with ``strict=True`` into the model built without MTA."""
+        return inference_state_dict(self)  # type: ignore[arg-type]
+
+    def mta_export_program(self, *args: Any, **kwargs: Any) -> torch.export.ExportedProgram:
+        """``torch.export`` of the bare model (hooks and heads removed, then restored)."""
+        return export_program(self, args, kwargs)  # type: ignore[arg-type]
+
+    def to_onnx(self, file_path: str | Path, input_sample: Any = None, **kwargs: Any) -> Any:
+        """Lightning's ``to_onnx`` on the bare model: MTA is detached for the export, then restored."""
+        with detached(self):  # type: ignore[arg-type]
+            return super().to_onnx(file_path, input_sample, **kwargs)  # type: ignore[misc]
