@@ -1,0 +1,202 @@
+"""``caption_head`` of the reference stack, shaped like TOD3Cap's ``LLaMA_adapter``.
+
+Per captioned object (one row of the caption batch, ``R = B * M`` rows):
+
+1. BEV ``[B, C, H, W]`` → ``bev_proj`` (1x1 conv with stride ``bev_token_stride`` + GroupNorm +
+   ReLU; TOD3Cap: ``downsample``, a stride-5 ``Conv3d`` + BN + ReLU giving 100 tokens from the
+   50x50 BEV) → flattened BEV tokens → ``bev_token_proj`` Linear(C → qformer_dim) +
+   ``bev_proj_norm`` LayerNorm (TOD3Cap: ``bev_proj`` + ``bev_proj_norm``).
+2. The object's 10-value box code → ``box_proj`` Linear(10 → qformer_dim), one token
+   (TOD3Cap: ``bbox_query``).
+3. ``visual_blocks``: ``qformer_depth`` pre-norm transformer blocks (timm ``Block`` layout,
+   batch-first) over ``[box token; BEV tokens]``; each block returns ``[R, 1 + n_bev, D]`` and
+   token 0 is the object token (the BLA tap).
+4. The first ``num_visual_tokens`` tokens → ``visual_proj`` Linear(D → llm_dim) +
+   ``visual_proj_norm`` LayerNorm → the visual prefix.
+5. ``llm``: a PEFT LLaMA-Adapter wrapped Llama. **Difference to TOD3Cap:** TOD3Cap adds the
+   visual tokens to its ``adapter_query`` and injects them with zero-init gates inside the last
+   LLaMA layers. PEFT's adaption prompts are static (one learned prompt per layer, not
+   conditioned on the input), so here the visual prefix is fed as ``inputs_embeds`` *before*
+   the caption tokens, ``[visual prefix; <s>; caption; </s>]``, and the adaption prompts and
+   gates are the LLM's only trainable parameters. The LLM output object (``.logits``
+   ``[R, P + S, V]``) is what :meth:`LLaMAAdapterCaptioner.forward` returns.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mta_plugin.boxes import BOX_CODE_SIZE
+from mta_plugin.errors import MTAConfigError, ShapeError
+
+
+class RelationBlock(nn.Module):
+    """Pre-norm transformer block: ``x + MHSA(LN(x))`` then ``x + MLP(LN(x))``.
+
+    Args:
+        dim: token width.
+        num_heads: attention heads.
+        mlp_ratio: MLP hidden width / ``dim``.
+
+    Example:
+        >>> RelationBlock(32, 4)(torch.rand(3, 5, 32)).shape
+        torch.Size([3, 5, 32])
+    """
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, num_heads, bias=True, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.norm1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
+class LLaMAAdapterCaptioner(nn.Module):
+    """BEV + box → visual prefix → LLaMA-Adapter LLM (see the module docstring).
+
+    Args:
+        llm: the PEFT-wrapped causal LM (:func:`mta_plugin.reference.llm.apply_llama_adapter`).
+        bev_dims: BEV channels (the detector's ``embed_dims``).
+        bev_h: BEV rows.
+        bev_w: BEV columns.
+        qformer_dim: width of the relation Q-Former (paper 768).
+        qformer_heads: its heads (paper 16).
+        qformer_depth: its blocks (paper 8).
+        bev_token_stride: stride of ``bev_proj`` (paper 5: 50x50 → 100 tokens).
+        num_visual_tokens: Q-Former tokens handed to the LLM (paper 10).
+        mlp_ratio: Q-Former MLP ratio.
+    """
+
+    def __init__(
+        self,
+        llm: nn.Module,
+        bev_dims: int = 64,
+        bev_h: int = 20,
+        bev_w: int = 20,
+        qformer_dim: int = 128,
+        qformer_heads: int = 4,
+        qformer_depth: int = 8,
+        bev_token_stride: int = 4,
+        num_visual_tokens: int = 4,
+        mlp_ratio: float = 4.0,
+    ) -> None:
+        super().__init__()
+        if bev_token_stride < 1 or qformer_depth < 1 or qformer_dim % qformer_heads:
+            raise MTAConfigError(
+                "Expected positive `bev_token_stride` and `qformer_depth` and `qformer_dim` "
+                f"divisible by `qformer_heads`, got {bev_token_stride}, {qformer_depth}, "
+                f"{qformer_dim}, {qformer_heads}"
+            )
+        self.num_bev_tokens = (-(-bev_h // bev_token_stride)) * (-(-bev_w // bev_token_stride))
+        if not 1 <= num_visual_tokens <= 1 + self.num_bev_tokens:
+            raise MTAConfigError(
+                f"Expected `num_visual_tokens` to be in [1, {1 + self.num_bev_tokens}] "
+                f"(box token + BEV tokens), got {num_visual_tokens}"
+            )
+        self.num_visual_tokens = num_visual_tokens
+        self.llm_dim = llm.config.hidden_size
+        self.bev_proj = nn.Sequential(
+            nn.Conv2d(bev_dims, bev_dims, 1, stride=bev_token_stride, bias=False),
+            nn.GroupNorm(min(8, bev_dims), bev_dims),
+            nn.ReLU(inplace=True),
+        )
+        self.bev_token_proj = nn.Linear(bev_dims, qformer_dim)
+        self.bev_proj_norm = nn.LayerNorm(qformer_dim)
+        self.box_proj = nn.Linear(BOX_CODE_SIZE, qformer_dim)
+        self.visual_blocks = nn.ModuleList(
+            [RelationBlock(qformer_dim, qformer_heads, mlp_ratio) for _ in range(qformer_depth)]
+        )
+        self.visual_proj = nn.Linear(qformer_dim, self.llm_dim)
+        self.visual_proj_norm = nn.LayerNorm(self.llm_dim)
+        self.llm = llm
+
+    def encode_visual(
+        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor
+    ) -> torch.Tensor:
+        """Visual prefix ``[R, num_visual_tokens, llm_dim]`` for ``R`` objects.
+
+        Args:
+            bev: ``[B, C, H, W]``.
+            box_codes: ``[R, 10]`` box code of each object.
+            sample_index: ``[R]`` int64, the batch sample each object belongs to.
+        """
+        if box_codes.dim() != 2 or box_codes.shape[-1] != BOX_CODE_SIZE:
+            raise ShapeError(f"Expected `box_codes` to be [R, 10], got {tuple(box_codes.shape)}")
+        tokens = self.bev_proj(bev).flatten(2).transpose(1, 2)
+        tokens = self.bev_proj_norm(self.bev_token_proj(tokens))[sample_index]
+        x = torch.cat([self.box_proj(box_codes).unsqueeze(1), tokens], dim=1)
+        for block in self.visual_blocks:
+            x = block(x)
+        return self.visual_proj_norm(self.visual_proj(x[:, : self.num_visual_tokens]))
+
+    def forward(
+        self,
+        bev: torch.Tensor,
+        box_codes: torch.Tensor,
+        sample_index: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor,
+    ):
+        """Teacher-forced LLM pass over ``[visual prefix; input_ids]``.
+
+        Args:
+            bev: ``[B, C, H, W]``.
+            box_codes: ``[R, 10]``.
+            sample_index: ``[R]``.
+            input_ids: ``[R, S]`` text tokens (``<s> caption </s> <pad>...``).
+            attention_mask: ``[R, S]`` 1 for real tokens, 0 for padding.
+
+        Returns:
+            The LLM output (``CausalLMOutputWithPast``) with ``.logits`` ``[R, P + S, V]``,
+            ``P = num_visual_tokens``; logits at position ``t`` predict the token at ``t + 1``.
+        """
+        prefix = self.encode_visual(bev, box_codes, sample_index)
+        text = self.llm.get_input_embeddings()(input_ids)
+        embeds = torch.cat([prefix.to(text.dtype), text], dim=1)
+        mask = torch.cat([attention_mask.new_ones(prefix.shape[:2]), attention_mask], dim=1)
+        return self.llm(inputs_embeds=embeds, attention_mask=mask)
+
+    @torch.no_grad()
+    def generate(
+        self,
+        bev: torch.Tensor,
+        box_codes: torch.Tensor,
+        sample_index: torch.Tensor,
+        bos_token_id: int,
+        eos_token_id: int,
+        pad_token_id: int,
+        max_new_tokens: int = 32,
+        top_p: float | None = None,
+        temperature: float = 1.0,
+    ) -> torch.Tensor:
+        """Generate captions after ``[visual prefix; <s>]``: greedy, or nucleus (top-p)
+        sampling when ``top_p`` is given.
+
+        Returns:
+            ``[R, <= max_new_tokens]`` generated token ids (``pad_token_id`` after eos).
+        """
+        from transformers import GenerationConfig
+
+        prefix = self.encode_visual(bev, box_codes, sample_index)
+        bos = torch.full((prefix.shape[0], 1), bos_token_id, dtype=torch.long, device=prefix.device)
+        embeds = torch.cat([prefix, self.llm.get_input_embeddings()(bos).to(prefix.dtype)], dim=1)
+        sample = top_p is not None
+        config = GenerationConfig(
+            max_new_tokens=max_new_tokens,
+            do_sample=sample,
+            top_p=top_p if sample else None,
+            top_k=None,
+            temperature=temperature if sample else None,
+            eos_token_id=eos_token_id,
+            pad_token_id=pad_token_id,
+            bos_token_id=bos_token_id,
+        )
+        mask = torch.ones(embeds.shape[:2], dtype=torch.long, device=embeds.device)
+        return self.llm.generate(inputs_embeds=embeds, attention_mask=mask, generation_config=config)

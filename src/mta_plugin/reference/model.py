@@ -1,0 +1,446 @@
+"""``TOD3CapLite``: the reference BEV detection + dense captioning stack (plain ``nn.Module``).
+
+Module paths (the tap paths MTA hooks), as in TOD3Cap:
+
+* ``img_backbone`` — :class:`~mta_plugin.reference.backbone.ImageBackbone`, shared by the cameras;
+* ``pts_bbox_head`` — :class:`~mta_plugin.reference.bev_head.BEVFormerLiteHead`, returns
+  BEVFormer's dict (``bev_embed``, ``all_cls_scores``, ``all_bbox_preds``, ...);
+* ``caption_head`` — :class:`~mta_plugin.reference.caption_head.LLaMAAdapterCaptioner` with
+  ``caption_head.visual_blocks.<i>`` (relation Q-Former blocks) and ``caption_head.llm``.
+
+Training (:meth:`TOD3CapLite.forward_train`) runs the detector once and the caption head once,
+so a forward hook on any of those paths fires exactly once per step. Per sample, up to
+``captions_per_sample`` (M, TOD3Cap: 8) matched ground-truth objects with a caption are
+captioned; when fewer are matched, matched ones are repeated (``valid=False``) and a sample with
+none gets M padding rows (``valid=False``, empty caption, all-False ``caption_mask``), so the
+caption batch always has ``B * M`` rows. The LM loss covers ``caption_mask & valid``.
+
+Box token input while training (``box_input``): ``"gt"`` (default, teacher forcing: the matched
+GT's box code, as TOD3Cap trains) or ``"pred"`` (the matched query's last-layer box code, with
+gradient). At inference the predicted box code is always used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mta_plugin.boxes import BOX_CODE_SIZE, DECODED_BOX_SIZE, decode_boxes, encode_boxes
+from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
+from mta_plugin.reference.matching import Assignment
+
+BOX_INPUTS = ("gt", "pred")
+CAPTION_SAMPLING = ("random", "first")
+IGNORE_INDEX = -100
+
+
+@dataclass
+class TrainOutput:
+    """What :meth:`TOD3CapLite.forward_train` returns.
+
+    Attributes:
+        losses: ``loss_cls``, ``loss_bbox`` (sums over decoder layers), ``loss_det``
+            (``2.0 * loss_cls + 0.25 * loss_bbox`` by default) and ``loss_lm``.
+        caption_targets: per caption row (``R = B * M`` rows, in the order of the Q-Former and
+            LLM batch): ``captions`` list[str]; ``query_index`` int64 ``[R, 2]`` (batch index,
+            query index into ``all_cls_scores[-1]``); ``caption_mask`` bool ``[R, T]``, True at
+            the logits positions that predict caption tokens (words and ``</s>``);
+            ``valid`` bool ``[R]``; ``target_ids`` int64 ``[R, T]`` (the token each masked
+            position predicts, ``-100`` elsewhere); ``gt_index`` int64 ``[R]`` (-1 for padding).
+        det_outputs: the ``pts_bbox_head`` output dict of this step.
+        llm_output: the caption head's LLM output (``.logits`` ``[R, T, V]``).
+        assignment: the last decoder layer's per-sample Hungarian assignment.
+    """
+
+    losses: dict[str, torch.Tensor]
+    caption_targets: dict[str, Any]
+    det_outputs: dict[str, torch.Tensor | None]
+    llm_output: Any
+    assignment: list[Assignment]
+
+
+@dataclass
+class CaptionRows:
+    """The objects captioned in one step, one entry per caption row."""
+
+    sample_index: torch.Tensor
+    query_index: torch.Tensor
+    gt_index: torch.Tensor
+    valid: torch.Tensor
+    has_caption: torch.Tensor
+    captions: list[str]
+
+
+def decode_detections(
+    cls_scores: torch.Tensor, bbox_preds: torch.Tensor, num_boxes: int
+) -> list[dict[str, torch.Tensor]]:
+    """Top-``num_boxes`` queries per sample by their best sigmoid class score.
+
+    Args:
+        cls_scores: ``[B, Q, num_classes]`` logits (last decoder layer).
+        bbox_preds: ``[B, Q, 10]`` box codes.
+        num_boxes: boxes kept per sample (at most ``Q``).
+
+    Returns:
+        Per sample ``{"boxes": [K, 9] decoded, "scores": [K], "labels": [K] int64,
+        "query_index": [K] int64, "box_codes": [K, 10]}``, sorted by score.
+    """
+    probs = cls_scores.sigmoid()
+    best, labels = probs.max(dim=-1)
+    k = min(int(num_boxes), best.shape[1])
+    scores, query_index = best.topk(k, dim=1)
+    out = []
+    for b in range(cls_scores.shape[0]):
+        codes = bbox_preds[b, query_index[b]]
+        out.append(
+            {
+                "boxes": decode_boxes(codes),
+                "scores": scores[b],
+                "labels": labels[b, query_index[b]],
+                "query_index": query_index[b],
+                "box_codes": codes,
+            }
+        )
+    return out
+
+
+class TOD3CapLite(nn.Module):
+    """Detector (``img_backbone`` + ``pts_bbox_head``) and captioner (``caption_head``).
+
+    Build it with :func:`mta_plugin.reference.build_reference_stack`; the constructor takes
+    the three modules so that Hydra can also instantiate them one by one.
+
+    Args:
+        img_backbone: image CNN, ``[N, 3, H, W]`` → ``[N, C, h, w]``.
+        pts_bbox_head: the BEV detection head.
+        caption_head: the LLaMA-Adapter captioner.
+        tokenizer: the caption tokenizer (bos / eos / pad ids are read from it).
+        captions_per_sample: M, captioned objects per sample and step (TOD3Cap: 8).
+        max_caption_tokens: captions are truncated to this many tokens (before ``</s>``).
+        box_input: ``"gt"`` or ``"pred"`` box token while training (module docstring).
+        caption_sampling: ``"random"`` (a random subset when more than M objects are matched,
+            in training mode) or ``"first"`` (the M lowest GT indices).
+        num_predictions: default K of :meth:`predict`.
+    """
+
+    def __init__(
+        self,
+        img_backbone: nn.Module,
+        pts_bbox_head: nn.Module,
+        caption_head: nn.Module,
+        tokenizer: Any,
+        captions_per_sample: int = 8,
+        max_caption_tokens: int = 40,
+        box_input: str = "gt",
+        caption_sampling: str = "random",
+        num_predictions: int = 10,
+    ) -> None:
+        super().__init__()
+        _check_model_args(captions_per_sample, max_caption_tokens, box_input, caption_sampling)
+        for name in ("bos_token_id", "eos_token_id", "pad_token_id"):
+            if getattr(tokenizer, name, None) is None:
+                raise MTAConfigError(f"Expected `tokenizer.{name}` to be set, got None")
+        self.img_backbone = img_backbone
+        self.pts_bbox_head = pts_bbox_head
+        self.caption_head = caption_head
+        self.tokenizer = tokenizer
+        self.captions_per_sample = int(captions_per_sample)
+        self.max_caption_tokens = int(max_caption_tokens)
+        self.box_input = box_input
+        self.caption_sampling = caption_sampling
+        self.num_predictions = int(num_predictions)
+
+    # ------------------------------------------------------------------ detector
+    def extract_feat(self, images: torch.Tensor) -> torch.Tensor:
+        """``[B, N, 3, H, W]`` images → ``[B, N, C, h, w]`` features (shared backbone)."""
+        batch, cams = images.shape[:2]
+        feats = self.img_backbone(images.flatten(0, 1))
+        return feats.reshape(batch, cams, *feats.shape[1:])
+
+    def _detect(
+        self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor
+    ) -> dict[str, torch.Tensor | None]:
+        _check_cameras(images, intrinsics, cam2ego)
+        feats = self.extract_feat(images)
+        return self.pts_bbox_head(feats, intrinsics, cam2ego, tuple(images.shape[-2:]))
+
+    def forward(
+        self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The inference graph (detector only; the caption head is not touched).
+
+        Args:
+            images: float32 ``[B, 6, 3, H, W]`` in [0, 1].
+            intrinsics: float32 ``[B, 6, 3, 3]``.
+            cam2ego: float32 ``[B, 6, 4, 4]``.
+
+        Returns:
+            ``bev_embed`` ``(H*W, B, C)``, ``all_cls_scores`` / ``all_bbox_preds``
+            ``(L, B, Q, ·)`` and the last layer's ``cls_scores`` ``[B, Q, 10]`` (logits) and
+            ``bbox_preds`` ``[B, Q, 10]`` (box codes, metric centres).
+        """
+        det = self._detect(images, intrinsics, cam2ego)
+        return {
+            "bev_embed": det["bev_embed"],
+            "all_cls_scores": det["all_cls_scores"],
+            "all_bbox_preds": det["all_bbox_preds"],
+            "cls_scores": det["all_cls_scores"][-1],
+            "bbox_preds": det["all_bbox_preds"][-1],
+        }
+
+    def bev_map(self, bev_embed: torch.Tensor) -> torch.Tensor:
+        """``(H*W, B, C)`` ``bev_embed`` → ``[B, C, H, W]``."""
+        head = self.pts_bbox_head
+        return bev_embed.permute(1, 2, 0).reshape(bev_embed.shape[1], -1, head.bev_h, head.bev_w)
+
+    # ------------------------------------------------------------------ training
+    def forward_train(self, batch: dict[str, Any]) -> TrainOutput:
+        """One training forward of the whole stack (one detector pass, one caption pass).
+
+        Args:
+            batch: the batch dict (``images``, ``intrinsics``, ``cam2ego``, ``gt_boxes``,
+                ``gt_labels``, ``gt_captions``, ...).
+
+        Returns:
+            A :class:`TrainOutput`.
+        """
+        _check_targets(batch)
+        images = batch["images"]
+        device = images.device
+        gt_boxes = [b.to(device=device, dtype=images.dtype) for b in batch["gt_boxes"]]
+        gt_labels = [lab.to(device=device, dtype=torch.long) for lab in batch["gt_labels"]]
+        det = self._detect(images, batch["intrinsics"], batch["cam2ego"])
+        losses, assignment = self.pts_bbox_head.loss(gt_boxes, gt_labels, det)
+        rows = self.select_caption_objects(assignment, batch["gt_captions"])
+        box_codes = self._box_tokens(rows, gt_boxes, det["all_bbox_preds"][-1])
+        input_ids, text_mask, lengths = self.tokenize_captions(rows.captions, rows.has_caption)
+        llm_output = self.caption_head(
+            self.bev_map(det["bev_embed"]), box_codes, rows.sample_index, input_ids, text_mask
+        )
+        caption_mask, target_ids = self._caption_positions(input_ids, lengths)
+        losses["loss_lm"] = _lm_loss(llm_output.logits, target_ids, caption_mask & rows.valid[:, None])
+        targets = {
+            "captions": rows.captions,
+            "query_index": torch.stack([rows.sample_index, rows.query_index], dim=1),
+            "caption_mask": caption_mask,
+            "valid": rows.valid,
+            "target_ids": target_ids,
+            "gt_index": rows.gt_index,
+        }
+        return TrainOutput(losses, targets, det, llm_output, assignment)
+
+    def select_caption_objects(
+        self, assignment: Sequence[Assignment], gt_captions: Sequence[Sequence[str]]
+    ) -> CaptionRows:
+        """Pick M matched, captioned GT objects per sample (repeats / padding marked invalid)."""
+        m = self.captions_per_sample
+        device = assignment[0].query_index.device if assignment else torch.device("cpu")
+        cols: dict[str, list] = {k: [] for k in ("sample", "query", "gt", "valid", "has")}
+        captions: list[str] = []
+        for b, match in enumerate(assignment):
+            keep = [i for i, g in enumerate(match.gt_index.tolist()) if gt_captions[b][g].strip()]
+            if self.training and self.caption_sampling == "random" and len(keep) > m:
+                keep = [keep[i] for i in torch.randperm(len(keep))[:m].tolist()]
+            for r in range(m):
+                has = bool(keep)
+                pos = keep[r % len(keep)] if has else 0
+                gt = int(match.gt_index[pos]) if has else -1
+                cols["sample"].append(b)
+                cols["query"].append(int(match.query_index[pos]) if has else 0)
+                cols["gt"].append(gt)
+                cols["valid"].append(has and r < len(keep))
+                cols["has"].append(has)
+                captions.append(gt_captions[b][gt] if has else "")
+        as_long = lambda v: torch.tensor(v, dtype=torch.long, device=device)  # noqa: E731
+        as_bool = lambda v: torch.tensor(v, dtype=torch.bool, device=device)  # noqa: E731
+        return CaptionRows(
+            as_long(cols["sample"]), as_long(cols["query"]), as_long(cols["gt"]),
+            as_bool(cols["valid"]), as_bool(cols["has"]), captions,
+        )
+
+    def _box_tokens(
+        self, rows: CaptionRows, gt_boxes: Sequence[torch.Tensor], last_bbox_preds: torch.Tensor
+    ) -> torch.Tensor:
+        if self.box_input == "pred":
+            return last_bbox_preds[rows.sample_index, rows.query_index]
+        codes = last_bbox_preds.new_zeros(len(rows.captions), BOX_CODE_SIZE)
+        for r, (b, g) in enumerate(zip(rows.sample_index.tolist(), rows.gt_index.tolist())):
+            if g >= 0:
+                codes[r] = encode_boxes(gt_boxes[b][g])
+        return torch.nan_to_num(codes, nan=0.0)
+
+    def tokenize_captions(
+        self, captions: Sequence[str], has_caption: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``<s> caption </s> <pad>...`` ids ``[R, S]``, attention mask ``[R, S]`` and the number
+        of supervised tokens per row (caption tokens + ``</s>``; 0 for rows without caption)."""
+        tok = self.tokenizer
+        encoded = tok(list(captions), add_special_tokens=False)["input_ids"]
+        rows = []
+        for ids, has in zip(encoded, has_caption.tolist()):
+            ids = list(ids[: self.max_caption_tokens]) + [tok.eos_token_id] if has else []
+            rows.append([tok.bos_token_id, *ids])
+        width = max(len(r) for r in rows)
+        device = has_caption.device
+        input_ids = torch.full((len(rows), width), tok.pad_token_id, dtype=torch.long, device=device)
+        text_mask = torch.zeros((len(rows), width), dtype=torch.long, device=device)
+        for r, ids in enumerate(rows):
+            input_ids[r, : len(ids)] = torch.tensor(ids, dtype=torch.long, device=device)
+            text_mask[r, : len(ids)] = 1
+        lengths = torch.tensor([len(r) - 1 for r in rows], dtype=torch.long, device=device)
+        return input_ids, text_mask, lengths
+
+    def _caption_positions(
+        self, input_ids: torch.Tensor, lengths: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``caption_mask`` and ``target_ids`` ``[R, P + S]`` aligned with the LLM logits."""
+        prefix = self.caption_head.num_visual_tokens
+        rows, width = input_ids.shape
+        positions = torch.arange(prefix + width, device=input_ids.device)
+        text_pos = positions - prefix
+        mask = (text_pos >= 0) & (text_pos < lengths[:, None])
+        shifted = torch.full((rows, prefix + width), IGNORE_INDEX, dtype=torch.long, device=input_ids.device)
+        shifted[:, prefix : prefix + width - 1] = input_ids[:, 1:]
+        target_ids = torch.where(mask, shifted, torch.full_like(shifted, IGNORE_INDEX))
+        return mask, target_ids
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict(
+        self,
+        batch: dict[str, Any],
+        max_new_tokens: int = 32,
+        top_p: float | None = None,
+        temperature: float = 1.0,
+        num_boxes: int | None = None,
+    ) -> list[dict[str, Any]]:
+        """Detect and caption: the top-K scoring queries of each sample, each with a caption.
+
+        Args:
+            batch: a batch dict (only ``images``, ``intrinsics``, ``cam2ego`` are read).
+            max_new_tokens: longest caption.
+            top_p: ``None`` for greedy decoding, else nucleus sampling with this mass.
+            temperature: sampling temperature (only with ``top_p``).
+            num_boxes: K (default ``num_predictions``).
+
+        Returns:
+            Per sample ``{"boxes": [K, 9], "scores": [K], "labels": [K], "captions": list[str]}``
+            plus ``"query_index"`` ``[K]``.
+        """
+        _check_generation(max_new_tokens, top_p, temperature)
+        was_training = self.training
+        self.eval()
+        try:
+            det = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"])
+            k = self.num_predictions if num_boxes is None else int(num_boxes)
+            results = decode_detections(det["all_cls_scores"][-1], det["all_bbox_preds"][-1], k)
+            texts = self._caption_detections(det["bev_embed"], results, max_new_tokens, top_p, temperature)
+        finally:
+            self.train(was_training)
+        for result in results:
+            n = result["scores"].shape[0]
+            result["captions"], texts = texts[:n], texts[n:]
+            del result["box_codes"]
+        return results
+
+    def _caption_detections(
+        self,
+        bev_embed: torch.Tensor,
+        results: list[dict[str, torch.Tensor]],
+        max_new_tokens: int,
+        top_p: float | None,
+        temperature: float,
+    ) -> list[str]:
+        codes = torch.cat([r["box_codes"] for r in results])
+        sample_index = torch.cat(
+            [torch.full((r["box_codes"].shape[0],), b, dtype=torch.long) for b, r in enumerate(results)]
+        ).to(codes.device)
+        if codes.shape[0] == 0:
+            return []
+        tok = self.tokenizer
+        generated = self.caption_head.generate(
+            self.bev_map(bev_embed), codes, sample_index, tok.bos_token_id, tok.eos_token_id,
+            tok.pad_token_id, max_new_tokens, top_p, temperature,
+        )
+        texts = []
+        for ids in generated.tolist():
+            if tok.eos_token_id in ids:
+                ids = ids[: ids.index(tok.eos_token_id)]
+            texts.append(tok.decode(ids, skip_special_tokens=True).strip())
+        return texts
+
+
+def _lm_loss(logits: torch.Tensor, target_ids: torch.Tensor, select: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy over the selected positions (0 with a connected graph if none)."""
+    if not bool(select.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[select].float(), target_ids[select])
+
+
+def _check_model_args(m: int, max_tokens: int, box_input: str, sampling: str) -> None:
+    if int(m) < 1:
+        raise MTAConfigError(f"Expected `captions_per_sample` to be a positive int, got {m}")
+    if int(max_tokens) < 1:
+        raise MTAConfigError(f"Expected `max_caption_tokens` to be a positive int, got {max_tokens}")
+    if box_input not in BOX_INPUTS:
+        raise MTAConfigError(f"Expected `box_input` to be one of {BOX_INPUTS}, got {box_input!r}")
+    if sampling not in CAPTION_SAMPLING:
+        raise MTAConfigError(
+            f"Expected `caption_sampling` to be one of {CAPTION_SAMPLING}, got {sampling!r}"
+        )
+
+
+def _check_generation(max_new_tokens: int, top_p: float | None, temperature: float) -> None:
+    if int(max_new_tokens) < 1:
+        raise MTAConfigError(f"Expected `max_new_tokens` to be a positive int, got {max_new_tokens}")
+    if top_p is not None and not 0.0 < float(top_p) <= 1.0:
+        raise MTAConfigError(f"Expected `top_p` to be None or in (0, 1], got {top_p}")
+    if not (float(temperature) > 0.0 and math.isfinite(float(temperature))):
+        raise MTAConfigError(f"Expected `temperature` to be a positive float, got {temperature}")
+
+
+def _check_cameras(images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> None:
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ShapeError(f"Expected `images` to be [B, N, 3, H, W], got {tuple(images.shape)}")
+    lead = tuple(images.shape[:2])
+    if tuple(intrinsics.shape) != (*lead, 3, 3):
+        raise ShapeError(
+            f"Expected `intrinsics` to be [{lead[0]}, {lead[1]}, 3, 3], got {tuple(intrinsics.shape)}"
+        )
+    if tuple(cam2ego.shape) != (*lead, 4, 4):
+        raise ShapeError(
+            f"Expected `cam2ego` to be [{lead[0]}, {lead[1]}, 4, 4], got {tuple(cam2ego.shape)}"
+        )
+
+
+def _check_targets(batch: dict[str, Any]) -> None:
+    required = ("images", "intrinsics", "cam2ego", "gt_boxes", "gt_labels", "gt_captions")
+    missing = [k for k in required if k not in batch]
+    if missing:
+        raise DataFormatError(f"Expected the batch to have keys {list(required)}, missing {missing}")
+    size = batch["images"].shape[0]
+    for key in ("gt_boxes", "gt_labels", "gt_captions"):
+        if len(batch[key]) != size:
+            raise DataFormatError(
+                f"Expected `batch[{key!r}]` to have {size} entries (the batch size), got "
+                f"{len(batch[key])}"
+            )
+    for i, (boxes, labels, caps) in enumerate(
+        zip(batch["gt_boxes"], batch["gt_labels"], batch["gt_captions"])
+    ):
+        if boxes.dim() != 2 or boxes.shape[1] != DECODED_BOX_SIZE:
+            raise DataFormatError(
+                f"Expected `batch['gt_boxes'][{i}]` to be [n, 9], got {tuple(boxes.shape)}"
+            )
+        n = boxes.shape[0]
+        if tuple(labels.shape) != (n,) or len(caps) != n:
+            raise DataFormatError(
+                f"Expected `batch['gt_labels'][{i}]` to be [{n}] and `batch['gt_captions'][{i}]` "
+                f"to hold {n} captions, got {tuple(labels.shape)} and {len(caps)}"
+            )
