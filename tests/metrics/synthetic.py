@@ -1,0 +1,60 @@
+"""Random nuScenes-like detection scenes for the metric tests (values drawn, never expected)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mta_plugin.boxes import ATTRIBUTES, DETECTION_CLASSES
+
+_CLASS_ATTRS = {
+    "car": (5, 6, 7), "truck": (5, 6, 7), "bus": (5, 6, 7), "trailer": (5, 6, 7),
+    "construction_vehicle": (5, 6, 7), "motorcycle": (0, 1), "bicycle": (0, 1),
+    "pedestrian": (2, 3, 4), "barrier": (), "traffic_cone": (),
+}
+assert all(ATTRIBUTES[i] for attrs in _CLASS_ATTRS.values() for i in attrs)
+
+
+def random_scene(rng: np.random.Generator, num_gt: int, num_pred: int, extent: float = 55.0,
+                 class_weights: np.ndarray | None = None) -> tuple[dict, dict]:
+    """One sample: ground truth, and predictions that are noisy copies or clutter."""
+    weights = class_weights if class_weights is not None else np.ones(len(DETECTION_CLASSES))
+    labels = rng.choice(len(DETECTION_CLASSES), size=num_gt, p=weights / weights.sum())
+    boxes = np.zeros((num_gt, 9))
+    boxes[:, :2] = rng.uniform(-extent, extent, (num_gt, 2))
+    boxes[:, 2] = rng.uniform(-1, 2, num_gt)
+    boxes[:, 3:6] = rng.uniform(0.3, 4.0, (num_gt, 3))
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, num_gt)
+    boxes[:, 7:9] = rng.normal(0, 3, (num_gt, 2))
+    attrs = np.array([rng.choice(_CLASS_ATTRS[DETECTION_CLASSES[c]]) if _CLASS_ATTRS[DETECTION_CLASSES[c]]
+                      and rng.random() > 0.1 else -1 for c in labels], dtype=np.int64)
+    num_pts = rng.integers(0, 30, num_gt)
+    copies = rng.integers(0, max(num_gt, 1), num_pred) if num_gt else np.zeros(0, np.int64)
+    clutter = (rng.random(num_pred) < 0.3) | (num_gt == 0)
+    p_boxes = np.zeros((num_pred, 9))
+    p_labels = np.zeros(num_pred, dtype=np.int64)
+    p_attrs = np.full(num_pred, -1, dtype=np.int64)
+    for k in range(num_pred):
+        if clutter[k]:
+            p_labels[k] = rng.integers(len(DETECTION_CLASSES))
+            p_boxes[k, :2] = rng.uniform(-extent, extent, 2)
+            p_boxes[k, 2] = rng.uniform(-1, 2)
+            p_boxes[k, 3:6] = rng.uniform(0.3, 4.0, 3)
+            p_boxes[k, 6] = rng.uniform(-np.pi, np.pi)
+            p_boxes[k, 7:9] = rng.normal(0, 3, 2)
+        else:
+            j = copies[k]
+            p_labels[k] = labels[j] if rng.random() > 0.05 else rng.integers(len(DETECTION_CLASSES))
+            p_boxes[k] = boxes[j]
+            p_boxes[k, :2] += rng.normal(0, 1.2, 2)
+            p_boxes[k, 3:6] *= rng.uniform(0.7, 1.3, 3)
+            p_boxes[k, 6] += rng.normal(0, 0.4)
+            p_boxes[k, 7:9] += rng.normal(0, 1, 2)
+            p_attrs[k] = attrs[j] if rng.random() > 0.3 else -1
+    scores = rng.random(num_pred)
+    scores[rng.random(num_pred) < 0.1] = 0.5  # ties
+    pred = {"boxes": torch.from_numpy(p_boxes), "scores": torch.from_numpy(scores),
+            "labels": torch.from_numpy(p_labels), "attributes": torch.from_numpy(p_attrs)}
+    target = {"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(labels.astype(np.int64)),
+              "attributes": torch.from_numpy(attrs), "num_pts": torch.from_numpy(num_pts)}
+    return pred, target
