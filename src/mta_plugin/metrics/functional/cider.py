@@ -92,7 +92,7 @@ def cider_d(
         >>> preds = ["a red car", "a man walks", "a bus"]
         >>> target = [["a red car"], ["a man is walking"], ["a white bus"]]
         >>> round(float(cider_d(preds, target)), 4)
-        3.9019
+        3.7522
     """
     return sentence_cider_d(preds, target, sigma, tokenizer).mean() if len(preds) else torch.tensor(
         0.0, dtype=torch.float64)

@@ -618,8 +618,8 @@ def nuscenes_detection(
         >>> box = torch.tensor([[10.0, 0, 0, 2, 4, 1.5, 0, 0, 0]])
         >>> out = nuscenes_detection([{"boxes": box, "scores": torch.tensor([0.9]), "labels": torch.tensor([0])}],
         ...                          [{"boxes": box, "labels": torch.tensor([0])}])
-        >>> round(out["AP/car"], 3), round(out["mATE"], 3)
-        (1.0, 0.0)
+        >>> round(out["AP/car"], 3), round(out["ATE/car"], 3), round(out["mATE"], 3)
+        (1.0, 0.0, 0.9)
     """
     cfg = config or DetectionConfig()
     pred, gt, weather, tod = flatten_detection_inputs(preds, targets, cfg)

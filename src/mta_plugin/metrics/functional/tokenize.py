@@ -121,7 +121,7 @@ def ptb_tokenize(text: str) -> str:
 
     Example:
         >>> ptb_tokenize("The car (a sedan) isn't moving, it's 10.5 m away.")
-        'the car -lrb- a sedan -rrb- is n't moving it 's 10.5 m away'
+        "the car -lrb- a sedan -rrb- is n't moving it 's 10.5 m away"
     """
     tokens = _ptb_tokens(text.replace("\n", " "))
     return " ".join(t for t in tokens if t not in PTB_PUNCTUATIONS)

@@ -1,0 +1,160 @@
+"""Figures of the evaluation: PR curves, per-class AP / TP errors, metric bars; PNG writers.
+
+Functions follow torchmetrics' plotting convention: they take an optional ``ax`` and
+return ``(figure, axis)``. matplotlib is imported lazily (``pip install matplotlib``) and
+matplotlib falls back to its Agg backend without a display, so this works headless.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from mta_plugin.boxes import DETECTION_CLASSES
+from mta_plugin.metrics.functional.nuscenes_detection import (
+    TP_METRIC_KEYS,
+    TP_METRICS,
+    DetectionEvaluation,
+)
+
+
+def _pyplot():
+    try:
+        import matplotlib.pyplot as plt  # picks the Agg backend by itself when headless
+    except ImportError as exc:
+        raise ModuleNotFoundError("Plots need matplotlib: `pip install matplotlib`") from exc
+    return plt
+
+
+def _figure(ax: Any, size: tuple[float, float]) -> tuple[Any, Any]:
+    plt = _pyplot()
+    if ax is None:
+        fig, ax = plt.subplots(figsize=size)
+    else:
+        fig = ax.get_figure()
+    return fig, ax
+
+
+def plot_metric_bars(values: Mapping[str, float], ax: Any = None, title: str | None = None) -> tuple[Any, Any]:
+    """One bar per metric value.
+
+    Args:
+        values: metric name to value (NaN values are skipped).
+        ax: axis to draw on; default: a new figure.
+        title: axis title.
+
+    Returns:
+        ``(figure, axis)``.
+    """
+    items = [(k, float(v)) for k, v in values.items() if not math.isnan(float(v))]
+    fig, ax = _figure(ax, (max(6.0, 0.45 * len(items)), 4.0))
+    ax.bar(range(len(items)), [v for _, v in items], color="tab:blue")
+    ax.set_xticks(range(len(items)), [k for k, _ in items], rotation=60, ha="right", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig, ax
+
+
+def plot_pr_curves(evaluation: DetectionEvaluation, dist_th: float | None = None,
+                   ax: Any = None) -> tuple[Any, Any]:
+    """Precision-recall curve per class at one matching distance.
+
+    Args:
+        evaluation: the result kept by ``NuScenesDetection.evaluation``.
+        dist_th: matching distance (m); default: the TP threshold (2 m).
+        ax: axis to draw on; default: a new figure.
+
+    Returns:
+        ``(figure, axis)``.
+    """
+    cfg = evaluation.config
+    th = cfg.dist_th_tp if dist_th is None else dist_th
+    fig, ax = _figure(ax, (7.0, 5.0))
+    for name in DETECTION_CLASSES:
+        curve = evaluation.curves.get((name, th))
+        if curve is None:
+            continue
+        ap = evaluation.metrics.get(f"AP/{name}@{th:g}", math.nan)
+        ax.plot(curve.recall, curve.precision, label=f"{name} (AP {ap:.3f})")
+    ax.axvline(cfg.min_recall, color="grey", linestyle="--", linewidth=0.8)
+    ax.axhline(cfg.min_precision, color="grey", linestyle="--", linewidth=0.8)
+    ax.set(xlim=(0, 1), ylim=(0, 1.05), xlabel="recall", ylabel="precision",
+           title=f"Precision-recall at {th:g} m")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return fig, ax
+
+
+def plot_class_metrics(metrics: Mapping[str, float], ax: Any = None) -> tuple[Any, Any]:
+    """Grouped bars: AP and the five TP errors of every class.
+
+    Args:
+        metrics: a flat result of ``NuScenesDetection.compute``.
+        ax: axis to draw on; default: a new figure.
+
+    Returns:
+        ``(figure, axis)``.
+    """
+    series = [("AP", "AP/{}")] + [(TP_METRIC_KEYS[m], TP_METRIC_KEYS[m] + "/{}") for m in TP_METRICS]
+    fig, ax = _figure(ax, (11.0, 4.5))
+    width = 0.8 / len(series)
+    for s, (label, pattern) in enumerate(series):
+        values = [float(metrics.get(pattern.format(c), math.nan)) for c in DETECTION_CLASSES]
+        xs = [i + (s - (len(series) - 1) / 2) * width for i in range(len(DETECTION_CLASSES))]
+        ax.bar(xs, [0.0 if math.isnan(v) else min(v, 1.5) for v in values], width, label=label)
+    ax.set_xticks(range(len(DETECTION_CLASSES)), DETECTION_CLASSES, rotation=30, ha="right", fontsize=8)
+    ax.set(ylabel="AP / error (errors clipped at 1.5)",
+           title=f"mAP {metrics.get('mAP', math.nan):.3f}   NDS {metrics.get('NDS', math.nan):.3f}")
+    ax.legend(fontsize=7, ncol=6)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return fig, ax
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write a figure as PNG atomically (temporary file in the same folder, then rename).
+
+    Args:
+        fig: a matplotlib figure.
+        path: destination file.
+
+    Returns:
+        The written path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            fig.savefig(handle, format="png", dpi=120)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_detection_plots(evaluation: DetectionEvaluation, directory: str | Path) -> list[Path]:
+    """Write ``pr_curves.png`` and ``class_metrics.png`` for one detection evaluation.
+
+    Args:
+        evaluation: the result kept by ``NuScenesDetection.evaluation``.
+        directory: output folder (created if needed).
+
+    Returns:
+        The written paths.
+    """
+    plt = _pyplot()
+    out = []
+    for name, (fig, _) in (("pr_curves.png", plot_pr_curves(evaluation)),
+                           ("class_metrics.png", plot_class_metrics(evaluation.metrics))):
+        out.append(save_figure(fig, Path(directory) / name))
+        plt.close(fig)
+    return out
