@@ -221,6 +221,9 @@ def test_bad_inputs_raise_clear_errors():
     broken = {**batch, "gt_captions": [["only one"]]}
     with pytest.raises(DataFormatError, match=r"gt_captions'\]\[0\]"):
         model.forward_train(broken)
+    broken = {**batch, "gt_captions": [["a car.", None]]}
+    with pytest.raises(DataFormatError, match=r"gt_captions'\]\[0\]\[1\]"):
+        model.forward_train(broken)
     with pytest.raises(ShapeError, match="intrinsics"):
         model(batch["images"], batch["intrinsics"][:, :5], batch["cam2ego"])
     with pytest.raises(MTAConfigError, match="unknown"):
@@ -236,8 +239,14 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_save_and_load_reproduce_the_model(tmp_path):
+    from omegaconf import OmegaConf
+
     batch = make_batch(1, (3,), **SMALL_HW)
-    model = tiny_model(batch, caption_sampling="first").eval()
+    # list values as Hydra passes them (ListConfig) must still serialise
+    model = tiny_model(
+        batch, caption_sampling="first", backbone_channels=OmegaConf.create([8, 16])
+    ).eval()
+    assert model.build_config["backbone_channels"] == [8, 16]
     save_reference_stack(model, tmp_path / "run")
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
         "config.json", "model.safetensors", "tokenizer"

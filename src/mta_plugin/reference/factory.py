@@ -12,7 +12,7 @@ import copy
 import json
 import os
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -149,7 +149,7 @@ def build_reference_stack(
     unknown = sorted(set(overrides) - set(cfg))
     if unknown:
         raise MTAConfigError(f"Expected build config keys among {sorted(cfg)}, got unknown {unknown}")
-    cfg.update(copy.deepcopy(overrides))
+    cfg.update(_plain(overrides))
     tok = _resolve_tokenizer(tokenizer, cfg["llm_path"], caption_corpus)
     model = TOD3CapLite(
         img_backbone=ImageBackbone(cfg["backbone_channels"], cfg["embed_dims"]),
@@ -164,6 +164,22 @@ def build_reference_stack(
     )
     model.build_config = cfg
     return model
+
+
+def _plain(value: Any) -> Any:
+    """Plain JSON-able copy of a config value (Hydra passes ``ListConfig`` / ``DictConfig``)."""
+    if isinstance(value, (str, bytes, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, Iterable):
+        return [_plain(v) for v in value]
+    raise MTAConfigError(
+        f"Expected build config values to be JSON-like (numbers, strings, lists), got "
+        f"{type(value).__name__}"
+    )
 
 
 def _resolve_tokenizer(tokenizer: Any, llm_path: str | None, corpus: Iterable[str] | None) -> Any:

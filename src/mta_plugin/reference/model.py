@@ -444,3 +444,9 @@ def _check_targets(batch: dict[str, Any]) -> None:
                 f"Expected `batch['gt_labels'][{i}]` to be [{n}] and `batch['gt_captions'][{i}]` "
                 f"to hold {n} captions, got {tuple(labels.shape)} and {len(caps)}"
             )
+        bad = [j for j, c in enumerate(caps) if not isinstance(c, str)]
+        if bad:
+            raise DataFormatError(
+                f"Expected `batch['gt_captions'][{i}][{bad[0]}]` to be a str, got "
+                f"{type(caps[bad[0]]).__name__}"
+            )
