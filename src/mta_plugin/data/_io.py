@@ -39,7 +39,9 @@ def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
             f"column {err.colno}: {err.msg} (truncated or corrupted file?)"
         ) from err
     except (OSError, UnicodeDecodeError) as err:
-        raise DataFormatError(f"Expected {what} `{path}` to be a readable UTF-8 file, got {err}") from err
+        raise DataFormatError(
+            f"Expected {what} `{path}` to be a readable UTF-8 file, got {err}"
+        ) from err
 
 
 @contextlib.contextmanager
@@ -80,6 +82,7 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
 
 
 def write_json_atomic(path: str | os.PathLike[str], value: Any, indent: int | None = None) -> None:
-    """Write ``value`` as JSON to ``path`` atomically (temp file in the same folder + ``os.replace``)."""
+    """Write ``value`` as JSON to ``path`` atomically (temp file in the same folder, then
+    ``os.replace``)."""
     with atomic_open(path, "w") as handle:
         json.dump(value, handle, indent=indent)

@@ -81,7 +81,8 @@ def check_image_size(image_size: Any) -> tuple[int, int]:
         or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in image_size)
     ):
         raise MTAConfigError(
-            f"Expected `image_size` to be (width, height), two positive integers, got {image_size!r}"
+            "Expected `image_size` to be (width, height), two positive integers, "
+            f"got {image_size!r}"
         )
     return int(image_size[0]), int(image_size[1])
 
@@ -164,8 +165,10 @@ class NuScenesCaptionDataset(Dataset):
         x_min, y_min, _, x_max, y_max, _ = self.point_cloud_range
         boxes = record.boxes
         in_range = (
-            (boxes[:, 0] >= x_min) & (boxes[:, 0] <= x_max)
-            & (boxes[:, 1] >= y_min) & (boxes[:, 1] <= y_max)
+            (boxes[:, 0] >= x_min)
+            & (boxes[:, 0] <= x_max)
+            & (boxes[:, 1] >= y_min)
+            & (boxes[:, 1] <= y_max)
         )
         has_points = (record.num_lidar_pts + record.num_radar_pts) > 0
         keep = in_range & has_points
@@ -189,9 +192,7 @@ class NuScenesCaptionDataset(Dataset):
         texts, _ = captions.final_captions(tokens, self.caption_stats)
         width, height = self.image_size
         intrinsics = np.stack([cam.intrinsic for cam in record.cameras])
-        scale = np.array(
-            [[width / cam.width, height / cam.height, 1.0] for cam in record.cameras]
-        )
+        scale = np.array([[width / cam.width, height / cam.height, 1.0] for cam in record.cameras])
         intrinsics = intrinsics * scale[:, :, None]  # row i of K scaled by the axis factor
         cam2ego = np.stack([cam.cam2ego for cam in record.cameras])
         return _Item(record, keep, texts, intrinsics.astype(np.float32), cam2ego.astype(np.float32))
@@ -203,6 +204,11 @@ class NuScenesCaptionDataset(Dataset):
     def samples(self) -> list[SampleRecord]:
         """The sample records, in dataset order."""
         return [item.record for item in self._items]
+
+    def ann_tokens_of(self, index: int) -> list[str]:
+        """Annotation tokens of the kept objects of one sample (no image loading)."""
+        item = self._items[index]
+        return [t for t, k in zip(item.record.ann_tokens, item.keep, strict=True) if k]
 
     def captions_of(self, index: int) -> list[str]:
         """Captions of the kept objects of one sample (no image loading)."""
@@ -252,7 +258,7 @@ class NuScenesCaptionDataset(Dataset):
                 (record.num_lidar_pts + record.num_radar_pts)[keep].astype(np.int64)
             ),
             "gt_captions": list(item.captions),
-            "ann_tokens": [t for t, k in zip(record.ann_tokens, keep, strict=True) if k],
+            "ann_tokens": self.ann_tokens_of(index),
             "sample_token": record.token,
             "scene_meta": {
                 "scene_token": record.scene_token,

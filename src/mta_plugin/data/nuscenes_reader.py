@@ -194,7 +194,9 @@ class NuScenesReader:
         """Names of all scenes in the version folder, in table order."""
         return [scene["name"] for scene in self.tables["scene"]]
 
-    def read(self, scene_names: Iterable[str] | None = None) -> tuple[list[SampleRecord], ReadReport]:
+    def read(
+        self, scene_names: Iterable[str] | None = None
+    ) -> tuple[list[SampleRecord], ReadReport]:
         """Read the samples of the named scenes (all scenes when ``None``), in scene order.
 
         Raises:
@@ -239,7 +241,9 @@ class NuScenesReader:
                 f"`{CAMERA_NAMES[0]}` record in `{self.tables.path_of('sample_data')}`, got "
                 f"channels {sorted(frames)}"
             )
-        pose = self.tables.get("ego_pose", record["ego_pose_token"], f"sample_data {record['token']!r}")
+        pose = self.tables.get(
+            "ego_pose", record["ego_pose_token"], f"sample_data {record['token']!r}"
+        )
         return pose_matrix(pose["rotation"], pose["translation"])
 
     def _read_sample(
@@ -320,7 +324,9 @@ class NuScenesReader:
     def _attribute_of(self, ann: dict[str, Any]) -> int:
         """Index into ATTRIBUTES of the first known attribute (mmdet3d's choice), -1 if none."""
         for token in ann["attribute_tokens"]:
-            name = self.tables.get("attribute", token, f"sample_annotation {ann['token']!r}")["name"]
+            name = self.tables.get("attribute", token, f"sample_annotation {ann['token']!r}")[
+                "name"
+            ]
             if name in _ATTRIBUTE_INDEX:
                 return _ATTRIBUTE_INDEX[name]
         return -1

@@ -41,8 +41,8 @@ def check_splits(data: Any, where: str = "the splits") -> dict[str, list[str]]:
     """
     if not isinstance(data, Mapping):
         raise DataFormatError(
-            f"Expected {where} to be a JSON object like {{\"train\": [scene names], "
-            f"\"val\": [...]}}, got {type(data).__name__}"
+            f'Expected {where} to be a JSON object like {{"train": [scene names], '
+            f'"val": [...]}}, got {type(data).__name__}'
         )
     out: dict[str, list[str]] = {}
     for split, names in data.items():
@@ -99,9 +99,7 @@ def official_splits(version: str = "v1.0-trainval") -> dict[str, list[str]]:
     return {ours: list(scenes[theirs]) for ours, theirs in _DEVKIT_KEYS[version].items()}
 
 
-def write_official_splits(
-    path: str | os.PathLike[str], version: str = "v1.0-trainval"
-) -> Path:
+def write_official_splits(path: str | os.PathLike[str], version: str = "v1.0-trainval") -> Path:
     """Write the official split of ``version`` (from nuscenes-devkit) as a split file."""
     write_splits(path, official_splits(version))
     return Path(path)

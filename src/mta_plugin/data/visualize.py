@@ -20,8 +20,16 @@ from mta_plugin.data.geometry import box_corners
 from mta_plugin.errors import ShapeError
 
 _PALETTE = (
-    "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
-    "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf",
+    "#1f77b4",
+    "#ff7f0e",
+    "#2ca02c",
+    "#d62728",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+    "#bcbd22",
+    "#17becf",
 )
 CLASS_PLOT_COLOURS: dict[str, str] = dict(zip(DETECTION_CLASSES, _PALETTE, strict=True))
 """Matplotlib colour per detection class (tab10) for BEV plots."""
@@ -53,17 +61,26 @@ def _draw_boxes(ax: Any, boxes: np.ndarray, labels: np.ndarray, predicted: bool)
         xy = np.stack([-quad[:, 1], quad[:, 0]], axis=1)  # plot x = right (-y), plot y = forward
         ax.add_patch(
             Polygon(
-                xy, closed=True, facecolor=colour if not predicted else "none",
-                alpha=0.35 if not predicted else 1.0, edgecolor=colour,
-                linestyle="--" if predicted else "-", linewidth=1.0 if predicted else 1.4,
+                xy,
+                closed=True,
+                facecolor=colour if not predicted else "none",
+                alpha=0.35 if not predicted else 1.0,
+                edgecolor=colour,
+                linestyle="--" if predicted else "-",
+                linewidth=1.0 if predicted else 1.4,
             )
         )
         if not predicted:
             ax.add_patch(Polygon(xy, closed=True, fill=False, edgecolor=colour, linewidth=1.4))
         front = quad[:2].mean(axis=0)
         centre = quad.mean(axis=0)
-        ax.plot([-centre[1], -front[1]], [centre[0], front[0]], color=colour,
-                linewidth=1.0, linestyle="--" if predicted else "-")
+        ax.plot(
+            [-centre[1], -front[1]],
+            [centre[0], front[0]],
+            color=colour,
+            linewidth=1.0,
+            linestyle="--" if predicted else "-",
+        )
 
 
 def _draw_ego(ax: Any) -> None:
@@ -71,8 +88,9 @@ def _draw_ego(ax: Any) -> None:
 
     # Ego origin is the rear axle; a 1.9 m x 4.6 m car reaching 1 m behind it.
     ax.add_patch(Rectangle((-0.95, -1.0), 1.9, 4.6, facecolor="black", edgecolor="black"))
-    ax.add_patch(FancyArrow(0.0, 3.6, 0.0, 2.5, width=0.4, head_width=1.4, head_length=1.2,
-                            color="black"))
+    ax.add_patch(
+        FancyArrow(0.0, 3.6, 0.0, 2.5, width=0.4, head_width=1.4, head_length=1.2, color="black")
+    )
 
 
 def draw_bev(
@@ -156,8 +174,14 @@ def _annotate(ax: Any, gt: np.ndarray, captions: Sequence[str] | None, limit: in
     order = np.argsort(np.hypot(gt[:, 0], gt[:, 1]), kind="stable")[:limit]
     lines = []
     for number, i in enumerate(order, start=1):
-        ax.annotate(str(number), (-gt[i, 1], gt[i, 0]), xytext=(4, 4),
-                    textcoords="offset points", fontsize=9, weight="bold")
+        ax.annotate(
+            str(number),
+            (-gt[i, 1], gt[i, 0]),
+            xytext=(4, 4),
+            textcoords="offset points",
+            fontsize=9,
+            weight="bold",
+        )
         lines.append(textwrap.fill(f"{number}: {captions[i]}", width=80))
     ax.figure.text(0.04, 0.015, "\n".join(lines), fontsize=8, va="bottom", ha="left")
 
@@ -173,10 +197,14 @@ def _decorate(ax: Any, labels: np.ndarray, extent: float, title: str | None) -> 
     ax.set_ylabel("ahead of ego, x [m]")
     ax.grid(True, linewidth=0.3, alpha=0.5)
     present = sorted({int(v) for v in labels if 0 <= v < len(DETECTION_CLASSES)})
-    handles = [Patch(color=CLASS_PLOT_COLOURS[DETECTION_CLASSES[i]], label=DETECTION_CLASSES[i])
-               for i in present]
-    handles += [Line2D([], [], color="black", label="ground truth"),
-                Line2D([], [], color="black", linestyle="--", label="prediction")]
+    handles = [
+        Patch(color=CLASS_PLOT_COLOURS[DETECTION_CLASSES[i]], label=DETECTION_CLASSES[i])
+        for i in present
+    ]
+    handles += [
+        Line2D([], [], color="black", label="ground truth"),
+        Line2D([], [], color="black", linestyle="--", label="prediction"),
+    ]
     ax.legend(handles=handles, fontsize=7, loc="upper right", framealpha=0.8)
     if title:
         ax.set_title(title)

@@ -17,12 +17,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("root", help="target folder (absent or empty unless --overwrite)")
     parser.add_argument("--num-scenes", type=int, default=40)
     parser.add_argument("--samples-per-scene", type=int, default=4)
-    parser.add_argument("--image-size", type=int, nargs=2, default=(160, 90),
-                        metavar=("WIDTH", "HEIGHT"))
+    parser.add_argument(
+        "--image-size", type=int, nargs=2, default=(160, 90), metavar=("WIDTH", "HEIGHT")
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=(6, 14),
-                        metavar=("LOW", "HIGH"))
+    parser.add_argument(
+        "--objects-per-scene", type=int, nargs=2, default=(6, 14), metavar=("LOW", "HIGH")
+    )
     parser.add_argument("--rain-fraction", type=float, default=0.25)
     parser.add_argument("--night-fraction", type=float, default=0.2)
     parser.add_argument("--val-fraction", type=float, default=0.2)

@@ -95,8 +95,13 @@ class SyntheticDatasetInfo:
 
 
 def _check_args(
-    num_scenes: Any, samples_per_scene: Any, image_size: Any, seed: Any, image_format: Any,
-    fractions: Mapping[str, Any], objects_per_scene: Any,
+    num_scenes: Any,
+    samples_per_scene: Any,
+    image_size: Any,
+    seed: Any,
+    image_format: Any,
+    fractions: Mapping[str, Any],
+    objects_per_scene: Any,
 ) -> tuple[int, int]:
     """Validate everything before anything is written; return the image size as ints."""
     for name, value in (("num_scenes", num_scenes), ("samples_per_scene", samples_per_scene)):
@@ -143,7 +148,10 @@ def _conditions(
 
 
 def _split(
-    rng: np.random.Generator, names: list[str], conditions: list[tuple[str, str]], val_fraction: float
+    rng: np.random.Generator,
+    names: list[str],
+    conditions: list[tuple[str, str]],
+    val_fraction: float,
 ) -> dict[str, list[str]]:
     """Train/val split stratified by (weather, time of day), so val has night and rain scenes."""
     val: set[int] = set()
@@ -206,8 +214,17 @@ class _DatasetWriter:
         self.image_size = image_size
         self.image_format = image_format
         self.tables: dict[str, list[dict[str, Any]]] = {
-            name: [] for name in ("scene", "sample", "sample_data", "sample_annotation",
-                                  "instance", "calibrated_sensor", "ego_pose", "log")
+            name: []
+            for name in (
+                "scene",
+                "sample",
+                "sample_data",
+                "sample_annotation",
+                "instance",
+                "calibrated_sensor",
+                "ego_pose",
+                "log",
+            )
         }
         self.tables.update(_static_tables(tok))
         self.captions: dict[str, dict[str, str]] = {}
@@ -221,26 +238,38 @@ class _DatasetWriter:
         started = time.gmtime(scene.start_time_us * 1e-6)
         logfile = "n015-" + time.strftime("%Y-%m-%d-%H-%M-%S", started) + "+0000"
         log_token = tok("log", scene.index)
-        self.tables["log"].append({
-            "token": log_token, "logfile": logfile, "vehicle": "n015",
-            "date_captured": time.strftime("%Y-%m-%d", started),
-            "location": scene.location,
-        })
+        self.tables["log"].append(
+            {
+                "token": log_token,
+                "logfile": logfile,
+                "vehicle": "n015",
+                "date_captured": time.strftime("%Y-%m-%d", started),
+                "location": scene.location,
+            }
+        )
         calib = self._calibrations(scene)
         sample_tokens = [tok("sample", scene.index, k) for k in range(scene.num_samples)]
-        self.tables["scene"].append({
-            "token": tok("scene", scene.index), "log_token": log_token,
-            "nbr_samples": scene.num_samples, "first_sample_token": sample_tokens[0],
-            "last_sample_token": sample_tokens[-1], "name": scene.name,
-            "description": scene.description,
-        })
+        self.tables["scene"].append(
+            {
+                "token": tok("scene", scene.index),
+                "log_token": log_token,
+                "nbr_samples": scene.num_samples,
+                "first_sample_token": sample_tokens[0],
+                "last_sample_token": sample_tokens[-1],
+                "name": scene.name,
+                "description": scene.description,
+            }
+        )
         for k, token in enumerate(sample_tokens):
-            self.tables["sample"].append({
-                "token": token, "timestamp": scene.timestamp_of(k),
-                "prev": sample_tokens[k - 1] if k > 0 else "",
-                "next": sample_tokens[k + 1] if k + 1 < scene.num_samples else "",
-                "scene_token": tok("scene", scene.index),
-            })
+            self.tables["sample"].append(
+                {
+                    "token": token,
+                    "timestamp": scene.timestamp_of(k),
+                    "prev": sample_tokens[k - 1] if k > 0 else "",
+                    "next": sample_tokens[k + 1] if k + 1 < scene.num_samples else "",
+                    "scene_token": tok("scene", scene.index),
+                }
+            )
             self._sample_data(scene, k, token, calib, logfile)
         self._annotations(scene, sample_tokens, caption_rng, missing)
 
@@ -248,17 +277,25 @@ class _DatasetWriter:
         out = {}
         for cam in CAMERA_RIG:
             out[cam.name] = self.tok("calibrated_sensor", scene.index, cam.name)
-            self.tables["calibrated_sensor"].append({
-                "token": out[cam.name], "sensor_token": self.tok("sensor", cam.name),
-                "translation": list(cam.translation), "rotation": cam.rotation_quaternion(),
-                "camera_intrinsic": cam.intrinsic(self.image_size).tolist(),
-            })
+            self.tables["calibrated_sensor"].append(
+                {
+                    "token": out[cam.name],
+                    "sensor_token": self.tok("sensor", cam.name),
+                    "translation": list(cam.translation),
+                    "rotation": cam.rotation_quaternion(),
+                    "camera_intrinsic": cam.intrinsic(self.image_size).tolist(),
+                }
+            )
         out[LIDAR_NAME] = self.tok("calibrated_sensor", scene.index, LIDAR_NAME)
-        self.tables["calibrated_sensor"].append({
-            "token": out[LIDAR_NAME], "sensor_token": self.tok("sensor", LIDAR_NAME),
-            "translation": list(LIDAR_TRANSLATION), "rotation": yaw_quaternion(LIDAR_YAW),
-            "camera_intrinsic": [],
-        })
+        self.tables["calibrated_sensor"].append(
+            {
+                "token": out[LIDAR_NAME],
+                "sensor_token": self.tok("sensor", LIDAR_NAME),
+                "translation": list(LIDAR_TRANSLATION),
+                "rotation": yaw_quaternion(LIDAR_YAW),
+                "camera_intrinsic": [],
+            }
+        )
         return out
 
     def _sample_data(
@@ -274,27 +311,49 @@ class _DatasetWriter:
         for channel in [c.name for c in CAMERA_RIG] + [LIDAR_NAME]:
             token = self.tok("sample_data", scene.index, k, channel)
             pose_token = self.tok("ego_pose", scene.index, k, channel)
-            self.tables["ego_pose"].append({
-                "token": pose_token, "timestamp": timestamp,
-                "rotation": yaw_quaternion(eyaw), "translation": [ex, ey, 0.0],
-            })
+            self.tables["ego_pose"].append(
+                {
+                    "token": pose_token,
+                    "timestamp": timestamp,
+                    "rotation": yaw_quaternion(eyaw),
+                    "translation": [ex, ey, 0.0],
+                }
+            )
             is_cam = channel != LIDAR_NAME
             ext = self.image_format if is_cam else "pcd.bin"
             filename = f"samples/{channel}/{logfile}__{channel}__{timestamp}.{ext}"
-            self.tables["sample_data"].append({
-                "token": token, "sample_token": sample_token, "ego_pose_token": pose_token,
-                "calibrated_sensor_token": calib[channel], "timestamp": timestamp,
-                "fileformat": self.image_format if is_cam else "pcd", "is_key_frame": True,
-                "height": height if is_cam else 0, "width": width if is_cam else 0,
-                "filename": filename,
-                "prev": self.tok("sample_data", scene.index, k - 1, channel) if k > 0 else "",
-                "next": (self.tok("sample_data", scene.index, k + 1, channel)
-                         if k + 1 < scene.num_samples else ""),
-            })
+            self.tables["sample_data"].append(
+                {
+                    "token": token,
+                    "sample_token": sample_token,
+                    "ego_pose_token": pose_token,
+                    "calibrated_sensor_token": calib[channel],
+                    "timestamp": timestamp,
+                    "fileformat": self.image_format if is_cam else "pcd",
+                    "is_key_frame": True,
+                    "height": height if is_cam else 0,
+                    "width": width if is_cam else 0,
+                    "filename": filename,
+                    "prev": self.tok("sample_data", scene.index, k - 1, channel) if k > 0 else "",
+                    "next": (
+                        self.tok("sample_data", scene.index, k + 1, channel)
+                        if k + 1 < scene.num_samples
+                        else ""
+                    ),
+                }
+            )
             if is_cam:
                 cam = next(c for c in CAMERA_RIG if c.name == channel)
-                pixels = render_camera(boxes, colours, cam, self.image_size, scene.weather,
-                                       scene.time_of_day, gains, rng)
+                pixels = render_camera(
+                    boxes,
+                    colours,
+                    cam,
+                    self.image_size,
+                    scene.weather,
+                    scene.time_of_day,
+                    gains,
+                    rng,
+                )
                 self._save_image(pixels, self.folder / filename)
 
     def _save_image(self, pixels: np.ndarray, path: Path) -> None:
@@ -306,32 +365,45 @@ class _DatasetWriter:
         self.num_images += 1
 
     def _annotations(
-        self, scene: Scene, sample_tokens: list[str], caption_rng: np.random.Generator,
+        self,
+        scene: Scene,
+        sample_tokens: list[str],
+        caption_rng: np.random.Generator,
         missing: float,
     ) -> None:
         tok = self.tok
         boxes = [scene.ego_boxes(k) for k in range(scene.num_samples)]
         for i, obj in enumerate(scene.objects):
             ann = [tok("sample_annotation", scene.index, i, k) for k in range(scene.num_samples)]
-            self.tables["instance"].append({
-                "token": tok("instance", scene.index, i),
-                "category_token": tok("category", obj.kind.category),
-                "nbr_annotations": scene.num_samples, "first_annotation_token": ann[0],
-                "last_annotation_token": ann[-1],
-            })
+            self.tables["instance"].append(
+                {
+                    "token": tok("instance", scene.index, i),
+                    "category_token": tok("category", obj.kind.category),
+                    "nbr_annotations": scene.num_samples,
+                    "first_annotation_token": ann[0],
+                    "last_annotation_token": ann[-1],
+                }
+            )
             for k in range(scene.num_samples):
                 gx, gy = scene.object_pose(obj, k)
-                self.tables["sample_annotation"].append({
-                    "token": ann[k], "sample_token": sample_tokens[k],
-                    "instance_token": tok("instance", scene.index, i),
-                    "visibility_token": str(int(scene.visibility[i, k])),
-                    "attribute_tokens": [tok("attribute", obj.attribute)] if obj.attribute else [],
-                    "translation": [gx, gy, obj.z], "size": list(obj.size),
-                    "rotation": yaw_quaternion(obj.yaw), "prev": ann[k - 1] if k > 0 else "",
-                    "next": ann[k + 1] if k + 1 < scene.num_samples else "",
-                    "num_lidar_pts": int(scene.num_lidar_pts[i, k]),
-                    "num_radar_pts": int(scene.num_radar_pts[i, k]),
-                })
+                self.tables["sample_annotation"].append(
+                    {
+                        "token": ann[k],
+                        "sample_token": sample_tokens[k],
+                        "instance_token": tok("instance", scene.index, i),
+                        "visibility_token": str(int(scene.visibility[i, k])),
+                        "attribute_tokens": [tok("attribute", obj.attribute)]
+                        if obj.attribute
+                        else [],
+                        "translation": [gx, gy, obj.z],
+                        "size": list(obj.size),
+                        "rotation": yaw_quaternion(obj.yaw),
+                        "prev": ann[k - 1] if k > 0 else "",
+                        "next": ann[k + 1] if k + 1 < scene.num_samples else "",
+                        "num_lidar_pts": int(scene.num_lidar_pts[i, k]),
+                        "num_radar_pts": int(scene.num_radar_pts[i, k]),
+                    }
+                )
                 record: dict[str, str] | None = object_captions(obj, boxes[k][i])
                 if missing > 0 and caption_rng.random() < missing:
                     # Mimic the released TOD3Cap file: no record, or one without final_caption.
@@ -342,10 +414,15 @@ class _DatasetWriter:
                 if record is not None:
                     self.captions[ann[k]] = record
                 self.annotations[ann[k]] = SyntheticAnnotation(
-                    token=ann[k], sample_token=sample_tokens[k], category=obj.kind.category,
-                    detection=obj.kind.detection, box=boxes[k][i].copy(),
-                    attribute=obj.attribute, num_lidar_pts=int(scene.num_lidar_pts[i, k]),
-                    num_radar_pts=int(scene.num_radar_pts[i, k]), captions=record,
+                    token=ann[k],
+                    sample_token=sample_tokens[k],
+                    category=obj.kind.category,
+                    detection=obj.kind.detection,
+                    box=boxes[k][i].copy(),
+                    attribute=obj.attribute,
+                    num_lidar_pts=int(scene.num_lidar_pts[i, k]),
+                    num_radar_pts=int(scene.num_radar_pts[i, k]),
+                    captions=record,
                 )
 
     def write_tables(self, version: str) -> None:
@@ -414,16 +491,25 @@ def generate_synthetic_dataset(
 
     Example:
         >>> import tempfile, pathlib
-        >>> info = generate_synthetic_dataset(pathlib.Path(tempfile.mkdtemp()) / "demo",
-        ...                                   num_scenes=2, samples_per_scene=2, image_size=(64, 36))
+        >>> root = pathlib.Path(tempfile.mkdtemp()) / "demo"
+        >>> info = generate_synthetic_dataset(root, num_scenes=2, samples_per_scene=2,
+        ...                                   image_size=(64, 36))
         >>> info.num_samples, info.num_images
         (4, 24)
     """
     start = time.perf_counter()
     width, height = _check_args(
-        num_scenes, samples_per_scene, image_size, seed, image_format,
-        {"rain_fraction": rain_fraction, "night_fraction": night_fraction,
-         "val_fraction": val_fraction, "missing_caption_fraction": missing_caption_fraction},
+        num_scenes,
+        samples_per_scene,
+        image_size,
+        seed,
+        image_format,
+        {
+            "rain_fraction": rain_fraction,
+            "night_fraction": night_fraction,
+            "val_fraction": val_fraction,
+            "missing_caption_fraction": missing_caption_fraction,
+        },
         objects_per_scene,
     )
     root = Path(root)
@@ -435,10 +521,23 @@ def generate_synthetic_dataset(
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
-        info = _write(tmp, seed, num_scenes, samples_per_scene, (width, height), version,
-                      objects_per_scene, rain_fraction, night_fraction, val_fraction,
-                      missing_caption_fraction, image_format, captions_file, splits_file,
-                      dict(class_frequencies) if class_frequencies else None)
+        info = _write(
+            tmp,
+            seed,
+            num_scenes,
+            samples_per_scene,
+            (width, height),
+            version,
+            objects_per_scene,
+            rain_fraction,
+            night_fraction,
+            val_fraction,
+            missing_caption_fraction,
+            image_format,
+            captions_file,
+            splits_file,
+            dict(class_frequencies) if class_frequencies else None,
+        )
         _install(tmp, root, overwrite)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -447,22 +546,40 @@ def generate_synthetic_dataset(
 
 
 def _write(
-    folder: Path, seed: int, num_scenes: int, samples_per_scene: int, image_size: tuple[int, int],
-    version: str, objects_per_scene: Sequence[int], rain_fraction: float, night_fraction: float,
-    val_fraction: float, missing: float, image_format: str, captions_file: str,
-    splits_file: str, class_frequencies: dict[str, float] | None,
+    folder: Path,
+    seed: int,
+    num_scenes: int,
+    samples_per_scene: int,
+    image_size: tuple[int, int],
+    version: str,
+    objects_per_scene: Sequence[int],
+    rain_fraction: float,
+    night_fraction: float,
+    val_fraction: float,
+    missing: float,
+    image_format: str,
+    captions_file: str,
+    splits_file: str,
+    class_frequencies: dict[str, float] | None,
 ) -> dict[str, Any]:
     tok = _Tokens(seed)
     writer = _DatasetWriter(folder, tok, image_size, image_format)
-    conditions = _conditions(np.random.default_rng([seed, 1]), num_scenes, rain_fraction,
-                             night_fraction)
+    conditions = _conditions(
+        np.random.default_rng([seed, 1]), num_scenes, rain_fraction, night_fraction
+    )
     caption_rng = np.random.default_rng([seed, 2])
     names = []
     for index in range(num_scenes):
         rng = np.random.default_rng([seed, 1000 + index])
         count = int(rng.integers(objects_per_scene[0], objects_per_scene[1] + 1))
-        scene = sample_scene(rng, index, samples_per_scene, count, *conditions[index],
-                             class_frequencies=class_frequencies)
+        scene = sample_scene(
+            rng,
+            index,
+            samples_per_scene,
+            count,
+            *conditions[index],
+            class_frequencies=class_frequencies,
+        )
         writer.add_scene(scene, caption_rng, missing)
         names.append(scene.name)
     writer.write_tables(version)
@@ -477,4 +594,3 @@ def _write(
         "num_images": writer.num_images,
         "annotations": writer.annotations,
     }
-

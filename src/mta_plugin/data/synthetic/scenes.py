@@ -51,32 +51,61 @@ KINDS: dict[str, ObjectKind] = {
     for k in (
         ObjectKind("vehicle.car", "car", (1.95, 4.6, 1.73), 0.55, (3.0, 13.0), "car"),
         ObjectKind("vehicle.truck", "truck", (2.5, 6.9, 2.8), 0.45, (3.0, 10.0), "truck"),
-        ObjectKind("vehicle.construction", "construction_vehicle", (2.8, 6.4, 3.2), 0.25,
-                   (1.0, 4.0), "construction vehicle"),
+        ObjectKind(
+            "vehicle.construction",
+            "construction_vehicle",
+            (2.8, 6.4, 3.2),
+            0.25,
+            (1.0, 4.0),
+            "construction vehicle",
+        ),
         ObjectKind("vehicle.bus.rigid", "bus", (2.95, 11.2, 3.5), 0.5, (3.0, 10.0), "bus"),
         ObjectKind("vehicle.bus.bendy", "bus", (2.95, 16.0, 3.4), 0.5, (3.0, 9.0), "bendy bus"),
         ObjectKind("vehicle.trailer", "trailer", (2.9, 12.3, 3.9), 0.3, (3.0, 9.0), "trailer"),
-        ObjectKind("movable_object.barrier", "barrier", (2.5, 0.5, 1.0), 0.0, (0.0, 0.0),
-                   "barrier"),
-        ObjectKind("vehicle.motorcycle", "motorcycle", (0.77, 2.1, 1.47), 0.6, (3.0, 12.0),
-                   "motorcycle"),
+        ObjectKind(
+            "movable_object.barrier", "barrier", (2.5, 0.5, 1.0), 0.0, (0.0, 0.0), "barrier"
+        ),
+        ObjectKind(
+            "vehicle.motorcycle", "motorcycle", (0.77, 2.1, 1.47), 0.6, (3.0, 12.0), "motorcycle"
+        ),
         ObjectKind("vehicle.bicycle", "bicycle", (0.6, 1.7, 1.28), 0.6, (2.0, 6.0), "bicycle"),
-        ObjectKind("human.pedestrian.adult", "pedestrian", (0.67, 0.73, 1.77), 0.6, (0.8, 1.8),
-                   "pedestrian"),
-        ObjectKind("human.pedestrian.child", "pedestrian", (0.5, 0.5, 1.2), 0.6, (0.8, 1.5),
-                   "child"),
-        ObjectKind("human.pedestrian.construction_worker", "pedestrian", (0.7, 0.75, 1.8), 0.4,
-                   (0.5, 1.5), "construction worker"),
-        ObjectKind("movable_object.trafficcone", "traffic_cone", (0.41, 0.41, 1.07), 0.0,
-                   (0.0, 0.0), "traffic cone"),
+        ObjectKind(
+            "human.pedestrian.adult",
+            "pedestrian",
+            (0.67, 0.73, 1.77),
+            0.6,
+            (0.8, 1.8),
+            "pedestrian",
+        ),
+        ObjectKind(
+            "human.pedestrian.child", "pedestrian", (0.5, 0.5, 1.2), 0.6, (0.8, 1.5), "child"
+        ),
+        ObjectKind(
+            "human.pedestrian.construction_worker",
+            "pedestrian",
+            (0.7, 0.75, 1.8),
+            0.4,
+            (0.5, 1.5),
+            "construction worker",
+        ),
+        ObjectKind(
+            "movable_object.trafficcone",
+            "traffic_cone",
+            (0.41, 0.41, 1.07),
+            0.0,
+            (0.0, 0.0),
+            "traffic cone",
+        ),
         # Categories outside the 10 detection classes: written to the tables and rendered,
         # then dropped (and counted) by the reader, as in the real data.
-        ObjectKind("movable_object.pushable_pullable", None, (0.6, 0.7, 1.1), 0.0, (0.0, 0.0),
-                   "trolley"),
+        ObjectKind(
+            "movable_object.pushable_pullable", None, (0.6, 0.7, 1.1), 0.0, (0.0, 0.0), "trolley"
+        ),
         ObjectKind("movable_object.debris", None, (0.6, 0.6, 0.3), 0.0, (0.0, 0.0), "debris"),
         ObjectKind("animal", None, (0.4, 0.8, 0.6), 0.5, (0.5, 2.0), "animal"),
-        ObjectKind("vehicle.emergency.police", None, (2.0, 5.0, 1.8), 0.5, (3.0, 12.0),
-                   "police car"),
+        ObjectKind(
+            "vehicle.emergency.police", None, (2.0, 5.0, 1.8), 0.5, (3.0, 12.0), "police car"
+        ),
     )
 }
 """Object kinds keyed by nuScenes category name."""
@@ -112,13 +141,28 @@ _CATEGORY_WEIGHTS: dict[str, dict[str, float]] = {
 }
 
 ALL_CATEGORIES: tuple[str, ...] = (
-    "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.wheelchair",
-    "human.pedestrian.stroller", "human.pedestrian.personal_mobility",
-    "human.pedestrian.police_officer", "human.pedestrian.construction_worker", "animal",
-    "vehicle.car", "vehicle.motorcycle", "vehicle.bicycle", "vehicle.bus.bendy",
-    "vehicle.bus.rigid", "vehicle.truck", "vehicle.construction", "vehicle.emergency.ambulance",
-    "vehicle.emergency.police", "vehicle.trailer", "movable_object.barrier",
-    "movable_object.trafficcone", "movable_object.pushable_pullable", "movable_object.debris",
+    "human.pedestrian.adult",
+    "human.pedestrian.child",
+    "human.pedestrian.wheelchair",
+    "human.pedestrian.stroller",
+    "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer",
+    "human.pedestrian.construction_worker",
+    "animal",
+    "vehicle.car",
+    "vehicle.motorcycle",
+    "vehicle.bicycle",
+    "vehicle.bus.bendy",
+    "vehicle.bus.rigid",
+    "vehicle.truck",
+    "vehicle.construction",
+    "vehicle.emergency.ambulance",
+    "vehicle.emergency.police",
+    "vehicle.trailer",
+    "movable_object.barrier",
+    "movable_object.trafficcone",
+    "movable_object.pushable_pullable",
+    "movable_object.debris",
     "static_object.bicycle_rack",
 )
 """The 23 nuScenes v1.0 categories, all written to ``category.json``."""
@@ -192,8 +236,9 @@ class Scene:
         x0, y0 = self.ego_start
         yaw = self.ego_yaw + self.ego_yaw_rate * t
         if abs(self.ego_yaw_rate) < 1e-9:
-            dx, dy = self.ego_speed * t * math.cos(self.ego_yaw), self.ego_speed * t * math.sin(
-                self.ego_yaw
+            dx, dy = (
+                self.ego_speed * t * math.cos(self.ego_yaw),
+                self.ego_speed * t * math.sin(self.ego_yaw),
             )
         else:
             r = self.ego_speed / self.ego_yaw_rate
@@ -216,9 +261,13 @@ class Scene:
             dx, dy = gx - ex, gy - ey
             vx, vy = obj.velocity
             out[i] = (
-                c * dx + s * dy, -s * dx + c * dy, obj.z, *obj.size,
+                c * dx + s * dy,
+                -s * dx + c * dy,
+                obj.z,
+                *obj.size,
                 (obj.yaw - eyaw + math.pi) % (2 * math.pi) - math.pi,
-                c * vx + s * vy, -s * vx + c * vy,
+                c * vx + s * vy,
+                -s * vx + c * vy,
             )
         return out
 
@@ -236,7 +285,9 @@ def _pick_kind(rng: np.random.Generator, class_frequencies: dict[str, float]) ->
     return next(k for k in KINDS.values() if k.detection == group)
 
 
-def _attribute(rng: np.random.Generator, kind: ObjectKind, moving: bool, in_lane: bool) -> str | None:
+def _attribute(
+    rng: np.random.Generator, kind: ObjectKind, moving: bool, in_lane: bool
+) -> str | None:
     """An attribute consistent with the class and the motion."""
     cls = kind.detection
     if cls in VEHICLES or kind.category == "vehicle.emergency.police":
@@ -278,8 +329,10 @@ def _layout(
         return x, float(rng.uniform(-8.0, 8.0)), float(rng.choice([-1, 1])) * math.pi / 2, True
     if cls == "pedestrian" or kind.detection is None:
         side = float(rng.choice([-1.0, 1.0]))
-        heading = float(rng.choice([0.0, math.pi])) + rng.normal(0, 0.3) if moving else float(
-            rng.uniform(-math.pi, math.pi)
+        heading = (
+            float(rng.choice([0.0, math.pi])) + rng.normal(0, 0.3)
+            if moving
+            else float(rng.uniform(-math.pi, math.pi))
         )
         return x, side * float(rng.uniform(10.5, 14.0)), heading, False
     if cls == "barrier":  # lining the kerb, long side (w) along the road
