@@ -7,7 +7,7 @@ import socket
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import save_tiny_clip, tiny_clip_text_config, tiny_clip_vocab
+from _text_helpers import save_tiny_clip, tiny_clip_text_config, tiny_clip_vocab
 
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.text import HFCLIPTextEncoder, TextEncoder
