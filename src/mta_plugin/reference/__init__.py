@@ -5,6 +5,15 @@ geometric BEV lift, learnable BEV queries, DETR decoder with per-layer cls / reg
 Hungarian-matched focal + L1 losses) + ``caption_head`` (TOD3Cap's ``LLaMA_adapter`` layout:
 BEV tokens + box token → 8 relation blocks → visual prefix → Llama with PEFT LLaMA-Adapter).
 
+Tap paths (the module names MTA hooks), as in TOD3Cap:
+
+* ``pts_bbox_head`` → dict with ``bev_embed`` (H*W, B, C), ``all_cls_scores`` and
+  ``all_bbox_preds`` (L, B, Q, 10); box centres are metric (BEVFormer's convention);
+* ``caption_head.visual_blocks.<i>`` (i = 0..7) → ``[B*M, 1 + n_bev, qformer_dim]``, token 0 is
+  the object token (BLA at block l = i + 1);
+* ``caption_head.llm`` → the LLM output, ``.logits`` ``[B*M, T, V]``; rows and positions are
+  described by ``TrainOutput.caption_targets`` (``query_index``, ``caption_mask``, ``valid``).
+
 Example:
     >>> import torch
     >>> from mta_plugin.reference import build_reference_stack

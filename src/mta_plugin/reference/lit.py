@@ -1,0 +1,225 @@
+"""``ReferenceLitModule``: the reference stack as a LightningModule with MTA — the template to copy.
+
+Everything MTA needs from a user's LightningModule is visible here:
+
+1. inherit :class:`~mta_plugin.lightning.MTAMixin` (before ``LightningModule``);
+2. in ``training_step``, add ``self.mta_loss(...)`` with the step's targets
+   (captions, query index of each captioned object, caption token mask, valid rows);
+3. build the optimizer from ``self.mta_optimizer_param_groups(...)`` (or ``self.parameters()``)
+   inside ``configure_optimizers`` — it runs after the MTA callback attached the heads.
+
+The tap paths in ``conf/mta/default.yaml`` are relative to this module: ``stack.`` is the
+wrapped :class:`~mta_plugin.reference.model.TOD3CapLite`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+
+from mta_plugin.errors import MTAConfigError, MTAWarning
+from mta_plugin.lightning import MTAMixin
+from mta_plugin.reference.factory import build_reference_stack
+
+DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
+DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
+DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
+DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True}
+
+
+def _plain(value: Any) -> Any:
+    if type(value).__module__.startswith("omegaconf"):
+        from omegaconf import OmegaConf
+
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
+    given = dict(_plain(given) or {})
+    unknown = sorted(set(given) - set(defaults))
+    if unknown:
+        raise MTAConfigError(f"Unknown key(s) {unknown} in `{name}`; expected some of {sorted(defaults)}")
+    return {**defaults, **given}
+
+
+def batch_targets(batch: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The ground truth of a collated batch in the metrics' target format."""
+    out = []
+    for i in range(len(batch["gt_boxes"])):
+        out.append({
+            "boxes": batch["gt_boxes"][i],
+            "labels": batch["gt_labels"][i],
+            "attributes": batch["gt_attributes"][i],
+            "num_pts": batch["gt_num_pts"][i],
+            "captions": list(batch["gt_captions"][i]),
+            "meta": dict(batch["scene_meta"][i]),
+        })
+    return out
+
+
+class ReferenceLitModule(MTAMixin, pl.LightningModule):
+    """TOD3CapLite trained with ``α·L_DET + β·L_LM`` (+ MTA's ``λ1·L_BLA + λ2·L_DCA`` via the callback).
+
+    Args:
+        stack: build config of the stack: ``preset`` (``demo`` | ``paper``) plus any key of
+            :func:`mta_plugin.reference.preset` (e.g. ``llm_path`` for a local Llama 3.x checkpoint).
+        tokenizer: tokenizer folder (the training command writes one next to the checkpoints).
+        caption_corpus: captions to build a word-level tokenizer from when no ``tokenizer`` is given.
+        loss_weights: ``{"det": α, "lm": β}``.
+        optimizer: ``lr``, ``weight_decay``, ``scheduler`` (``cosine`` | ``none``), ``warmup_steps``.
+        generation: ``max_new_tokens``, ``top_p`` (None = greedy), ``temperature`` for captions at eval.
+        metrics: ``iou_thresholds``, ``meteor`` (needs Java), ``mode`` (``paper`` | ``tod3cap_compat``),
+            ``detection`` (compute nuScenes detection metrics at validation).
+        class_frequencies: training-set object count per class (rare/common/frequent breakdown).
+    """
+
+    def __init__(
+        self,
+        stack: Mapping[str, Any] | None = None,
+        tokenizer: str | None = None,
+        caption_corpus: Sequence[str] | None = None,
+        loss_weights: Mapping[str, float] | None = None,
+        optimizer: Mapping[str, Any] | None = None,
+        generation: Mapping[str, Any] | None = None,
+        metrics: Mapping[str, Any] | None = None,
+        class_frequencies: Mapping[str, int] | None = None,
+    ) -> None:
+        super().__init__()
+        stack_cfg = dict(_plain(stack) or {})
+        preset_name = stack_cfg.pop("preset", "demo")
+        self.loss_weights = _merged(DEFAULT_LOSS_WEIGHTS, loss_weights, "loss_weights")
+        self.optim_cfg = _merged(DEFAULT_OPTIMIZER, optimizer, "optimizer")
+        self.generation = _merged(DEFAULT_GENERATION, generation, "generation")
+        self.metrics_cfg = _merged(DEFAULT_METRICS, metrics, "metrics")
+        if tokenizer is None and caption_corpus is not None:
+            warnings.warn(
+                "Building the tokenizer from `caption_corpus` without saving it: a checkpoint of this module "
+                "cannot be reloaded. Pass `tokenizer=<folder>` (mta-train does).",
+                MTAWarning,
+                stacklevel=2,
+            )
+        self.save_hyperparameters(ignore=["caption_corpus"])
+        self.stack = build_reference_stack(preset_name, tokenizer=tokenizer, caption_corpus=caption_corpus,
+                                           **stack_cfg)
+        self.class_frequencies = dict(_plain(class_frequencies) or {}) or None
+        self._val_metrics: dict[str, Any] | None = None
+
+    # ----------------------------------------------------------------- graph
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The inference graph: the detector's outputs (what export and deployment see)."""
+        return self.stack(images, intrinsics, cam2ego)
+
+    # -------------------------------------------------------------- training
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        out = self.stack.forward_train(batch)
+        size = int(batch["images"].shape[0])
+        loss_det, loss_lm = out.losses["loss_det"], out.losses["loss_lm"]
+        loss = self.loss_weights["det"] * loss_det + self.loss_weights["lm"] * loss_lm
+        t = out.caption_targets
+        loss_mta = self.mta_loss(
+            captions=t["captions"], query_index=t["query_index"], caption_mask=t["caption_mask"], valid=t["valid"],
+            batch_size=size,
+        )
+        total = loss + loss_mta
+        self.log_dict(
+            {"train/loss": total.detach(), "train/loss_det": loss_det.detach(), "train/loss_lm": loss_lm.detach(),
+             "train/loss_cls": out.losses["loss_cls"].detach(), "train/loss_bbox": out.losses["loss_bbox"].detach()},
+            batch_size=size, on_step=True, on_epoch=True, prog_bar=False,
+        )
+        self.log("loss", total.detach(), batch_size=size, prog_bar=True, logger=False)
+        return total
+
+    def mta_probe_forward(self) -> Any:
+        """One training forward on a tiny synthetic batch, so MTA can read the head dimensions."""
+        return self.stack.forward_train(probe_batch(self.device))
+
+    # ------------------------------------------------------------ evaluation
+    def build_metrics(self) -> dict[str, Any]:
+        from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
+
+        cfg = self.metrics_cfg
+        scorers = ("bleu", "cider", "rouge") + (("meteor",) if cfg["meteor"] else ())
+        metrics: dict[str, Any] = {
+            "captioning": DenseCaptioning(iou_thresholds=tuple(cfg["iou_thresholds"]), scorers=scorers,
+                                          mode=cfg["mode"]),
+        }
+        if cfg["detection"]:
+            metrics["detection"] = NuScenesDetection(class_frequencies=self.class_frequencies)
+        return metrics
+
+    def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
+        g = self.generation
+        return self.stack.predict(dict(batch), max_new_tokens=g["max_new_tokens"], top_p=g["top_p"],
+                                  temperature=g["temperature"])
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_metrics = self.build_metrics()
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        preds = [{k: (v.detach().cpu() if torch.is_tensor(v) else v) for k, v in p.items()}
+                 for p in self.predict_batch(batch)]
+        targets = [{k: (v.cpu() if torch.is_tensor(v) else v) for k, v in t.items()} for t in batch_targets(batch)]
+        assert self._val_metrics is not None
+        for metric in self._val_metrics.values():
+            metric.update(preds, targets)
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val_metrics:
+            return
+        values: dict[str, float] = {}
+        for metric in self._val_metrics.values():
+            values.update(metric.compute())
+        keep = {k: v for k, v in values.items() if isinstance(v, float | int) and math.isfinite(float(v))}
+        main = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5", "CIDEr@0.25")
+        self.log_dict({f"val/{k}": float(v) for k, v in keep.items() if "/" not in k}, sync_dist=False)
+        self.log_dict({f"val/{k}": float(keep[k]) for k in main if k in keep}, prog_bar=True, logger=False)
+        self._val_metrics = None
+
+    # ------------------------------------------------------------- optimizer
+    def configure_optimizers(self) -> Any:
+        cfg = self.optim_cfg
+        optimizer = torch.optim.AdamW(self.mta_optimizer_param_groups(cfg["lr"], cfg["weight_decay"]), lr=cfg["lr"])
+        if cfg["scheduler"] in (None, "none"):
+            return optimizer
+        if cfg["scheduler"] != "cosine":
+            raise MTAConfigError(f"Expected `optimizer.scheduler` to be 'cosine' or 'none', got {cfg['scheduler']!r}")
+        total = max(int(self.trainer.estimated_stepping_batches), 1)
+        warmup = int(cfg["warmup_steps"])
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / max(warmup, 1)
+            progress = (step - warmup) / max(total - warmup, 1)
+            return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def probe_batch(device: torch.device | str = "cpu", image_size: tuple[int, int] = (64, 36)) -> dict[str, Any]:
+    """A one-sample batch in the data contract with one object in front of the ego car."""
+    w, h = image_size
+    intr = torch.tensor([[w / 2.0, 0.0, w / 2.0], [0.0, w / 2.0, h / 2.0], [0.0, 0.0, 1.0]])
+    # camera looking along +x of the ego frame (x forward, y left, z up → camera z forward, x right, y down)
+    cam2ego = torch.tensor([[0.0, 0.0, 1.0, 1.5], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.5], [0.0, 0.0, 0.0, 1.0]])
+    box = torch.tensor([[8.0, 0.0, 0.8, 1.9, 4.5, 1.6, 0.0, 0.0, 0.0]])
+    return {
+        "images": torch.rand(1, 6, 3, h, w, device=device),
+        "intrinsics": intr.expand(1, 6, 3, 3).to(device),
+        "cam2ego": cam2ego.expand(1, 6, 4, 4).to(device),
+        "gt_boxes": [box.to(device)],
+        "gt_labels": [torch.zeros(1, dtype=torch.long, device=device)],
+        "gt_attributes": [torch.full((1,), -1, dtype=torch.long, device=device)],
+        "gt_num_pts": [torch.ones(1, dtype=torch.long, device=device)],
+        "gt_captions": [["a car about 8 meters away in front of the ego car ."]],
+        "ann_tokens": [["probe"]],
+        "sample_tokens": ["probe"],
+        "scene_meta": [{"scene_token": "probe", "scene_name": "probe", "description": "", "weather": "sunny",
+                        "time_of_day": "day"}],
+    }
