@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import torch
-from conftest import make_batch
-from test_model import SMALL_HW, tiny_model
+from _reference_helpers import SMALL_HW, make_batch, tiny_model
 
 
 def _optimiser(model, lr=3e-3):

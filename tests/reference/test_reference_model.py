@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import corpus_of, make_batch
+from _reference_helpers import SMALL_HW, cams, corpus_of, make_batch, tiny_model
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
 from mta_plugin.reference import (
@@ -14,22 +14,6 @@ from mta_plugin.reference import (
     preset,
     save_reference_stack,
 )
-
-TINY = dict(
-    embed_dims=32, num_queries=20, bev_h=10, bev_w=10, backbone_channels=[8, 16], ffn_dims=64,
-    qformer_dim=64, qformer_depth=2, bev_token_stride=5, num_visual_tokens=2,
-    llm_hidden_size=64, llm_intermediate_size=128, captions_per_sample=4, num_predictions=5,
-)
-SMALL_HW = dict(height=48, width=80)
-
-
-def tiny_model(batch, **overrides):
-    torch.manual_seed(0)
-    return build_reference_stack("demo", caption_corpus=corpus_of(batch), **{**TINY, **overrides})
-
-
-def cams(batch):
-    return batch["images"], batch["intrinsics"], batch["cam2ego"]
 
 
 def test_demo_preset_shapes_and_keys():

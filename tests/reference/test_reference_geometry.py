@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import camera_rig
+from _reference_helpers import camera_rig
 
 from mta_plugin.reference import LiftBEVEncoder, bev_pillar_points, project_to_cameras
 from mta_plugin.reference.decoder import inverse_sigmoid
