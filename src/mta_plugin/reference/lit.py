@@ -177,8 +177,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             values.update(metric.compute())
         keep = {k: v for k, v in values.items() if isinstance(v, float | int) and math.isfinite(float(v))}
         main = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5", "CIDEr@0.25")
-        self.log_dict({f"val/{k}": float(v) for k, v in keep.items() if "/" not in k}, sync_dist=False)
-        self.log_dict({f"val/{k}": float(keep[k]) for k in main if k in keep}, prog_bar=True, logger=False)
+        shown = {f"val/{k}": float(v) for k, v in keep.items() if k in main}
+        self.log_dict({f"val/{k}": float(v) for k, v in keep.items() if k not in main}, sync_dist=False)
+        self.log_dict(shown, prog_bar=True, sync_dist=False)
         self._val_metrics = None
 
     # ------------------------------------------------------------- optimizer

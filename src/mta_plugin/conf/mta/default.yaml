@@ -1,1 +1,42 @@
+# MTA on the reference stack with the paper's settings: BLA (λ1 = 1, ℓ = 4, mse) + DCA (λ2 = 1e-2, clip).
+# Tap paths are relative to the LightningModule (`stack.` is the wrapped TOD3CapLite). For your own stack,
+# copy this file to conf/mta/<yours>.yaml and change the `module` paths (run `mta-inspect` to list them).
 enabled: true
+attribute: mta            # heads live at pl_module.mta (checkpoint keys `mta.*`)
+on_nonfinite: raise       # raise | skip (skipped steps are counted and logged)
+lr: null                  # own learning rate for the heads (null: the model's)
+weight_decay: null
+log_prefix: train/mta
+text_cache_dir: ${oc.env:MTA_TEXT_CACHE,.cache/mta_text}
+text_encoder:
+  kind: minilm            # the embedded all-MiniLM-L6-v2 (offline); hf_clip | precomputed also available
+bla:
+  enabled: true
+  weight: 1.0             # λ1
+  layer: 4                # ℓ, 1-based Q-Former block (paper: 4 of 8)
+  objective: mse          # mse | cosine | clip
+  tap:
+    module: stack.caption_head.visual_blocks.{layer_index}
+    select: "[:, 0]"      # the object token
+  in_dim: null            # inferred from the stack (probe) when null
+  hidden_dim: null
+  num_layers: 2
+  temperature_init: 0.07
+dca:
+  enabled: true
+  weight: 0.01            # λ2
+  objective: clip         # clip | mse | cosine
+  num_prompts: 16         # N (not given in the paper)
+  dim: 256                # D (not given in the paper)
+  hidden_dim: null
+  num_layers: 2
+  temperature_init: 0.07
+  max_logit_scale: 100.0
+  gather_distributed: false
+  cls_activation: none
+  cls_tap: {module: stack.pts_bbox_head, select: "['all_cls_scores'][-1]"}
+  box_tap: {module: stack.pts_bbox_head, select: "['all_bbox_preds'][-1]"}
+  caption_tap: {module: stack.caption_head.llm, select: ".logits"}
+  num_classes: null
+  box_dim: null
+  caption_dim: null

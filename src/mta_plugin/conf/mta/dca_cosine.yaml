@@ -1,0 +1,6 @@
+# Ablation: DCA objective = cosine (BLA unchanged).
+defaults:
+  - default
+  - _self_
+dca:
+  objective: cosine

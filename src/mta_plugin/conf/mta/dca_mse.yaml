@@ -1,0 +1,6 @@
+# Ablation: DCA objective = mse (BLA unchanged).
+defaults:
+  - default
+  - _self_
+dca:
+  objective: mse

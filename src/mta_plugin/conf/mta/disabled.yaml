@@ -1,0 +1,5 @@
+# The exact baseline: no hooks, no heads, the same loss to the last bit.
+defaults:
+  - default
+  - _self_
+enabled: false

@@ -1,0 +1,42 @@
+# mta-train: train a BEV detection + captioning stack with MTA, then evaluate and export it.
+#   mta-train                                  # the demo: synthetic data, MTA on (BLA + DCA)
+#   mta-train experiment=baseline              # the same run without MTA
+#   mta-train mta.bla.layer=1 mta.dca.weight=0.05 trainer.max_epochs=2
+#   mta-train -m experiment=ablation_layer     # ℓ ∈ {1, 4, 8}, one results.json per run
+defaults:
+  - mta: default
+  - model: reference_demo
+  - data: synthetic
+  - trainer: cpu
+  - logger: csv
+  - _self_
+  - experiment: null
+
+task_name: train
+seed: 0
+loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
+optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
+evaluate:
+  after_fit: true
+  split: val
+  bev_samples: 4        # BEV pictures written (and logged) after the run
+export:
+  enabled: true
+  onnx: true
+  torch_export: true
+checkpoint:
+  every_n_epochs: 1
+  save_last: true
+paths:
+  output_dir: ${hydra:runtime.output_dir}
+hydra:
+  run:
+    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [experiment]

@@ -1,0 +1,12 @@
+_target_: lightning.pytorch.Trainer
+accelerator: cpu
+devices: 1
+max_epochs: 10
+precision: 32-true
+gradient_clip_val: 35.0
+log_every_n_steps: 5
+num_sanity_val_steps: 0
+check_val_every_n_epoch: 1
+deterministic: false
+enable_progress_bar: true
+default_root_dir: ${paths.output_dir}
