@@ -58,3 +58,48 @@ def random_scene(rng: np.random.Generator, num_gt: int, num_pred: int, extent: f
     target = {"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(labels.astype(np.int64)),
               "attributes": torch.from_numpy(attrs), "num_pts": torch.from_numpy(num_pts)}
     return pred, target
+
+
+def shapely_iou(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Independent rotated 3D IoU: shapely polygons of nuScenes corners (l along heading) x height."""
+    import math
+
+    from shapely.geometry import Polygon
+
+    def polygon(box):
+        x, y, _, w, l, _, yaw = box[:7].tolist()
+        local = [(l / 2, -w / 2), (l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2)]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return Polygon([(x + u * c - v * s, y + u * s + v * c) for u, v in local])
+
+    out = np.zeros((len(a), len(b)))
+    for i, ba in enumerate(a):
+        pa = polygon(ba)
+        for j, bb in enumerate(b):
+            inter = pa.intersection(polygon(bb)).area
+            za, zb = (ba[2] - ba[5] / 2, ba[2] + ba[5] / 2), (bb[2] - bb[5] / 2, bb[2] + bb[5] / 2)
+            v = inter * max(0.0, float(min(za[1], zb[1]) - max(za[0], zb[0])))
+            out[i, j] = v / (float(ba[3] * ba[4] * ba[5] + bb[3] * bb[4] * bb[5]) - v)
+    return out
+
+
+def caption_scene(rng: np.random.Generator, captions, num_gt: int, num_pred: int) -> tuple[dict, dict]:
+    """Ground-truth boxes with 1-3 reference captions each; predictions near some of them."""
+    gt = np.zeros((num_gt, 9))
+    gt[:, :2] = rng.uniform(-30, 30, (num_gt, 2))
+    gt[:, 2] = rng.uniform(0, 1, num_gt)
+    gt[:, 3:6] = rng.uniform(0.5, 4.0, (num_gt, 3))
+    gt[:, 6] = rng.uniform(-np.pi, np.pi, num_gt)
+    pred = np.zeros((num_pred, 9))
+    for k in range(num_pred):
+        if num_gt and rng.random() < 0.8:
+            pred[k] = gt[rng.integers(num_gt)]
+            pred[k, :2] += rng.normal(0, 0.4, 2)
+            pred[k, 3:6] *= rng.uniform(0.75, 1.3, 3)
+            pred[k, 6] += rng.normal(0, 0.3)
+        else:
+            pred[k, :2] = rng.uniform(-30, 30, 2)
+            pred[k, 3:6] = rng.uniform(0.5, 4.0, 3)
+    refs = [[captions() for _ in range(int(rng.integers(1, 4)))] for _ in range(num_gt)]
+    return ({"boxes": torch.from_numpy(pred), "captions": [captions() for _ in range(num_pred)]},
+            {"boxes": torch.from_numpy(gt), "captions": refs})

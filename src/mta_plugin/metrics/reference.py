@@ -92,8 +92,12 @@ def devkit_detection(preds: Sequence[Mapping], targets: Sequence[Mapping],
                               cfg.mean_ap_weight)
     evaluator = DetectionEval.__new__(DetectionEval)  # skips the file loading of __init__
     evaluator.cfg, evaluator.verbose = devkit_cfg, False
-    evaluator.pred_boxes = filter_eval_boxes(_NoBikeRacks(), _devkit_boxes(preds, True), cfg.class_range)
-    evaluator.gt_boxes = filter_eval_boxes(_NoBikeRacks(), _devkit_boxes(targets, False), cfg.class_range)
+    def filtered(boxes):
+        # the devkit's filter cannot tell the box type of a set without any box (and need not filter it)
+        return filter_eval_boxes(_NoBikeRacks(), boxes, cfg.class_range) if boxes.all else boxes
+
+    evaluator.pred_boxes = filtered(_devkit_boxes(preds, True))
+    evaluator.gt_boxes = filtered(_devkit_boxes(targets, False))
     metrics, _ = evaluator.evaluate()
     out = {"mAP": metrics.mean_ap, "NDS": metrics.nd_score}
     out.update({f"m{TP_METRIC_KEYS[m]}": v for m, v in metrics.tp_errors.items()})

@@ -211,6 +211,12 @@ class MeteorScorer:
                         ) from exc
         raise AssertionError("unreachable")
 
+    def start(self) -> None:
+        """Start the Java process now (it loads for ~8 s in the background) if it is not running."""
+        with self._lock:
+            if self._proc is None or self._proc.poll() is not None:
+                self._start()
+
     def close(self) -> None:
         """Stop the Java process (a later :meth:`score` starts a new one)."""
         with self._lock:

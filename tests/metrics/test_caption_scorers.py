@@ -1,0 +1,175 @@
+"""BLEU, CIDEr-D, ROUGE-L and METEOR against pycocoevalcap on the same tokens."""
+
+from __future__ import annotations
+
+import random
+import sys
+
+import numpy as np
+import pytest
+from conftest import caption, coco_meteor_scores, short_sentence
+
+from mta_plugin.errors import MTAConfigError, MTAError
+from mta_plugin.metrics.functional import (
+    bleu_score,
+    caption_scores,
+    cider_d,
+    ptb_tokenize,
+    rouge_l,
+    sentence_bleu_scores,
+    sentence_cider_d,
+    sentence_rouge_l,
+)
+from mta_plugin.metrics.functional.meteor import (
+    MeteorProcessError,
+    MeteorScorer,
+    MeteorUnavailableError,
+    find_java,
+)
+from mta_plugin.metrics.functional.rouge import _match_masks, lcs_length
+
+pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
+from mta_plugin.metrics.reference import coco_caption_scores  # noqa: E402
+
+VOCAB = "a the car truck red blue is parked moving left right of ego near bus".split()
+
+
+def _corpus(seed: int, n: int, min_len: int = 0):
+    rng = random.Random(seed)
+    preds = [short_sentence(rng, VOCAB, min_len=min_len) for _ in range(n)]
+    targets = [[short_sentence(rng, VOCAB, min_len=min_len) for _ in range(rng.randint(1, 4))] for _ in range(n)]
+    return preds, targets
+
+
+def _edge_corpus():
+    preds = ["", "car", "car", "a red car is parked", "a red car is parked", "bus bus bus bus", "the"]
+    targets = [["a car"], ["car"], ["a car is here", "car"], ["a red car is parked"], ["a red car is parked"],
+               ["bus", "a bus bus"], ["the the the the the"]]
+    return preds, targets
+
+
+@pytest.mark.parametrize("corpus", [_corpus(0, 300), _corpus(1, 50, min_len=1), _edge_corpus()],
+                         ids=["random", "random-nonempty", "edge-cases"])
+def test_scores_equal_pycocoevalcap(corpus):
+    preds, targets = corpus
+    ref = coco_caption_scores(preds, targets)
+    bleu_corpus, bleu_sentences = ref["bleu"]
+    for n in range(1, 5):
+        assert float(bleu_score(preds, targets, n, tokenizer="none")) == pytest.approx(bleu_corpus[n - 1], abs=1e-9)
+    np.testing.assert_allclose(sentence_bleu_scores(preds, targets, tokenizer="none").numpy(),
+                               np.array(bleu_sentences).T, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sentence_cider_d(preds, targets, tokenizer="none").numpy(), ref["cider"][1],
+                               rtol=0, atol=1e-9)
+    assert float(cider_d(preds, targets, tokenizer="none")) == pytest.approx(ref["cider"][0], abs=1e-9)
+    np.testing.assert_allclose(sentence_rouge_l(preds, targets, tokenizer="none").numpy(), ref["rouge"][1],
+                               rtol=0, atol=1e-9)
+    assert float(rouge_l(preds, targets, tokenizer="none")) == pytest.approx(ref["rouge"][0], abs=1e-9)
+
+
+def test_ptb_tokenized_captions_and_the_combined_call():
+    rng = random.Random(3)
+    preds = [caption(rng) for _ in range(120)]
+    targets = [[caption(rng) for _ in range(rng.randint(1, 3))] for _ in range(120)]
+    ref = coco_caption_scores([ptb_tokenize(p) for p in preds], [[ptb_tokenize(t) for t in ts] for ts in targets])
+    out = caption_scores(preds, targets)  # tokenizer="ptb" by default
+    for n in range(4):
+        assert float(out[f"BLEU-{n + 1}"]) == pytest.approx(ref["bleu"][0][n], abs=1e-9)
+    assert float(out["CIDEr"]) == pytest.approx(ref["cider"][0], abs=1e-9)
+    assert float(out["ROUGE-L"]) == pytest.approx(ref["rouge"][0], abs=1e-9)
+
+
+def test_cider_document_frequency_comes_from_the_whole_corpus():
+    preds, targets = _corpus(5, 40, min_len=2)
+    whole = sentence_cider_d(preds, targets, tokenizer="none").numpy()
+    first_half = sentence_cider_d(preds[:20], targets[:20], tokenizer="none").numpy()
+    assert not np.allclose(whole[:20], first_half)  # per-batch DF would give other numbers
+    np.testing.assert_allclose(whole, coco_caption_scores(preds, targets, ("cider",))["cider"][1], atol=1e-9)
+
+
+def test_lcs_bit_parallel_against_the_dynamic_programme():
+    from pycocoevalcap.rouge.rouge import my_lcs
+
+    rng = random.Random(11)
+    for _ in range(300):
+        a, b = short_sentence(rng, VOCAB[:5], 30).split(" "), short_sentence(rng, VOCAB[:5], 30).split(" ")
+        assert lcs_length(a, _match_masks(b)) == my_lcs(a, b)
+
+
+def test_single_sample_and_empty_corpus():
+    assert float(cider_d(["a car"], [["a car"]], tokenizer="none")) == 0.0  # log(1) document weight
+    assert float(rouge_l([], [])) == 0.0
+    assert float(bleu_score([], [], 4)) == 0.0
+
+
+def test_bad_inputs_name_the_argument():
+    with pytest.raises(MTAError, match="same length"):
+        bleu_score(["a"], [["a"], ["b"]])
+    with pytest.raises(MTAError, match=r"`target\[0\]`"):
+        cider_d(["a"], [[]])
+    with pytest.raises(MTAError, match=r"`preds\[0\]`"):
+        rouge_l([3], [["a"]])
+    with pytest.raises(MTAConfigError, match="`n_gram`"):
+        bleu_score(["a"], [["a"]], n_gram=5)
+    with pytest.raises(MTAConfigError, match="`scorers`"):
+        caption_scores(["a"], [["a"]], scorers=("spice",))
+
+
+def test_missing_java_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("JAVA_HOME", raising=False)
+    with pytest.raises(MeteorUnavailableError, match="Java runtime"):
+        find_java()
+    with pytest.raises(MeteorUnavailableError, match="Java runtime"):
+        MeteorScorer()
+
+
+def test_meteor_equals_pycocoevalcap(coco_meteor, meteor_scorer):
+    preds, targets = _corpus(2, 80)
+    preds[0] = ""
+    ref_corpus, ref_sentences = coco_meteor_scores(coco_meteor, preds, targets)
+    corpus, per_sample = meteor_scorer.score(preds, targets)
+    assert corpus == pytest.approx(ref_corpus, abs=1e-12)
+    np.testing.assert_allclose(per_sample, ref_sentences, rtol=0, atol=1e-12)
+
+
+_FAKE_JAVA = """#!{python}
+import os, sys
+state = os.environ["FAKE_METEOR_STATE"]
+runs = int(open(state).read()) if os.path.exists(state) else 0
+open(state, "w").write(str(runs + 1))
+for line in sys.stdin:
+    if runs < int(os.environ["FAKE_METEOR_CRASHES"]):
+        sys.exit(3)  # dies on its first input, like a JVM killed mid-run
+    if line.startswith("SCORE"):
+        print("1.0 2.0", flush=True)
+    elif line.startswith("EVAL"):
+        for _ in range(line.count("|||")):
+            print(0.5, flush=True)
+        print(0.25, flush=True)
+"""
+
+
+def _fake_meteor(tmp_path, monkeypatch, crashes: int) -> MeteorScorer:
+    java = tmp_path / "java"
+    java.write_text(_FAKE_JAVA.format(python=sys.executable))
+    java.chmod(0o755)
+    jar = tmp_path / "meteor-1.5.jar"
+    jar.write_text("not a jar")
+    monkeypatch.setenv("FAKE_METEOR_STATE", str(tmp_path / "runs"))
+    monkeypatch.setenv("FAKE_METEOR_CRASHES", str(crashes))
+    return MeteorScorer(jar=jar, java=str(java))
+
+
+def test_meteor_restarts_a_process_that_died(tmp_path, monkeypatch):
+    with _fake_meteor(tmp_path, monkeypatch, crashes=1) as meteor:
+        corpus, per_sample = meteor.score(["a b", "c"], [["a b"], ["c", "d"]])
+        assert corpus == 0.25 and per_sample.tolist() == [0.5, 0.5]
+        assert (tmp_path / "runs").read_text() == "2"  # one crash, one restart
+        meteor.score(["a"], [["a"]])  # the restarted process is reused
+        assert (tmp_path / "runs").read_text() == "2"
+
+
+def test_meteor_gives_up_after_one_restart(tmp_path, monkeypatch):
+    with _fake_meteor(tmp_path, monkeypatch, crashes=5) as meteor:
+        with pytest.raises(MeteorProcessError, match="Expected METEOR"):
+            meteor.score(["a"], [["a"]])

@@ -1,0 +1,76 @@
+"""Both metrics under a real 2-process gloo group, including a rank that saw no data."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from conftest import caption
+from synthetic import caption_scene, random_scene
+
+from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
+from mta_plugin.metrics.functional import dense_captioning, nuscenes_detection
+
+SCORERS = ("bleu", "cider", "rouge")
+
+
+def _data():
+    rng, text_rng = np.random.default_rng(0), random.Random(0)
+    det = [random_scene(rng, int(rng.integers(0, 30)), int(rng.integers(0, 80))) for _ in range(10)]
+    for i, (_, target) in enumerate(det):
+        target["meta"] = {"weather": ("sunny", "rainy")[i % 2], "time_of_day": "day"}
+    cap = [caption_scene(rng, lambda: caption(text_rng), int(rng.integers(1, 8)), int(rng.integers(0, 10)))
+           for _ in range(10)]
+    return [p for p, _ in det], [t for _, t in det], [p for p, _ in cap], [t for _, t in cap]
+
+
+def _worker(rank: int, world: int, port: int, out_dir: str, split: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        det_p, det_t, cap_p, cap_t = _data()
+        if split == "all-on-rank-0":
+            chunk = slice(0, 10) if rank == 0 else slice(0, 0)
+        else:
+            chunk = slice(0, 6) if rank == 0 else slice(6, 10)
+        det, cap = NuScenesDetection(), DenseCaptioning(scorers=SCORERS)
+        if chunk.stop > chunk.start:
+            det.update(det_p[chunk], det_t[chunk])
+            cap.update(cap_p[chunk], cap_t[chunk])
+        result = {"det": det.compute(), "cap": cap.compute()}
+        with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as handle:
+            json.dump(result, handle)
+    finally:
+        dist.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("split", ["all-on-rank-0", "uneven"])
+def test_ddp_results_equal_one_process(tmp_path, split):
+    mp.spawn(_worker, args=(2, _free_port(), str(tmp_path), split), nprocs=2, join=True)
+    det_p, det_t, cap_p, cap_t = _data()
+    expected = {"det": nuscenes_detection(det_p, det_t), "cap": dense_captioning(cap_p, cap_t, scorers=SCORERS)}
+    assert expected["det"]["mAP"] > 0 and expected["cap"]["CIDEr@0.5"] > 0
+    for rank in range(2):
+        got = json.loads((tmp_path / f"rank{rank}.json").read_text())
+        for group in ("det", "cap"):
+            assert set(got[group]) == set(expected[group])
+            for key, value in expected[group].items():
+                if math.isnan(value):
+                    assert got[group][key] is None or math.isnan(got[group][key])
+                else:
+                    assert got[group][key] == pytest.approx(value, abs=1e-9), (group, key)
