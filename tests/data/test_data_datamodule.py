@@ -90,6 +90,16 @@ def test_resize_rescales_intrinsics(tiny_dataset) -> None:
     torch.testing.assert_close(big["cam2ego"], small["cam2ego"])
 
 
+def test_downsizing_jpeg_images(tiny_dataset) -> None:
+    small = _dm(tiny_dataset.root, shuffle=False).dataset("train")[0]
+    half = NuScenesCaptionDataModule(tiny_dataset.root, image_size=(32, 18)).dataset("train")[0]
+    assert half["images"].shape == (6, 3, 18, 32)
+    torch.testing.assert_close(half["intrinsics"][:, :2], small["intrinsics"][:, :2] / 2)
+    # Same picture at half the size: block means of the full image are close to the half image.
+    pooled = torch.nn.functional.avg_pool2d(small["images"], 2)
+    assert (pooled - half["images"]).abs().mean() < 0.05
+
+
 def test_filters_are_counted(tiny_dataset) -> None:
     ds = _dm(tiny_dataset.root).dataset("train")
     train = set(json.loads((tiny_dataset.root / "splits.json").read_text())["train"])
@@ -229,3 +239,44 @@ def test_missing_image_names_the_file(tiny_copy: Path) -> None:
     with pytest.raises(DataFormatError, match="CAM_BACK"):
         for i in range(len(ds)):
             ds[i]
+
+
+@pytest.mark.filterwarnings("ignore:.*LeafSpec")
+def test_lightning_trainer_runs_prepare_setup_and_loaders(tmp_path: Path) -> None:
+    import lightning as L
+
+    class Probe(L.LightningModule):
+        def __init__(self) -> None:
+            super().__init__()
+            self.layer = torch.nn.Linear(3, 1)
+            self.seen: list[str] = []
+
+        def training_step(self, batch, batch_idx):
+            self.seen.extend(batch["sample_tokens"])
+            return self.layer(batch["images"].mean(dim=(-1, -2))).mean()
+
+        def validation_step(self, batch, batch_idx):
+            self.seen.extend(batch["sample_tokens"])
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    dm = _dm(
+        tmp_path / "lit",
+        batch_size=2,
+        generate_if_missing={"num_scenes": 2, "samples_per_scene": 2},
+    )
+    model = Probe()
+    trainer = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        default_root_dir=tmp_path,
+    )
+    trainer.fit(model, datamodule=dm)
+    assert len(model.seen) == 4  # 2 scenes x 2 samples: train + val
+    assert dm.hparams["generate_if_missing"] == {"num_scenes": 2, "samples_per_scene": 2}

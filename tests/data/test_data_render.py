@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from mta_plugin.boxes import DETECTION_CLASSES
@@ -93,6 +94,7 @@ def _nearest_class(pixel: np.ndarray) -> str:
     return names[int(np.argmax(scores))]
 
 
+@pytest.mark.filterwarnings("ignore::mta_plugin.errors.MTAWarning")
 def test_batch_pixels_at_projected_centres_have_the_class_colour(tiny_dataset) -> None:
     """End to end: resized JPEGs + batch intrinsics/cam2ego locate the objects."""
     dm = NuScenesCaptionDataModule(

@@ -103,6 +103,7 @@ class NuScenesCaptionDataModule(L.LightningDataModule):
         shuffle: bool = True,
     ) -> None:
         super().__init__()
+        self.save_hyperparameters()
         self.data_root = Path(data_root)
         self.version = version
         self.captions_file = str(captions_file)
