@@ -1,0 +1,41 @@
+"""``mta-eval``: evaluate a checkpoint on a split; writes ``results.json``, plots and BEV pictures."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
+from mta_plugin.cli._common import build_datamodule, log, output_dir
+from mta_plugin.cli._load import load_reference_module
+from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
+
+
+def run_eval(cfg: DictConfig) -> dict[str, Any]:
+    out = output_dir(cfg)
+    module = load_reference_module(cfg.checkpoint, cfg.allow_pickle)
+    module.metrics_cfg["meteor"] = bool(cfg.meteor)
+    if cfg.mode:
+        module.metrics_cfg["mode"] = str(cfg.mode)
+    dm = build_datamodule(cfg, "validate" if cfg.split == "val" else "test")
+    loader = dm.val_dataloader() if cfg.split == "val" else dm.test_dataloader()
+    result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots")
+    pictures = draw_samples(result.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
+    payload = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
+               "pictures": [str(p) for p in pictures] + result.plots}
+    write_json_atomic(out / "results.json", payload)
+    main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5")
+    log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,
+             ", ".join(f"{k}={result.metrics[k]:.4f}" for k in main_keys if k in result.metrics))
+    return payload
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="eval", version_base=VERSION_BASE)
+def main(cfg: DictConfig) -> None:
+    run_eval(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+# mta-cache-text: encode every caption of a dataset once into the on-disk caption-embedding cache.
+#   mta-cache-text                  mta-cache-text data=tod3cap mta.text_cache_dir=/data/cache
+defaults:
+  - mta: default
+  - data: synthetic
+  - _self_
+task_name: cache_text
+splits: [train, val]
+batch_size: 256
+paths:
+  output_dir: ${hydra:runtime.output_dir}
+hydra:
+  run:
+    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
