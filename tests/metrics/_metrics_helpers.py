@@ -1,11 +1,22 @@
-"""Random nuScenes-like detection scenes for the metric tests (values drawn, never expected)."""
+"""Helpers of the metrics tests: random scenes and captions (values drawn, never expected).
+
+Named uniquely (tests/ has no packages) and imported by the test modules; fixtures live
+in conftest.py, which no test module imports.
+"""
 
 from __future__ import annotations
 
+import random
+import shutil
+
 import numpy as np
+import pytest
 import torch
 
 from mta_plugin.boxes import ATTRIBUTES, DETECTION_CLASSES
+
+needs_java = pytest.mark.skipif(shutil.which("java") is None,
+                                reason="no Java runtime: the PTB and METEOR jars cannot run")
 
 _CLASS_ATTRS = {
     "car": (5, 6, 7), "truck": (5, 6, 7), "bus": (5, 6, 7), "trailer": (5, 6, 7),
@@ -103,3 +114,42 @@ def caption_scene(rng: np.random.Generator, captions, num_gt: int, num_pred: int
     refs = [[captions() for _ in range(int(rng.integers(1, 4)))] for _ in range(num_gt)]
     return ({"boxes": torch.from_numpy(pred), "captions": [captions() for _ in range(num_pred)]},
             {"boxes": torch.from_numpy(gt), "captions": refs})
+
+
+def coco_meteor_scores(meteor, hyps, refs):
+    """pycocoevalcap's METEOR (corpus, per-sample) on tokenized captions."""
+    gts = {i: list(r) for i, r in enumerate(refs)}
+    res = {i: [h] for i, h in enumerate(hyps)}
+    corpus, per_sample = meteor.compute_score(gts, res)
+    return corpus, per_sample
+
+
+_COLOURS = ["white", "black", "grey", "silver", "red", "dark-blue", "yellow"]
+_OBJECTS = ["sedan", "SUV", "pickup truck", "bus", "trailer", "pedestrian", "cyclist", "traffic cone",
+            "barrier", "motorcycle", "construction vehicle"]
+_PLACES = ["in front of the ego car", "to the left-front", "behind the ego car", "on the right side",
+           "at the intersection", "near the sidewalk", "in the opposite lane", "next to a parked car"]
+_STATES = ["is parked", "is moving forward", "is stopped", "is walking", "is standing", "is turning left",
+           "isn't moving", "can't be seen clearly", "is waiting (at a red light)"]
+
+
+def caption(rng: random.Random) -> str:
+    """A TOD3Cap-style caption with the punctuation such captions contain."""
+    dist = rng.choice([f"{rng.randint(1, 60)}", f"{rng.uniform(1, 60):.1f}", f"{rng.uniform(1, 60):.2f}"])
+    parts = [
+        f"A {rng.choice(_COLOURS)} {rng.choice(_OBJECTS)} {rng.choice(_STATES)}",
+        rng.choice([f"about {dist} meters away", f"{dist} m away", f"roughly {dist}m away", ""]),
+        rng.choice(_PLACES),
+    ]
+    text = " ".join(p for p in parts if p)
+    if rng.random() < 0.5:
+        text += rng.choice([", and it's", "; it is", " - it is", ": the object is"]) + " " + rng.choice(
+            ["moving at 2.5 m/s", "stationary", "\"slow\"", "going to turn", "30% occluded", "the 2nd one"])
+    text += rng.choice([".", ".", "!", "", " ."])
+    if rng.random() < 0.3:
+        text += " " + rng.choice(["It's the ego car's neighbour.", "Then it stops.", "(Partly hidden.)"])
+    return text
+
+
+def short_sentence(rng: random.Random, vocab: list[str], max_len: int = 12, min_len: int = 0) -> str:
+    return " ".join(rng.choice(vocab) for _ in range(rng.randint(min_len, max_len)))

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import caption, coco_meteor_scores, short_sentence
+from _metrics_helpers import caption, coco_meteor_scores, short_sentence
 
 from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.metrics.functional import (

@@ -8,9 +8,8 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from conftest import caption, coco_meteor_scores
+from _metrics_helpers import caption, caption_scene, coco_meteor_scores, shapely_iou
 from scipy.optimize import linear_sum_assignment
-from synthetic import caption_scene, shapely_iou
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 from mta_plugin.metrics import DenseCaptioning

@@ -13,8 +13,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from conftest import caption
-from synthetic import caption_scene, random_scene
+from _metrics_helpers import caption, caption_scene, random_scene
 
 from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
 from mta_plugin.metrics.functional import dense_captioning, nuscenes_detection
@@ -32,23 +31,24 @@ def _data():
     return [p for p, _ in det], [t for _, t in det], [p for p, _ in cap], [t for _, t in cap]
 
 
-def _worker(rank: int, world: int, port: int, out_dir: str, split: str) -> None:
+SPLITS = {"all-on-rank-0": (slice(0, 10), slice(0, 0)), "uneven": (slice(0, 6), slice(6, 10))}
+
+
+def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=world)
     try:
         det_p, det_t, cap_p, cap_t = _data()
-        if split == "all-on-rank-0":
-            chunk = slice(0, 10) if rank == 0 else slice(0, 0)
-        else:
-            chunk = slice(0, 6) if rank == 0 else slice(6, 10)
-        det, cap = NuScenesDetection(), DenseCaptioning(scorers=SCORERS)
-        if chunk.stop > chunk.start:
-            det.update(det_p[chunk], det_t[chunk])
-            cap.update(cap_p[chunk], cap_t[chunk])
-        result = {"det": det.compute(), "cap": cap.compute()}
-        with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as handle:
-            json.dump(result, handle)
+        for split, chunks in SPLITS.items():
+            chunk = chunks[rank]
+            det, cap = NuScenesDetection(), DenseCaptioning(scorers=SCORERS)
+            if chunk.stop > chunk.start:  # rank 1 of "all-on-rank-0" never calls update
+                det.update(det_p[chunk], det_t[chunk])
+                cap.update(cap_p[chunk], cap_t[chunk])
+            result = {"det": det.compute(), "cap": cap.compute()}
+            with open(os.path.join(out_dir, f"{split}-rank{rank}.json"), "w") as handle:
+                json.dump(result, handle)
     finally:
         dist.destroy_process_group()
 
@@ -59,18 +59,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("split", ["all-on-rank-0", "uneven"])
-def test_ddp_results_equal_one_process(tmp_path, split):
-    mp.spawn(_worker, args=(2, _free_port(), str(tmp_path), split), nprocs=2, join=True)
+def test_ddp_results_equal_one_process(tmp_path):
+    mp.spawn(_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     det_p, det_t, cap_p, cap_t = _data()
     expected = {"det": nuscenes_detection(det_p, det_t), "cap": dense_captioning(cap_p, cap_t, scorers=SCORERS)}
     assert expected["det"]["mAP"] > 0 and expected["cap"]["CIDEr@0.5"] > 0
-    for rank in range(2):
-        got = json.loads((tmp_path / f"rank{rank}.json").read_text())
+    for split, rank in ((split, rank) for split in SPLITS for rank in range(2)):
+        got = json.loads((tmp_path / f"{split}-rank{rank}.json").read_text())
         for group in ("det", "cap"):
             assert set(got[group]) == set(expected[group])
             for key, value in expected[group].items():
                 if math.isnan(value):
                     assert got[group][key] is None or math.isnan(got[group][key])
                 else:
-                    assert got[group][key] == pytest.approx(value, abs=1e-9), (group, key)
+                    assert got[group][key] == pytest.approx(value, abs=1e-9), (split, rank, group, key)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from synthetic import shapely_iou
+from _metrics_helpers import shapely_iou
 
 from mta_plugin.errors import ShapeError
 from mta_plugin.metrics.functional import box_iou_3d, box_iou_3d_pairwise, scale_iou

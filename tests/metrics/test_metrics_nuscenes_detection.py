@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from synthetic import random_scene
+from _metrics_helpers import random_scene
 
 from mta_plugin.boxes import DETECTION_CLASSES
 from mta_plugin.errors import DataFormatError, MTAConfigError

@@ -8,7 +8,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import caption, needs_java
+from _metrics_helpers import caption, needs_java
 
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional.tokenize import (
