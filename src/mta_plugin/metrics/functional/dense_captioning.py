@@ -148,6 +148,8 @@ def _paired_iou(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) ->
         return out
     all_p, all_g = torch.cat(pred_boxes), torch.cat(gt_boxes)
     rows_t, cols_t, owner_t = torch.cat(rows), torch.cat(cols), torch.cat(owner)
+    if len(rows_t) == 0:  # boxes exist but no pair is close enough to overlap
+        return out
     ious = torch.cat([box_iou_3d_pairwise(all_p[rows_t[i:i + 65536]], all_g[cols_t[i:i + 65536]])
                       for i in range(0, len(rows_t), 65536)]).numpy()
     p_start = np.cumsum([0] + [s[0] for s in shapes])
