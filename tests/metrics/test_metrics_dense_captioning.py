@@ -138,6 +138,9 @@ def test_empty_predictions_and_samples_without_ground_truth():
     empty = [{"boxes": torch.zeros(0, 9), "captions": []} for _ in preds]
     out = dense_captioning(empty, targets, scorers=NO_METEOR)
     assert all(v == 0.0 for v in out.values()) and len(out) == 12
+    far = torch.tensor([[90.0, 90, 0, 1, 1, 1, 0, 0, 0]])  # boxes in every sample, none overlapping
+    far_preds = [{"boxes": far, "captions": ["a car"]} for _ in preds]
+    assert all(v == 0.0 for v in dense_captioning(far_preds, targets, scorers=NO_METEOR).values())
     no_gt = [{"boxes": torch.zeros(0, 9), "captions": []} for _ in preds]
     assert all(v == 0.0 for v in dense_captioning(preds, no_gt, scorers=NO_METEOR).values())
     assert all(v == 0.0 for v in dense_captioning(preds, no_gt, scorers=NO_METEOR, mode="tod3cap_compat").values())
