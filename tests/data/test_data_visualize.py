@@ -13,7 +13,7 @@ from PIL import Image
 
 from mta_plugin.data import draw_bev
 from mta_plugin.data.visualize import CLASS_PLOT_COLOURS
-from mta_plugin.errors import ShapeError
+from mta_plugin.errors import MTAError, ShapeError
 
 GT = np.array(
     [
@@ -61,8 +61,25 @@ def test_mismatched_inputs() -> None:
     with pytest.raises(ShapeError, match="`gt_labels`"):
         draw_bev(GT, [0], ax=ax)
     with pytest.raises(ShapeError, match="`captions`"):
-        draw_bev(GT, [0, 1], captions=["one"], ax=ax)
+        draw_bev(GT, [0, 1], captions=["one", "two", "three"], ax=ax)
+    with pytest.raises(ShapeError, match="`pred_captions`"):
+        draw_bev(GT, [0, 1], GT, [0, 1], pred_captions=["one"], ax=ax)
     with pytest.raises(ShapeError, match="decoded boxes"):
         draw_bev(GT[:, :5], [0, 1], ax=ax)
-    with pytest.raises(ValueError, match="`path` or `ax`"):
+    with pytest.raises(MTAError, match="`path` or `ax`"):
         draw_bev(GT, [0, 1])
+
+
+def _texts(ax) -> list[str]:
+    return [t.get_text() for t in ax.texts] + [t.get_text() for t in ax.figure.texts]
+
+
+def test_captions_for_gt_and_predictions() -> None:
+    ax = Figure().add_subplot()
+    draw_bev(GT, [0, 1], GT[:1], [0], ["gt car", "gt truck"], ax=ax, pred_captions=["pred car"])
+    text = "\n".join(_texts(ax))
+    assert "1: gt car" in text and "2: gt truck" in text and "P1: pred car" in text
+    # A caption list that only fits the predictions is drawn for the predictions.
+    ax = Figure().add_subplot()
+    draw_bev(GT, [0, 1], GT[:1], [0], ["pred car"], ax=ax)
+    assert "P1: pred car" in "\n".join(_texts(ax))

@@ -17,7 +17,7 @@ import numpy as np
 from mta_plugin.boxes import DETECTION_CLASSES
 from mta_plugin.data._io import atomic_open
 from mta_plugin.data.geometry import box_corners
-from mta_plugin.errors import ShapeError
+from mta_plugin.errors import MTAError, ShapeError
 
 _PALETTE = (
     "#1f77b4",
@@ -103,6 +103,7 @@ def draw_bev(
     ax: Any = None,
     *,
     extent: float = 51.2,
+    pred_captions: Sequence[str] | None = None,
     max_captions: int = 3,
     title: str | None = None,
     dpi: int = 110,
@@ -114,12 +115,15 @@ def draw_bev(
         gt_labels: ``[n]`` indices into ``DETECTION_CLASSES``.
         pred_boxes: ``[m, >=7]`` predicted boxes, or ``None``.
         pred_labels: ``[m]`` predicted labels, or ``None``.
-        captions: Captions of the GT objects (same order); the ``max_captions`` nearest are
-            numbered on the plot and written under it.
+        captions: Captions of the GT boxes (same order). A list as long as the predicted
+            boxes instead (and not as long as the GT) is taken as ``pred_captions``. The
+            ``max_captions`` objects nearest the ego car are numbered and their captions
+            written under the plot.
         path: PNG file to write (atomically). Needed unless ``ax`` is given.
         ax: A matplotlib Axes to draw into (its figure is saved when ``path`` is given too).
         extent: Half-width of the square view, metres.
-        max_captions: How many captions to show.
+        pred_captions: Captions of the predicted boxes (numbered ``P1``, ``P2``, ...).
+        max_captions: How many captions to show per kind (GT, predicted).
         title: Axes title.
         dpi: Resolution of the saved PNG.
 
@@ -127,7 +131,8 @@ def draw_bev(
         The Axes drawn on.
 
     Raises:
-        ShapeError: If boxes and labels do not match.
+        ShapeError: If boxes, labels and captions do not match.
+        MTAError: If neither ``path`` nor ``ax`` is given.
 
     Example:
         >>> import tempfile, os
@@ -147,20 +152,21 @@ def draw_bev(
                 f"Expected `{name}_labels` to have one label per box ({len(boxes)}), "
                 f"got {len(labels)}"
             )
-    if captions is not None and len(captions) != len(gt):
-        raise ShapeError(
-            f"Expected `captions` to have one caption per GT box ({len(gt)}), got {len(captions)}"
-        )
+    gt_captions, pred_captions = _match_captions(captions, pred_captions, len(gt), len(pb))
     if ax is None and path is None:
-        raise ValueError("Expected `path` or `ax` to be given, got neither")
+        raise MTAError("Expected `path` or `ax` to be given, got neither")
+    own_figure = ax is None
     if ax is None:
         from matplotlib.figure import Figure
 
-        ax = Figure(figsize=(6.0, 7.0)).add_axes((0.12, 0.2, 0.84, 0.75))
+        ax = Figure(figsize=(6.0, 6.2)).add_axes((0.12, 0.1, 0.84, 0.85))
     _draw_boxes(ax, gt, gl, predicted=False)
     _draw_boxes(ax, pb, pl, predicted=True)
     _draw_ego(ax)
-    _annotate(ax, gt, captions, max_captions)
+    lines = _annotate(ax, gt, gt_captions, max_captions, "")
+    lines += _annotate(ax, pb, pred_captions, max_captions, "P")
+    if lines:
+        _caption_block(ax, lines, own_figure)
     _decorate(ax, np.concatenate([gl, pl]).astype(np.int64), extent, title)
     if path is not None:
         with atomic_open(Path(path), "wb") as handle:
@@ -168,22 +174,57 @@ def draw_bev(
     return ax
 
 
-def _annotate(ax: Any, gt: np.ndarray, captions: Sequence[str] | None, limit: int) -> None:
-    if not captions or limit <= 0 or not len(gt):
-        return
-    order = np.argsort(np.hypot(gt[:, 0], gt[:, 1]), kind="stable")[:limit]
+def _match_captions(
+    captions: Sequence[str] | None, pred_captions: Sequence[str] | None, n_gt: int, n_pred: int
+) -> tuple[Sequence[str] | None, Sequence[str] | None]:
+    """Which boxes the captions belong to: GT by default, predictions if only that fits."""
+    if captions is not None and len(captions) != n_gt:
+        if pred_captions is None and len(captions) == n_pred:
+            return None, captions
+        raise ShapeError(
+            f"Expected `captions` to have one caption per GT box ({n_gt}) or per predicted box "
+            f"({n_pred}), got {len(captions)}"
+        )
+    if pred_captions is not None and len(pred_captions) != n_pred:
+        raise ShapeError(
+            f"Expected `pred_captions` to have one caption per predicted box ({n_pred}), "
+            f"got {len(pred_captions)}"
+        )
+    return captions, pred_captions
+
+
+def _annotate(
+    ax: Any, boxes: np.ndarray, captions: Sequence[str] | None, limit: int, prefix: str
+) -> list[str]:
+    """Number the ``limit`` boxes nearest the ego car; return their caption lines."""
+    if not captions or limit <= 0 or not len(boxes):
+        return []
+    order = np.argsort(np.hypot(boxes[:, 0], boxes[:, 1]), kind="stable")[:limit]
     lines = []
     for number, i in enumerate(order, start=1):
         ax.annotate(
-            str(number),
-            (-gt[i, 1], gt[i, 0]),
+            f"{prefix}{number}",
+            (-boxes[i, 1], boxes[i, 0]),
             xytext=(4, 4),
             textcoords="offset points",
             fontsize=9,
             weight="bold",
         )
-        lines.append(textwrap.fill(f"{number}: {captions[i]}", width=80))
-    ax.figure.text(0.04, 0.015, "\n".join(lines), fontsize=8, va="bottom", ha="left")
+        lines.append(textwrap.fill(f"{prefix}{number}: {captions[i]}", width=80))
+    return lines
+
+
+def _caption_block(ax: Any, lines: list[str], own_figure: bool) -> None:
+    """Write caption lines under the plot; grow our own figure so they never overlap it."""
+    text = "\n".join(lines)
+    bottom = 0.015
+    if own_figure:
+        text_height = 0.15 * (text.count("\n") + 1) + 0.1  # inches at fontsize 8
+        height = 6.2 + text_height
+        ax.figure.set_size_inches(6.0, height)
+        ax.set_position((0.12, (text_height + 0.55) / height, 0.84, 5.35 / height))
+        bottom = 0.08 / height
+    ax.figure.text(0.04, bottom, text, fontsize=8, va="bottom", ha="left")
 
 
 def _decorate(ax: Any, labels: np.ndarray, extent: float, title: str | None) -> None:
