@@ -99,7 +99,8 @@ def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, ex
         path = directory / f"bev_{i:02d}.png"
         draw_bev(
             target["boxes"], target["labels"], pred["boxes"][keep], pred["labels"][keep],
-            captions=[c for c, k in zip(pred["captions"], keep.tolist()) if k] or None,
+            pred_captions=[c for c, k in zip(pred["captions"], keep.tolist()) if k] or None,
+            captions=list(target["captions"]) or None,
             path=path, extent=extent, title=f"sample {s['sample_token'][:8]}: GT solid, predicted dashed",
         )
         paths.append(path)

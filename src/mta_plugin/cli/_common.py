@@ -23,7 +23,7 @@ def output_dir(cfg: DictConfig) -> Path:
 
 
 def build_datamodule(cfg: DictConfig, stage: str = "fit") -> Any:
-    dm = instantiate(cfg.data)
+    dm = instantiate(cfg.data, _convert_="all")
     dm.prepare_data()
     dm.setup(stage)
     return dm
@@ -45,7 +45,7 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
 def build_model(cfg: DictConfig, dm: Any, out: Path) -> Any:
     tokenizer = prepare_tokenizer(cfg, dm, out)
     frequencies = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
-    return instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="partial")
+    return instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="all")
 
 
 def export_example(batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -1,0 +1,234 @@
+"""MTA's cost: training-step time and peak memory with MTA on vs off, and inference detached vs bare.
+
+One model, one batch, interleaved repetitions (off, on, on, off, ...), so drift of the machine hits
+both sides alike. "off" is the same model inside ``mta.detached()`` (no hooks, no heads), so the
+weights and the batch are identical; text embeddings are cached before timing, as in a real run
+with ``mta.text_cache_dir``.
+
+    python benchmarks/bench_mta_overhead.py                 # paper dimensions on CPU (slow: ~3 s/step)
+    python benchmarks/bench_mta_overhead.py --preset demo --reps 20
+    python benchmarks/bench_mta_overhead.py --device cuda   # peak memory from the CUDA allocator
+
+Paper dimensions (preset ``paper``): 900 queries, 6 decoder layers, 256-d, 50x50 BEV, 8 Q-Former
+blocks of 768 / 16 heads, 8 captioned objects per sample. Peak memory on CPU is the peak RSS of one
+child process per mode (the CPU allocator has no per-step peak counter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+import torch
+
+from mta_plugin import MTA, compare_to_bare
+from mta_plugin.reference import build_reference_stack
+from mta_plugin.reference.lit import probe_batch
+
+MTA_CONFIG = {
+    "bla": {"tap": {"module": "caption_head.visual_blocks.{layer_index}", "select": "[:, 0]"}, "layer": 4},
+    "dca": {
+        "cls_tap": {"module": "pts_bbox_head", "select": "['all_cls_scores'][-1]"},
+        "box_tap": {"module": "pts_bbox_head", "select": "['all_bbox_preds'][-1]"},
+        "caption_tap": {"module": "caption_head.llm", "select": ".logits"},
+    },
+    "text_encoder": {"kind": "hashing", "dim": 384},
+}
+
+CLASSES = ["car", "truck", "bus", "pedestrian", "barrier", "traffic cone", "bicycle", "trailer"]
+
+
+def make_batch(batch_size: int, objects: int, image_size: tuple[int, int], device: str) -> dict[str, Any]:
+    g = torch.Generator().manual_seed(0)
+    base = probe_batch("cpu", image_size)
+    batch = {k: v for k, v in base.items()}
+    batch["images"] = torch.rand(batch_size, 6, 3, image_size[1], image_size[0], generator=g)
+    batch["intrinsics"] = base["intrinsics"].expand(batch_size, 6, 3, 3).clone()
+    batch["cam2ego"] = base["cam2ego"].expand(batch_size, 6, 4, 4).clone()
+    boxes, labels, caps = [], [], []
+    for _ in range(batch_size):
+        xy = (torch.rand(objects, 2, generator=g) - 0.5) * 80
+        b = torch.cat([xy, torch.zeros(objects, 1), torch.rand(objects, 3, generator=g) * 3 + 0.5,
+                       torch.rand(objects, 1, generator=g) * 6 - 3, torch.zeros(objects, 2)], dim=1)
+        boxes.append(b)
+        labels.append(torch.randint(0, 10, (objects,), generator=g))
+        caps.append([f"a {CLASSES[i % 8]} about {int(x.norm())} meters away" for i, x in enumerate(xy)])
+    batch.update(gt_boxes=boxes, gt_labels=labels, gt_captions=caps,
+                 gt_attributes=[torch.full((objects,), -1) for _ in range(batch_size)],
+                 gt_num_pts=[torch.ones(objects, dtype=torch.long) for _ in range(batch_size)],
+                 sample_tokens=[f"s{i}" for i in range(batch_size)],
+                 scene_meta=[base["scene_meta"][0]] * batch_size)
+    return _to(batch, device)
+
+
+def _to(batch: dict[str, Any], device: str) -> dict[str, Any]:
+    def move(v: Any) -> Any:
+        if torch.is_tensor(v):
+            return v.to(device)
+        if isinstance(v, list):
+            return [move(x) for x in v]
+        return v
+
+    return {k: move(v) for k, v in batch.items()}
+
+
+def build(args: argparse.Namespace) -> tuple[torch.nn.Module, MTA, dict[str, Any]]:
+    torch.manual_seed(0)
+    batch = make_batch(args.batch_size, args.objects, tuple(args.image_size), args.device)
+    corpus = [c for caps in batch["gt_captions"] for c in caps]
+    model = build_reference_stack(args.preset, caption_corpus=corpus).to(args.device)
+    mta = MTA.attach(model, MTA_CONFIG, probe=lambda: model.forward_train(batch))
+    mta.text(corpus)  # warm the caption-embedding memo: BLA targets are cached in a real run
+    return model, mta, batch
+
+
+def train_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], opt: torch.optim.Optimizer,
+               with_mta: bool) -> None:
+    opt.zero_grad(set_to_none=True)
+    if with_mta:
+        with mta.step():
+            out = model.forward_train(batch)
+            t = out.caption_targets
+            loss = 10 * out.losses["loss_det"] + out.losses["loss_lm"] + mta.compute(
+                captions=t["captions"], query_index=t["query_index"], caption_mask=t["caption_mask"],
+                valid=t["valid"]).loss
+    else:
+        with mta.detached():
+            out = model.forward_train(batch)
+            loss = 10 * out.losses["loss_det"] + out.losses["loss_lm"]
+    loss.backward()
+    opt.step()
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_training(args: argparse.Namespace) -> dict[str, Any]:
+    model, mta, batch = build(args)
+    model.train()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+    for mode in (False, True):  # warm-up both paths
+        train_step(model, mta, batch, opt, mode)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    for rep in range(args.reps):
+        order = (False, True) if rep % 2 == 0 else (True, False)
+        for mode in order:
+            _sync(args.device)
+            t0 = time.perf_counter()
+            train_step(model, mta, batch, opt, mode)
+            _sync(args.device)
+            times[mode].append(time.perf_counter() - t0)
+    off, on = statistics.median(times[False]), statistics.median(times[True])
+    return {"train_step_s_off": off, "train_step_s_on": on, "train_ratio_on_off": on / off,
+            "train_step_s_off_all": times[False], "train_step_s_on_all": times[True]}
+
+
+def time_inference(args: argparse.Namespace) -> dict[str, Any]:
+    import copy
+
+    model, mta, batch = build(args)
+    with mta.detached():
+        bare = copy.deepcopy(model)
+    model.eval(), bare.eval()
+    inputs = (batch["images"][:1], batch["intrinsics"][:1], batch["cam2ego"][:1])
+    report = compare_to_bare(model, bare, inputs)
+    times: dict[str, list[float]] = {"bare": [], "detached": [], "attached_idle": []}
+
+    def run(name: str) -> None:
+        _sync(args.device)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            if name == "bare":
+                bare(*inputs)
+            elif name == "detached":
+                with mta.detached():
+                    model(*inputs)
+            else:
+                model(*inputs)  # hooks registered but not armed (validation-time cost)
+        _sync(args.device)
+        times[name].append(time.perf_counter() - t0)
+
+    for name in times:
+        run(name)
+    for rep in range(args.reps * 2):
+        names = list(times) if rep % 2 == 0 else list(reversed(times))
+        for name in names:
+            run(name)
+    med = {k: statistics.median(v[1:]) for k, v in times.items()}
+    return {"infer_s_bare": med["bare"], "infer_s_detached": med["detached"],
+            "infer_s_attached_idle": med["attached_idle"],
+            "infer_ratio_detached_bare": med["detached"] / med["bare"],
+            "infer_ratio_attached_idle_bare": med["attached_idle"] / med["bare"],
+            "export": report.as_dict()}
+
+
+def peak_memory(args: argparse.Namespace, with_mta: bool) -> float:
+    """Peak memory of training steps in one mode: CUDA allocator peak, or a child process's peak RSS (MiB)."""
+    if args.device.startswith("cuda"):
+        model, mta, batch = build(args)
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+        train_step(model, mta, batch, opt, with_mta)
+        torch.cuda.reset_peak_memory_stats()
+        for _ in range(2):
+            train_step(model, mta, batch, opt, with_mta)
+        return torch.cuda.max_memory_allocated() / 2**20
+    cmd = [sys.executable, __file__, "--child-mode", "on" if with_mta else "off", *sys.argv[1:]]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return float(json.loads(out.strip().splitlines()[-1])["peak_rss_mib"])
+
+
+def child(args: argparse.Namespace) -> None:
+    torch.set_num_threads(args.threads)
+    model, mta, batch = build(args)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+    for _ in range(3):
+        train_step(model, mta, batch, opt, args.child_mode == "on")
+    print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="paper", choices=["demo", "paper"])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--objects", type=int, default=20, help="GT objects per sample (8 are captioned)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=[320, 180], metavar=("W", "H"))
+    parser.add_argument("--reps", type=int, default=6)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--child-mode", choices=["on", "off"], default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    args = parser.parse_args()
+    if args.child_mode:
+        return child(args)
+    torch.set_num_threads(args.threads)
+    result: dict[str, Any] = {"preset": args.preset, "device": args.device, "batch_size": args.batch_size,
+                              "image_size": args.image_size, "reps": args.reps, "threads": args.threads,
+                              "torch": torch.__version__}
+    result.update(time_training(args))
+    result.update(time_inference(args))
+    mem_off, mem_on = peak_memory(args, False), peak_memory(args, True)
+    result.update(peak_mem_mib_off=mem_off, peak_mem_mib_on=mem_on, peak_mem_ratio_on_off=mem_on / mem_off)
+    print(f"training step  off {result['train_step_s_off']*1e3:9.1f} ms   on {result['train_step_s_on']*1e3:9.1f} ms"
+          f"   ratio on/off {result['train_ratio_on_off']:.3f}")
+    print(f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off {mem_on / mem_off:.3f}")
+    print(f"inference      bare {result['infer_s_bare']*1e3:8.1f} ms   detached {result['infer_s_detached']*1e3:8.1f} ms"
+          f"   ratio {result['infer_ratio_detached_bare']:.3f}   (attached, idle hooks: "
+          f"{result['infer_ratio_attached_idle_bare']:.3f})")
+    print(f"export         graph identical {result['export']['graph_identical']}, outputs bitwise equal "
+          f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
+          f"{result['export']['bare_num_parameters']:,}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

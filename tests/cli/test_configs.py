@@ -1,0 +1,89 @@
+"""Every packaged config composes; overrides reach the objects; the demo and baseline differ only by MTA."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+from hydra.utils import instantiate
+from omegaconf import OmegaConf, open_dict
+
+from mta_plugin.config import MTAConfig
+
+CONF = Path(__file__).resolve().parents[2] / "src" / "mta_plugin" / "conf"
+EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+MTA_FILES = sorted(p.stem for p in (CONF / "mta").glob("*.yaml"))
+
+
+def _compose(overrides: list[str], name: str = "train"):
+    with initialize_config_module("mta_plugin.conf", version_base="1.3"):
+        cfg = compose(name, overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.output_dir = "/tmp/unused"
+        del cfg["hydra"]
+    return cfg
+
+
+def test_there_are_configs():
+    assert {"demo", "baseline", "tod3cap", "ablation_layer"} <= set(EXPERIMENTS)
+    assert {"default", "disabled", "bla_only", "dca_only", "bla_cosine", "bla_clip", "dca_mse", "dca_cosine"} <= set(
+        MTA_FILES
+    )
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes_and_its_mta_block_validates(experiment):
+    cfg = _compose([f"experiment={experiment}"])
+    OmegaConf.resolve(cfg)
+    mta = MTAConfig.from_dict(cfg.mta)
+    assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
+    if experiment == "baseline":
+        assert not mta.enabled
+    if experiment == "tod3cap":
+        assert cfg.trainer.max_epochs == 10 and cfg.optimizer.lr == 2e-4
+        assert (cfg.loss_weights.det, cfg.loss_weights.lm, mta.bla.weight, mta.dca.weight) == (10.0, 1.0, 1.0, 0.01)
+        assert cfg.model.stack.preset == "paper"
+
+
+@pytest.mark.parametrize("name", MTA_FILES)
+def test_every_mta_group_file_validates(name):
+    cfg = _compose([f"mta={name}"])
+    MTAConfig.from_dict(cfg.mta)
+
+
+def test_demo_and_baseline_differ_only_by_mta():
+    demo = OmegaConf.to_container(_compose(["experiment=demo"]), resolve=True)
+    base = OmegaConf.to_container(_compose(["experiment=baseline"]), resolve=True)
+    assert demo["mta"]["enabled"] and not base["mta"]["enabled"]
+    demo.pop("mta"), base.pop("mta")
+    demo.pop("task_name"), base.pop("task_name")
+    assert demo == base
+
+
+def test_overrides_reach_the_config():
+    cfg = _compose(["mta.bla.layer=1", "mta.dca.weight=0.05", "mta.bla.objective=cosine"])
+    mta = MTAConfig.from_dict(cfg.mta)
+    assert mta.bla.tap_spec().module == "stack.caption_head.visual_blocks.0"
+    assert mta.dca.weight == 0.05 and mta.bla.objective == "cosine"
+
+
+def test_ablation_sweeps_are_declared():
+    with initialize_config_module("mta_plugin.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=ablation_layer"], return_hydra_config=True)
+    assert str(cfg.hydra.sweeper.params["mta.bla.layer"]) == "1,4,8"
+
+
+@pytest.mark.parametrize("group", ["logger", "data", "trainer"])
+def test_group_files_instantiate(group, tmp_path):
+    for path in sorted((CONF / group).glob("*.yaml")):
+        if group == "trainer" and path.stem != "cpu":  # gpu / ddp need their hardware; composed above
+            assert _compose([f"trainer={path.stem}"]).trainer._target_ == "lightning.pytorch.Trainer"
+            continue
+        cfg = _compose([f"{group}={path.stem}"])
+        with open_dict(cfg):
+            cfg.paths.output_dir = str(tmp_path)
+            if group == "data":
+                cfg.data.data_root = str(tmp_path / "data")
+        obj = instantiate(cfg[group])
+        assert obj is not None, path
