@@ -34,10 +34,10 @@ from mta_plugin.metrics.reference import coco_caption_scores  # noqa: E402
 VOCAB = "a the car truck red blue is parked moving left right of ego near bus".split()
 
 
-def _corpus(seed: int, n: int, min_len: int = 0):
+def _corpus(seed: int, n: int, min_len: int = 0, max_len: int = 12):
     rng = random.Random(seed)
-    preds = [short_sentence(rng, VOCAB, min_len=min_len) for _ in range(n)]
-    targets = [[short_sentence(rng, VOCAB, min_len=min_len) for _ in range(rng.randint(1, 4))] for _ in range(n)]
+    preds = [short_sentence(rng, VOCAB, max_len, min_len) for _ in range(n)]
+    targets = [[short_sentence(rng, VOCAB, max_len, min_len) for _ in range(rng.randint(1, 4))] for _ in range(n)]
     return preds, targets
 
 
@@ -48,8 +48,9 @@ def _edge_corpus():
     return preds, targets
 
 
-@pytest.mark.parametrize("corpus", [_corpus(0, 300), _corpus(1, 50, min_len=1), _edge_corpus()],
-                         ids=["random", "random-nonempty", "edge-cases"])
+@pytest.mark.parametrize("corpus", [_corpus(0, 300), _corpus(1, 50, min_len=1), _corpus(2, 40, 50, 90),
+                                    _edge_corpus()],
+                         ids=["random", "random-nonempty", "long-captions", "edge-cases"])
 def test_scores_equal_pycocoevalcap(corpus):
     preds, targets = corpus
     ref = coco_caption_scores(preds, targets)

@@ -26,25 +26,22 @@ def _bleu_statistics(corpus: CorpusNgrams, n_gram: int) -> tuple[np.ndarray, ...
     items = corpus.num_items
     testlen = corpus.lengths[corpus.hyp_sentence]
     guess = np.maximum(0, testlen[:, None] - np.arange(n_gram)[None, :])
-    ref_keys, ref_max, _ = corpus.ref_item_ngrams()
-    owner, entry = corpus.expand(corpus.hyp_sentence)
-    order = corpus.entry_order[entry]
-    keep = order <= n_gram
-    owner, entry, order = owner[keep], entry[keep], order[keep]
-    keys = owner * corpus.num_ngrams + corpus.entry_ngram[entry]
-    pos = np.minimum(np.searchsorted(ref_keys, keys), max(len(ref_keys) - 1, 0))
-    found = ref_keys[pos] == keys if len(ref_keys) else np.zeros(len(keys), dtype=bool)
-    clipped = np.where(found, np.minimum(corpus.entry_count[entry], ref_max[pos] if len(ref_max) else 0), 0)
-    correct = np.bincount(owner * n_gram + order - 1, weights=clipped, minlength=items * n_gram)
-    correct = correct.reshape(items, n_gram)
+    table = corpus.refset_table()
+    correct = np.zeros(items * n_gram)
+    for item, entry, pos, found in corpus.hyp_matches():
+        order = corpus.ngram_order[corpus.entry_ngram[entry]]
+        keep = found & (order <= n_gram)
+        clipped = np.minimum(corpus.entry_count[entry[keep]], table.max_count[pos[keep]])
+        correct += np.bincount(item[keep] * n_gram + order[keep] - 1, weights=clipped, minlength=items * n_gram)
     # closest reference length, ties to the shorter one: min over (|l - t|, l)
-    ref_len = corpus.lengths[corpus.ref_sentence]
-    gap = np.abs(ref_len - testlen[corpus.ref_item])
-    best = np.lexsort((ref_len, gap, corpus.ref_item))
+    ref_item, _, ref_sentence = corpus.item_refs()
+    ref_len = corpus.lengths[ref_sentence]
+    gap = np.abs(ref_len - testlen[ref_item])
+    best = np.lexsort((ref_len, gap, ref_item))
     first = np.ones(len(best), dtype=bool)
-    first[1:] = corpus.ref_item[best][1:] != corpus.ref_item[best][:-1]
+    first[1:] = ref_item[best][1:] != ref_item[best][:-1]
     reflen = ref_len[best[first]]
-    return correct, guess.astype(np.float64), testlen, reflen
+    return correct.reshape(items, n_gram), guess.astype(np.float64), testlen, reflen
 
 
 def _bleu_from_counts(correct, guess, testlen, reflen, n_gram: int) -> np.ndarray:

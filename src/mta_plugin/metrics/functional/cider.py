@@ -16,53 +16,53 @@ import torch
 
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._inputs import caption_inputs
-from mta_plugin.metrics.functional._ngrams import CorpusNgrams, corpus_ngrams
+from mta_plugin.metrics.functional._ngrams import CorpusNgrams, _expand, corpus_ngrams
 
 
-def _tfidf(corpus: CorpusNgrams) -> tuple[np.ndarray, np.ndarray]:
-    """TF-IDF value of every entry and the L2 norm per (distinct sentence, order)."""
-    keys, _, _ = corpus.ref_item_ngrams()
-    document_frequency = np.bincount(keys % corpus.num_ngrams, minlength=corpus.num_ngrams)
+def _tfidf(corpus: CorpusNgrams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per n-gram weight, TF-IDF value of every entry, L2 norm per (distinct sentence, order)."""
     ref_len = np.log(float(corpus.num_items)) if corpus.num_items else 0.0
-    weight = ref_len - np.log(np.maximum(1.0, document_frequency.astype(np.float64)))
+    weight = ref_len - np.log(np.maximum(1.0, corpus.document_frequency()))
     values = corpus.entry_count.astype(np.float64) * weight[corpus.entry_ngram]
     sentences = len(corpus.lengths)
     entry_sentence = np.repeat(np.arange(sentences), np.diff(corpus.entry_offsets))
     sq = np.bincount(entry_sentence * corpus.max_n + corpus.entry_order - 1,
                      weights=values**2, minlength=sentences * corpus.max_n)
-    return values, np.sqrt(sq).reshape(sentences, corpus.max_n)
+    return weight, values, np.sqrt(sq).reshape(sentences, corpus.max_n)
 
 
 def sentence_cider_array(corpus: CorpusNgrams, sigma: float = 6.0) -> np.ndarray:
     """Per-sample CIDEr-D, ``[I]`` (pycocoevalcap's second return value)."""
-    n = corpus.max_n
-    values, norms = _tfidf(corpus)
-    owner, entry = corpus.expand(corpus.hyp_sentence)
-    hyp_keys = owner * corpus.num_ngrams + corpus.entry_ngram[entry]  # sorted: items, then ids
-    hyp_values = values[entry]
-    ref_owner, ref_entry = corpus.expand(corpus.ref_sentence)
-    item = corpus.ref_item[ref_owner]
-    keys = item * corpus.num_ngrams + corpus.entry_ngram[ref_entry]
-    if len(hyp_keys):
-        pos = np.minimum(np.searchsorted(hyp_keys, keys), len(hyp_keys) - 1)
-        found = hyp_keys[pos] == keys
-        vh = np.where(found, hyp_values[pos], 0.0)
-    else:
-        vh = np.zeros(len(keys))
-    vr = values[ref_entry]
-    refs = len(corpus.ref_sentence)
-    val = np.bincount(ref_owner * n + corpus.entry_order[ref_entry] - 1,
-                      weights=np.minimum(vh, vr) * vr, minlength=refs * n).reshape(refs, n)
-    norm_h = norms[corpus.hyp_sentence[corpus.ref_item]]
-    norm_r = norms[corpus.ref_sentence]
+    n, items = corpus.max_n, corpus.num_items
+    weight, values, norms = _tfidf(corpus)
+    table = corpus.refset_table()
+    refs_per_set = np.diff(corpus.refset_offsets)
+    width = int(refs_per_set.max()) if len(refs_per_set) else 1
+    val = np.zeros(items * width * n)
+    for item, entry, pos, found in corpus.hyp_matches():
+        entry, pos, item = entry[found], pos[found], item[found]
+        k, row = _expand(table.row_start[pos], table.row_start[pos + 1])
+        gid = corpus.entry_ngram[entry[k]]
+        vh = values[entry[k]]
+        vr = table.row_count[row] * weight[gid]
+        index = (item[k] * width + table.row_ref[row]) * n + corpus.ngram_order[gid] - 1
+        val += np.bincount(index, weights=np.minimum(vh, vr) * vr, minlength=len(val))
+    val = val.reshape(items, width, n)
+    # norms and length penalty of every (item, reference) pair
+    ref_item, ref_pos, ref_sentence = corpus.item_refs()
+    norm_h = norms[corpus.hyp_sentence[ref_item]]
+    norm_r = norms[ref_sentence]
+    pair_val = val[ref_item, ref_pos]
     both = (norm_h != 0) & (norm_r != 0)
-    val = np.where(both, val / np.where(both, norm_h * norm_r, 1.0), val)
+    pair_val = np.where(both, pair_val / np.where(both, norm_h * norm_r, 1.0), pair_val)
     bigrams = np.maximum(corpus.lengths - 1, 0).astype(np.float64)
-    delta = bigrams[corpus.hyp_sentence[corpus.ref_item]] - bigrams[corpus.ref_sentence]
-    val = val * (np.e ** (-(delta**2) / (2 * sigma**2)))[:, None]
-    per_item = np.zeros((corpus.num_items, n))
-    np.add.at(per_item, corpus.ref_item, val)
-    num_refs = np.bincount(corpus.ref_item, minlength=corpus.num_items)
+    delta = bigrams[corpus.hyp_sentence[ref_item]] - bigrams[ref_sentence]
+    pair_val = pair_val * (np.e ** (-(delta**2) / (2 * sigma**2)))[:, None]
+    per_item = np.zeros((items, n))
+    for j in range(width):  # add references in their order, as pycocoevalcap's `score +=`
+        sel = ref_pos == j
+        per_item[ref_item[sel]] += pair_val[sel]
+    num_refs = refs_per_set[corpus.item_refset] if items else np.zeros(0)
     return per_item.mean(axis=1) / np.maximum(num_refs, 1) * 10.0
 
 

@@ -2,8 +2,9 @@
 
 Tokens are ``str.split(" ")`` as in pycocoevalcap (an empty caption is one empty token).
 The longest common subsequence uses the bit-parallel recurrence of Allison and Dix
-(1986) on Python integers: one pass over the hypothesis per reference, instead of the
-O(n * m) table of pycocoevalcap, with the same integer result.
+(1986): one pass over the hypothesis per reference instead of pycocoevalcap's O(n * m)
+table, with the same integer result, run on uint64 lanes for all pairs at once
+(references up to 63 tokens) and on Python integers for longer references.
 """
 
 from __future__ import annotations
@@ -48,28 +49,82 @@ def lcs_length(a: list[str], masks_b: dict[str, int]) -> int:
     return row.bit_count()
 
 
+def _popcount(values: np.ndarray) -> np.ndarray:
+    if hasattr(np, "bitwise_count"):
+        return np.bitwise_count(values).astype(np.int64)
+    return np.array([int(v).bit_count() for v in values.tolist()], dtype=np.int64)
+
+
+def _csr_tokens(sentences: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Token ids (from 1) of ``s.split(" ")`` for every sentence, as (ids, offsets)."""
+    lengths = np.fromiter((s.count(" ") + 1 for s in sentences), dtype=np.int64, count=len(sentences))
+    words = " ".join(sentences).split(" ")  # == the concatenation of every s.split(" ")
+    vocab = {w: i for i, w in enumerate(dict.fromkeys(words), start=1)}
+    ids = np.fromiter(map(vocab.__getitem__, words), dtype=np.int64, count=len(words))
+    return ids, np.r_[0, np.cumsum(lengths)]
+
+
+def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, pair_ref: np.ndarray,
+                    chunk: int = 1 << 16) -> np.ndarray:
+    """LCS of many (hypothesis, reference of <= 63 tokens) pairs: the recurrence on uint64 lanes."""
+    lengths = np.diff(offsets)
+    refs = np.unique(pair_ref)
+    owner = np.repeat(refs, lengths[refs])
+    first = np.repeat(offsets[refs], lengths[refs])
+    position = np.arange(len(owner)) - np.repeat(np.cumsum(lengths[refs]) - lengths[refs], lengths[refs])
+    vocab = int(ids.max()) + 1 if len(ids) else 1
+    packed = np.sort((owner * vocab + ids[first + position]) * 64 + position)
+    keys, bits = packed >> 6, np.left_shift(np.uint64(1), (packed & 63).astype(np.uint64))
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    table_keys = keys[starts]
+    table_masks = np.bitwise_or.reduceat(bits, starts) if len(keys) else bits
+    out = np.zeros(len(pair_hyp), dtype=np.int64)
+    one = np.uint64(1)
+    for start in range(0, len(pair_hyp), chunk):
+        h, r = pair_hyp[start:start + chunk], pair_ref[start:start + chunk]
+        width = int(lengths[h].max()) if len(h) else 0
+        rows = np.repeat(np.arange(len(h)), lengths[h])
+        cols = np.arange(len(rows)) - np.repeat(np.cumsum(lengths[h]) - lengths[h], lengths[h])
+        query = np.full((len(h), width), -1, dtype=np.int64)  # -1: padding, never in the table
+        query[rows, cols] = r[rows] * vocab + ids[offsets[h][rows] + cols]
+        pos = np.minimum(np.searchsorted(table_keys, query), len(table_keys) - 1)
+        masks = np.where(table_keys[pos] == query, table_masks[pos], np.uint64(0))
+        lanes = np.zeros(len(h), dtype=np.uint64)
+        for t in range(width):
+            x = lanes | masks[:, t]
+            lanes = x & ((x - ((lanes << one) | one)) ^ x)
+        out[start:start + len(h)] = _popcount(lanes)
+    return out
+
+
 def sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float = 1.2) -> np.ndarray:
     """Per-sample ROUGE-L on tokenized captions, ``[N]``."""
-    mask_cache: dict[str, tuple[dict[str, int], int]] = {}
-    pair_cache: dict[tuple[str, str], int] = {}
-    beta2 = beta**2
+    index: dict[str, int] = {}
+    hyp_id = np.fromiter((index.setdefault(h, len(index)) for h in hyps), dtype=np.int64, count=len(hyps))
+    counts = np.fromiter(map(len, refs), dtype=np.int64, count=len(refs))
+    pair_item = np.repeat(np.arange(len(refs), dtype=np.int64), counts)
+    pair_ref = np.fromiter((index.setdefault(r, len(index)) for rs in refs for r in rs), dtype=np.int64,
+                           count=int(counts.sum()))
+    distinct = list(index)
+    ids, offsets = _csr_tokens(distinct)
+    lengths = np.diff(offsets)
+    pair_hyp = hyp_id[pair_item]
+    lcs = np.zeros(len(pair_item), dtype=np.int64)
+    short = lengths[pair_ref] <= 63
+    if short.any():
+        lcs[short] = _lcs_vectorised(ids, offsets, pair_hyp[short], pair_ref[short])
+    for k in np.flatnonzero(~short).tolist():  # long references: Python integers as bit vectors
+        lcs[k] = lcs_length(distinct[pair_hyp[k]].split(" "), _match_masks(distinct[pair_ref[k]].split(" ")))
+    prec = lcs / lengths[pair_hyp].astype(np.float64)
+    rec = lcs / lengths[pair_ref].astype(np.float64)
     scores = np.zeros(len(hyps), dtype=np.float64)
-    for i, (hyp, ref_list) in enumerate(zip(hyps, refs)):
-        token_c = hyp.split(" ")
-        prec_max = rec_max = 0.0
-        for ref in ref_list:
-            cached = mask_cache.get(ref)
-            if cached is None:
-                tokens_r = ref.split(" ")
-                cached = mask_cache[ref] = (_match_masks(tokens_r), len(tokens_r))
-            key = (hyp, ref)
-            lcs = pair_cache.get(key)
-            if lcs is None:
-                lcs = pair_cache[key] = lcs_length(token_c, cached[0])
-            prec_max = max(prec_max, lcs / float(len(token_c)))
-            rec_max = max(rec_max, lcs / float(cached[1]))
-        if prec_max != 0 and rec_max != 0:
-            scores[i] = ((1 + beta2) * prec_max * rec_max) / float(rec_max + beta2 * prec_max)
+    if len(pair_item):
+        first = np.r_[0, np.cumsum(counts)[:-1]]
+        prec_max = np.maximum.reduceat(prec, first)
+        rec_max = np.maximum.reduceat(rec, first)
+        ok = (prec_max != 0) & (rec_max != 0)
+        beta2 = beta**2
+        scores[ok] = ((1 + beta2) * prec_max[ok] * rec_max[ok]) / (rec_max[ok] + beta2 * prec_max[ok])
     return scores
 
 
