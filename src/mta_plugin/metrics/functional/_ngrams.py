@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts, sorted_unique
+
 _ORDER_SHIFT = 58  # large vocabularies: the n-gram order lives in the top bits of the key
 
 
@@ -89,12 +91,12 @@ class CorpusNgrams:
             ``(owner, entry)``: for every entry of every listed sentence, the position in
             ``sentences`` it belongs to and its entry index.
         """
-        return _expand(self.entry_offsets[sentences], self.entry_offsets[sentences + 1])
+        return expand_ranges(self.entry_offsets[sentences], self.entry_offsets[sentences + 1])
 
     def item_refs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per (item, reference): ``(item, position in its set, distinct-sentence index)``."""
         starts = self.refset_offsets[self.item_refset]
-        item, row = _expand(starts, self.refset_offsets[self.item_refset + 1])
+        item, row = expand_ranges(starts, self.refset_offsets[self.item_refset + 1])
         return item, row - starts[item], self.refset_sentences[row]
 
     def refset_table(self) -> RefsetTable:
@@ -111,7 +113,7 @@ class CorpusNgrams:
         refs_per_set = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
         order = np.argsort(keys * refs_per_set + position[owner])
         keys, row_ref, row_count = keys[order], position[owner][order], self.entry_count[entry][order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+        starts = run_starts(keys)
         max_count = np.maximum.reduceat(row_count, starts) if len(keys) else np.zeros(0, np.int64)
         return RefsetTable(keys[starts], np.r_[starts, len(keys)], max_count, row_ref, row_count)
 
@@ -138,20 +140,6 @@ class CorpusNgrams:
             pos = np.minimum(np.searchsorted(table.keys, keys), max(len(table.keys) - 1, 0))
             found = table.keys[pos] == keys if len(table.keys) else np.zeros(len(keys), dtype=bool)
             yield item, entry, pos, found
-
-
-def sorted_unique(values: np.ndarray) -> np.ndarray:
-    """``np.unique`` by one sort (numpy 2's ``np.unique`` is several times slower on int64 keys)."""
-    ordered = np.sort(values)
-    return ordered[np.r_[True, ordered[1:] != ordered[:-1]]] if len(ordered) else ordered
-
-
-def _expand(starts: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All ``(k, i)`` with ``starts[k] <= i < stops[k]``, ``k`` ascending."""
-    sizes = stops - starts
-    owner = np.repeat(np.arange(len(starts), dtype=np.int64), sizes)
-    first = np.cumsum(sizes) - sizes
-    return owner, np.arange(int(sizes.sum()), dtype=np.int64) - np.repeat(first - starts, sizes)
 
 
 def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -223,7 +211,7 @@ def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int
     uniq = sorted_unique(keys)
     num = max(len(uniq), 1)
     pairs = np.sort(sentence * num + np.searchsorted(uniq, keys))
-    starts = np.flatnonzero(np.r_[True, pairs[1:] != pairs[:-1]]) if len(pairs) else np.zeros(0, np.int64)
+    starts = run_starts(pairs)
     distinct = pairs[starts]
     counts = np.diff(np.r_[starts, len(pairs)])
     offsets = np.zeros(len(index) + 1, dtype=np.int64)

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 
 from mta_plugin.errors import MTAConfigError
+from mta_plugin.metrics.functional._arrays import expand_ranges
 from mta_plugin.metrics.functional._inputs import caption_inputs
-from mta_plugin.metrics.functional._ngrams import CorpusNgrams, _expand, corpus_ngrams
+from mta_plugin.metrics.functional._ngrams import CorpusNgrams, corpus_ngrams
 
 
 def _tfidf(corpus: CorpusNgrams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,7 +42,7 @@ def sentence_cider_array(corpus: CorpusNgrams, sigma: float = 6.0) -> np.ndarray
     val = np.zeros(items * width * n)
     for item, entry, pos, found in corpus.hyp_matches():
         entry, pos, item = entry[found], pos[found], item[found]
-        k, row = _expand(table.row_start[pos], table.row_start[pos + 1])
+        k, row = expand_ranges(table.row_start[pos], table.row_start[pos + 1])
         gid = corpus.entry_ngram[entry[k]]
         vh = values[entry[k]]
         vr = table.row_count[row] * weight[gid]

@@ -32,6 +32,7 @@ import torch
 
 from mta_plugin.boxes import ATTRIBUTES, CLASS_RANGES, DETECTION_CLASSES
 from mta_plugin.errors import DataFormatError, MTAConfigError
+from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 """True-positive error names, in the devkit's order."""
@@ -207,7 +208,7 @@ def greedy_match(pred: DetectionBoxes, gt: DetectionBoxes, dist_ths: Sequence[fl
     for t, th in enumerate(dist_ths):
         keep = pairs_d < th
         p, g, d = pairs_p[keep], pairs_g[keep], pairs_d[keep]
-        active = np.unique(p)
+        active = sorted_unique(p)
         if len(active) == 0:
             continue
         # rank of each active prediction among the active ones of its group
@@ -227,7 +228,8 @@ def greedy_match(pred: DetectionBoxes, gt: DetectionBoxes, dist_ths: Sequence[fl
             seg_p, seg_g = seg_p[free], seg_g[free]
             if len(seg_p) == 0:
                 continue
-            winners, first_idx = np.unique(seg_p, return_index=True)
+            first_idx = run_starts(seg_p)  # segment sorted by prediction, then distance
+            winners = seg_p[first_idx]
             matched[t, winners] = seg_g[first_idx]
             taken[seg_g[first_idx]] = True
     return matched

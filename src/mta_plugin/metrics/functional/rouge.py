@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from mta_plugin.errors import MTAConfigError
+from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 from mta_plugin.metrics.functional._inputs import caption_inputs
 
 
@@ -68,14 +69,14 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
                     chunk: int = 1 << 16) -> np.ndarray:
     """LCS of many (hypothesis, reference of <= 63 tokens) pairs: the recurrence on uint64 lanes."""
     lengths = np.diff(offsets)
-    refs = np.unique(pair_ref)
+    refs = sorted_unique(pair_ref)
     owner = np.repeat(refs, lengths[refs])
     first = np.repeat(offsets[refs], lengths[refs])
     position = np.arange(len(owner)) - np.repeat(np.cumsum(lengths[refs]) - lengths[refs], lengths[refs])
     vocab = int(ids.max()) + 1 if len(ids) else 1
     packed = np.sort((owner * vocab + ids[first + position]) * 64 + position)
     keys, bits = packed >> 6, np.left_shift(np.uint64(1), (packed & 63).astype(np.uint64))
-    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    starts = run_starts(keys)
     table_keys = keys[starts]
     table_masks = np.bitwise_or.reduceat(bits, starts) if len(keys) else bits
     out = np.zeros(len(pair_hyp), dtype=np.int64)
