@@ -54,16 +54,28 @@ def make_batch(batch_size: int, objects: int, image_size: tuple[int, int], devic
     boxes, labels, caps = [], [], []
     for _ in range(batch_size):
         xy = (torch.rand(objects, 2, generator=g) - 0.5) * 80
-        b = torch.cat([xy, torch.zeros(objects, 1), torch.rand(objects, 3, generator=g) * 3 + 0.5,
-                       torch.rand(objects, 1, generator=g) * 6 - 3, torch.zeros(objects, 2)], dim=1)
+        b = torch.cat(
+            [
+                xy,
+                torch.zeros(objects, 1),
+                torch.rand(objects, 3, generator=g) * 3 + 0.5,
+                torch.rand(objects, 1, generator=g) * 6 - 3,
+                torch.zeros(objects, 2),
+            ],
+            dim=1,
+        )
         boxes.append(b)
         labels.append(torch.randint(0, 10, (objects,), generator=g))
         caps.append([f"a {CLASSES[i % 8]} about {int(x.norm())} meters away" for i, x in enumerate(xy)])
-    batch.update(gt_boxes=boxes, gt_labels=labels, gt_captions=caps,
-                 gt_attributes=[torch.full((objects,), -1) for _ in range(batch_size)],
-                 gt_num_pts=[torch.ones(objects, dtype=torch.long) for _ in range(batch_size)],
-                 sample_tokens=[f"s{i}" for i in range(batch_size)],
-                 scene_meta=[base["scene_meta"][0]] * batch_size)
+    batch.update(
+        gt_boxes=boxes,
+        gt_labels=labels,
+        gt_captions=caps,
+        gt_attributes=[torch.full((objects,), -1) for _ in range(batch_size)],
+        gt_num_pts=[torch.ones(objects, dtype=torch.long) for _ in range(batch_size)],
+        sample_tokens=[f"s{i}" for i in range(batch_size)],
+        scene_meta=[base["scene_meta"][0]] * batch_size,
+    )
     return _to(batch, device)
 
 
@@ -88,16 +100,24 @@ def build(args: argparse.Namespace) -> tuple[torch.nn.Module, MTA, dict[str, Any
     return model, mta, batch
 
 
-def train_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], opt: torch.optim.Optimizer,
-               with_mta: bool) -> None:
+def train_step(
+    model: torch.nn.Module, mta: MTA, batch: dict[str, Any], opt: torch.optim.Optimizer, with_mta: bool
+) -> None:
     opt.zero_grad(set_to_none=True)
     if with_mta:
         with mta.step():
             out = model.forward_train(batch)
             t = out.caption_targets
-            loss = 10 * out.losses["loss_det"] + out.losses["loss_lm"] + mta.compute(
-                captions=t["captions"], query_index=t["query_index"], caption_mask=t["caption_mask"],
-                valid=t["valid"]).loss
+            loss = (
+                10 * out.losses["loss_det"]
+                + out.losses["loss_lm"]
+                + mta.compute(
+                    captions=t["captions"],
+                    query_index=t["query_index"],
+                    caption_mask=t["caption_mask"],
+                    valid=t["valid"],
+                ).loss
+            )
     else:
         with mta.detached():
             out = model.forward_train(batch)
@@ -127,8 +147,13 @@ def time_training(args: argparse.Namespace) -> dict[str, Any]:
             _sync(args.device)
             times[mode].append(time.perf_counter() - t0)
     off, on = statistics.median(times[False]), statistics.median(times[True])
-    return {"train_step_s_off": off, "train_step_s_on": on, "train_ratio_on_off": on / off,
-            "train_step_s_off_all": times[False], "train_step_s_on_all": times[True]}
+    return {
+        "train_step_s_off": off,
+        "train_step_s_on": on,
+        "train_ratio_on_off": on / off,
+        "train_step_s_off_all": times[False],
+        "train_step_s_on_all": times[True],
+    }
 
 
 def time_inference(args: argparse.Namespace) -> dict[str, Any]:
@@ -163,11 +188,14 @@ def time_inference(args: argparse.Namespace) -> dict[str, Any]:
         for name in names:
             run(name)
     med = {k: statistics.median(v[1:]) for k, v in times.items()}
-    return {"infer_s_bare": med["bare"], "infer_s_detached": med["detached"],
-            "infer_s_attached_idle": med["attached_idle"],
-            "infer_ratio_detached_bare": med["detached"] / med["bare"],
-            "infer_ratio_attached_idle_bare": med["attached_idle"] / med["bare"],
-            "export": report.as_dict()}
+    return {
+        "infer_s_bare": med["bare"],
+        "infer_s_detached": med["detached"],
+        "infer_s_attached_idle": med["attached_idle"],
+        "infer_ratio_detached_bare": med["detached"] / med["bare"],
+        "infer_ratio_attached_idle_bare": med["attached_idle"] / med["bare"],
+        "export": report.as_dict(),
+    }
 
 
 def peak_memory(args: argparse.Namespace, with_mta: bool) -> float:
@@ -209,22 +237,34 @@ def main() -> None:
     if args.child_mode:
         return child(args)
     torch.set_num_threads(args.threads)
-    result: dict[str, Any] = {"preset": args.preset, "device": args.device, "batch_size": args.batch_size,
-                              "image_size": args.image_size, "reps": args.reps, "threads": args.threads,
-                              "torch": torch.__version__}
+    result: dict[str, Any] = {
+        "preset": args.preset,
+        "device": args.device,
+        "batch_size": args.batch_size,
+        "image_size": args.image_size,
+        "reps": args.reps,
+        "threads": args.threads,
+        "torch": torch.__version__,
+    }
     result.update(time_training(args))
     result.update(time_inference(args))
     mem_off, mem_on = peak_memory(args, False), peak_memory(args, True)
     result.update(peak_mem_mib_off=mem_off, peak_mem_mib_on=mem_on, peak_mem_ratio_on_off=mem_on / mem_off)
-    print(f"training step  off {result['train_step_s_off']*1e3:9.1f} ms   on {result['train_step_s_on']*1e3:9.1f} ms"
-          f"   ratio on/off {result['train_ratio_on_off']:.3f}")
+    print(
+        f"training step  off {result['train_step_s_off'] * 1e3:9.1f} ms   on {result['train_step_s_on'] * 1e3:9.1f} ms"
+        f"   ratio on/off {result['train_ratio_on_off']:.3f}"
+    )
     print(f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off {mem_on / mem_off:.3f}")
-    print(f"inference      bare {result['infer_s_bare']*1e3:8.1f} ms   detached {result['infer_s_detached']*1e3:8.1f} ms"
-          f"   ratio {result['infer_ratio_detached_bare']:.3f}   (attached, idle hooks: "
-          f"{result['infer_ratio_attached_idle_bare']:.3f})")
-    print(f"export         graph identical {result['export']['graph_identical']}, outputs bitwise equal "
-          f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
-          f"{result['export']['bare_num_parameters']:,}")
+    print(
+        f"inference      bare {result['infer_s_bare'] * 1e3:8.1f} ms   detached {result['infer_s_detached'] * 1e3:8.1f} ms"
+        f"   ratio {result['infer_ratio_detached_bare']:.3f}   (attached, idle hooks: "
+        f"{result['infer_ratio_attached_idle_bare']:.3f})"
+    )
+    print(
+        f"export         graph identical {result['export']['graph_identical']}, outputs bitwise equal "
+        f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
+        f"{result['export']['bare_num_parameters']:,}"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

@@ -28,7 +28,7 @@ mta = MTA.attach(model, {"bla": {"tap": "blocks.{layer_index}", "layer": 2, "in_
                  text_encoder=HashingTextEncoder(dim=16))
 optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)  # built after attach: trains the heads too
 captions = ["a parked car", "a walking pedestrian", "a traffic cone"]
-for step in range(50):
+for _ in range(50):
     with mta.step():  # arms the hooks for exactly this step
         out = model(torch.randn(3, 8))
         loss = out.pow(2).mean() + mta.compute(captions=captions).loss

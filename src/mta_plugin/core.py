@@ -17,7 +17,8 @@ Example (a stack without Lightning):
     ...         return self.qformer(x)
     >>> model = Stack()
     >>> cfg = {"bla": {"tap": "qformer.{layer_index}", "layer": 1, "in_dim": 8}, "dca": {"enabled": False}}
-    >>> mta = MTA.attach(model, cfg, text_encoder=HashTextEncoder(dim=4))
+    >>> from mta_plugin.text import HashingTextEncoder
+    >>> mta = MTA.attach(model, cfg, text_encoder=HashingTextEncoder(dim=4))
     >>> with mta.step():
     ...     _ = model(torch.randn(3, 6))
     ...     out = mta.compute(captions=["a car", "a bus", "a car"])
@@ -29,7 +30,6 @@ Example (a stack without Lightning):
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -67,22 +67,6 @@ class AlignmentOutput:
     num_objects: int = 0
     skipped: bool = False
     metrics: dict[str, torch.Tensor] = field(default_factory=dict)
-
-
-class HashTextEncoder:
-    """A deterministic stand-in text encoder (hash of the caption → unit vector). For tests and docs only."""
-
-    def __init__(self, dim: int = 16) -> None:
-        self.dim = dim
-        self.identity = f"hash-{dim}"
-
-    def encode(self, captions: Sequence[str]) -> torch.Tensor:
-        rows = []
-        for caption in captions:
-            seed = int.from_bytes(hashlib.sha256(caption.encode()).digest()[:8], "little")
-            g = torch.Generator().manual_seed(seed)
-            rows.append(torch.nn.functional.normalize(torch.randn(self.dim, generator=g), dim=0))
-        return torch.stack(rows) if rows else torch.zeros(0, self.dim)
 
 
 def _is_compiled(model: nn.Module) -> bool:
@@ -377,7 +361,8 @@ class MTA:
             spec = self.taps[name].spec
             if not isinstance(value, torch.Tensor):
                 raise TapError(
-                    f"Expected tap `{name}` on `{spec.module}{spec.select}` to select a tensor, got {type(value).__name__}"
+                    f"Expected tap `{name}` on `{spec.module}{spec.select}` to select a tensor, "
+                    f"got {type(value).__name__}"
                 )
             qi = query_index.to(value.device).long()
             if value.dim() == 3 and qi.dim() == 2 and qi.shape[-1] == 2:

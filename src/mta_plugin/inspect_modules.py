@@ -69,5 +69,7 @@ def format_records(records: list[ModuleRecord]) -> str:
     tname = max((len(r.type_name) for r in records), default=4)
     lines = [f"{'module path'.ljust(width)}  {'type'.ljust(tname)}  {'params':>10}  calls  output"]
     for r in records:
-        lines.append(f"{r.path.ljust(width)}  {r.type_name.ljust(tname)}  {r.num_params:>10,}  {r.calls:>5}  {r.output}")
+        lines.append(
+            f"{r.path.ljust(width)}  {r.type_name.ljust(tname)}  {r.num_params:>10,}  {r.calls:>5}  {r.output}"
+        )
     return "\n".join(lines)

@@ -13,9 +13,10 @@ from _stacks import DictStack, make_step_inputs, mta_config
 from lightning.pytorch.loggers import CSVLogger
 
 from mta_plugin import MTACallback, MTAMixin
-from mta_plugin.core import HashTextEncoder, get_mta
+from mta_plugin.core import get_mta
 from mta_plugin.errors import MTAError
 from mta_plugin.lightning.callback import save_inference_checkpoint
+from mta_plugin.text import HashingTextEncoder as HashTextEncoder
 
 
 class ToyData(torch.utils.data.Dataset):
