@@ -256,7 +256,8 @@ def main() -> None:
     )
     print(f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off {mem_on / mem_off:.3f}")
     print(
-        f"inference      bare {result['infer_s_bare'] * 1e3:8.1f} ms   detached {result['infer_s_detached'] * 1e3:8.1f} ms"
+        f"inference      bare {result['infer_s_bare'] * 1e3:8.1f} ms   "
+        f"detached {result['infer_s_detached'] * 1e3:8.1f} ms"
         f"   ratio {result['infer_ratio_detached_bare']:.3f}   (attached, idle hooks: "
         f"{result['infer_ratio_attached_idle_bare']:.3f})"
     )
