@@ -43,6 +43,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
                   "final_losses": {k: float(v) for k, v in trainer.callback_metrics.items()
                                    if k.startswith("train/") and k.endswith("_epoch")}},
         "output_dir": str(out),
+        "overrides": _overrides(),
     }
     if cfg.evaluate.after_fit and trainer.is_global_zero:
         loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()
@@ -59,6 +60,12 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     write_json_atomic(out / "results.json", results)
     _print_summary(results, out)
     return results
+
+
+def _overrides() -> list[str]:
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
 
 
 def _log_images(logger: Any, paths: list[Path]) -> None:

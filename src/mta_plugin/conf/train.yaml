@@ -34,9 +34,6 @@ hydra:
     dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}   # each run's results.json records its overrides
   job:
     chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [experiment]
