@@ -67,6 +67,18 @@ def test_scores_equal_pycocoevalcap(corpus):
     assert float(rouge_l(preds, targets, tokenizer="none")) == pytest.approx(ref["rouge"][0], abs=1e-9)
 
 
+def test_large_vocabulary_uses_the_exact_dense_keys():
+    rng = random.Random(9)
+    vocab = [f"w{i}" for i in range(60000)]  # 60001**4 > 2**62: n-grams cannot be packed
+    preds = [short_sentence(rng, vocab[:50], 10, 1) for _ in range(60)] + [" ".join(vocab[:30000])]
+    targets = [[short_sentence(rng, vocab[:50], 10, 1)] for _ in range(60)] + [[" ".join(vocab[30000:])]]
+    ref = coco_caption_scores(preds, targets, ("bleu", "cider"))
+    np.testing.assert_allclose(sentence_bleu_scores(preds, targets, tokenizer="none").numpy(),
+                               np.array(ref["bleu"][1]).T, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sentence_cider_d(preds, targets, tokenizer="none").numpy(), ref["cider"][1],
+                               rtol=0, atol=1e-9)
+
+
 def test_ptb_tokenized_captions_and_the_combined_call():
     rng = random.Random(3)
     preds = [caption(rng) for _ in range(120)]

@@ -72,7 +72,9 @@ class DenseCaptioning(TypedListStateMetric):
         """Match one batch of samples and keep its caption items.
 
         Args:
-            preds: per sample ``{"boxes": [N, 9], "captions": list[str] (N), "scores"?: [N]}``.
+            preds: per sample ``{"boxes": [N, 9], "captions": list[str] (N), "scores"?: [N]}``;
+                ``scores`` are accepted and not used: m@IoU considers every predicted box (keep
+                only the boxes you want scored, as TOD3Cap keeps its detector's output).
             targets: per sample ``{"boxes": [M, 9], "captions": list[str] | list[list[str]] (M)}``.
         """
         items = match_dense_captions(preds, targets, self.mode)

@@ -123,7 +123,54 @@ class CorpusNgrams:
         weights = self.refset_items[table.keys // self.num_ngrams].astype(np.float64)
         return np.bincount(table.keys % self.num_ngrams, weights=weights, minlength=self.num_ngrams)
 
-    def hyp_matches(self, chunk: int = 1 << 16):
+    def cider_weights(self) -> np.ndarray:
+        """``[G]`` CIDEr-D's ``log(items) - log(max(1, df))`` per n-gram (cached)."""
+        if "weights" not in self._cache:
+            ref_len = np.log(float(self.num_items)) if self.num_items else 0.0
+            self._cache["weights"] = ref_len - np.log(np.maximum(1.0, self.document_frequency()))
+        return self._cache["weights"]
+
+    def sentence_norms(self) -> np.ndarray:
+        """``[U, max_n]`` L2 norm of each distinct sentence's TF-IDF vector per order (cached)."""
+        if "norms" not in self._cache:
+            weight = self.cider_weights()
+            values = self.entry_count * weight[self.entry_ngram]
+            sentence = np.repeat(np.arange(len(self.lengths)), np.diff(self.entry_offsets))
+            sq = np.bincount(sentence * self.max_n + self.entry_order - 1, weights=values * values,
+                             minlength=len(self.lengths) * self.max_n)
+            self._cache["norms"] = np.sqrt(sq).reshape(len(self.lengths), self.max_n)
+        return self._cache["norms"]
+
+    def match_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """One pass over all hypothesis n-grams for BLEU and CIDEr-D (cached).
+
+        Returns:
+            ``(clipped [I, max_n], dots [I, W, max_n])``: BLEU's clipped match count per
+            order, and CIDEr-D's ``sum min(h, r) * r`` per (item, reference position, order),
+            ``W`` being the largest number of references of an item.
+        """
+        if "match" in self._cache:
+            return self._cache["match"]
+        n, items = self.max_n, self.num_items
+        table, weight = self.refset_table(), self.cider_weights()
+        width = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
+        clipped, dots = np.zeros(items * n), np.zeros(items * width * n)
+        for item, entry, pos, found in self.hyp_matches():
+            item, entry, pos = item[found], entry[found], pos[found]
+            gid = self.entry_ngram[entry]
+            order = self.ngram_order[gid]
+            count = self.entry_count[entry]
+            clipped += np.bincount(item * n + order - 1, weights=np.minimum(count, table.max_count[pos]),
+                                   minlength=len(clipped))
+            k, row = expand_ranges(table.row_start[pos], table.row_start[pos + 1])
+            w = weight[gid[k]]
+            vh, vr = count[k] * w, table.row_count[row] * w  # pycocoevalcap: float(tf) * (ref_len - df)
+            dots += np.bincount((item[k] * width + table.row_ref[row]) * n + order[k] - 1,
+                                weights=np.minimum(vh, vr) * vr, minlength=len(dots))
+        self._cache["match"] = (clipped.reshape(items, n), dots.reshape(items, width, n))
+        return self._cache["match"]
+
+    def hyp_matches(self, chunk: int = 1 << 14):
         """Join every hypothesis entry with its item's reference set, in chunks of items.
 
         Yields:
@@ -151,37 +198,104 @@ def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
     return ids, lengths, len(vocab)
 
 
-def _packed_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: int):
-    """Exact integer keys of all 1..max_n-grams (no hashing), and the sentence of each."""
+def _chunk_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) -> tuple[np.ndarray, np.ndarray]:
+    """Packed keys ``t1 * base^(k-1) + ... + tk`` of all 1..max_n-grams of some sentences.
+
+    Keys of order ``k`` lie in ``[base^(k-1), base^k)``, so orders never collide.
+    """
     sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
     remaining = np.cumsum(lengths)[sentence_of] - np.arange(len(tokens), dtype=np.int64)
-    base = vocab + 1
-    packable = float(base) ** max_n < 2.0**62
     keys_all, sent_all = [], []
     key = np.zeros(len(tokens), dtype=np.int64)
-    shifted = np.zeros(len(tokens), dtype=np.int64)
     for k in range(1, max_n + 1):
         valid = remaining >= k
-        shifted[: max(len(tokens) - k + 1, 0)] = tokens[k - 1:]
-        shifted[max(len(tokens) - k + 1, 0):] = 0
-        if packable:
-            key = key * base + shifted
-            keys_all.append(key[valid])
-        else:
-            # large vocabulary: re-index (previous n-gram id, next token) densely at each order
-            pair = key * base + shifted
-            uniq = sorted_unique(pair)
-            key = np.searchsorted(uniq, pair).astype(np.int64) + 1
-            keys_all.append(key[valid] + (k << _ORDER_SHIFT))
+        m = max(len(tokens) - k + 1, 0)
+        key[:m] = key[:m] * base + tokens[k - 1:k - 1 + m]
+        keys_all.append(key[valid])
         sent_all.append(sentence_of[valid])
-    keys = np.concatenate(keys_all) if keys_all else np.zeros(0, np.int64)
-    sentences = np.concatenate(sent_all) if sent_all else np.zeros(0, np.int64)
-    if packable:
+    return np.concatenate(keys_all), np.concatenate(sent_all)
+
+
+def _dense_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact n-gram keys for vocabularies too large to pack ``max_n`` ids in 62 bits.
+
+    Every order re-indexes (previous n-gram id, next token) densely; the order sits in the
+    top bits.
+    """
+    sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
+    remaining = np.cumsum(lengths)[sentence_of] - np.arange(len(tokens), dtype=np.int64)
+    keys_all, sent_all = [], []
+    key = np.zeros(len(tokens), dtype=np.int64)
+    for k in range(1, max_n + 1):
+        valid = remaining >= k
+        shifted = np.zeros(len(tokens), dtype=np.int64)
+        m = max(len(tokens) - k + 1, 0)
+        shifted[:m] = tokens[k - 1:k - 1 + m]
+        pair = key * base + shifted
+        key = np.searchsorted(sorted_unique(pair), pair).astype(np.int64) + 1
+        keys_all.append(key[valid] + (k << _ORDER_SHIFT))
+        sent_all.append(sentence_of[valid])
+    return np.concatenate(keys_all), np.concatenate(sent_all)
+
+
+def _sentence_chunks(lengths: np.ndarray, tokens_per_chunk: int) -> list[tuple[int, int]]:
+    """Consecutive sentence ranges of about ``tokens_per_chunk`` tokens (cache-sized work)."""
+    ends = np.cumsum(lengths)
+    bounds = [0]
+    while bounds[-1] < len(lengths):
+        done = int(ends[bounds[-1] - 1]) if bounds[-1] else 0
+        bounds.append(max(int(np.searchsorted(ends, done + tokens_per_chunk, side="right")), bounds[-1] + 1))
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: int,
+                  tokens_per_chunk: int = 1 << 17):
+    """Per-sentence n-gram counts: ``(entry_sentence, entry_ngram, entry_count, ngram_order)``.
+
+    Works on cache-sized chunks of sentences and writes into preallocated outputs: large
+    fresh temporaries cost more in page faults than in arithmetic.
+    """
+    base = vocab + 1
+    offsets = np.r_[0, np.cumsum(lengths)]
+    if float(base) ** max_n < 2.0**62:
+        chunks = _sentence_chunks(lengths, tokens_per_chunk)
+
+        def keys_of(lo: int, hi: int):
+            return _chunk_keys(tokens[offsets[lo]:offsets[hi]], lengths[lo:hi], max_n, base)
+
         bounds = base ** np.arange(1, max_n, dtype=np.int64)
         order_of = lambda u: np.searchsorted(bounds, u, side="right") + 1  # noqa: E731
     else:
+        chunks = [(0, len(lengths))]
+        whole = _dense_keys(tokens, lengths, max_n, base)
+
+        def keys_of(lo: int, hi: int):
+            return whole
+
         order_of = lambda u: u >> _ORDER_SHIFT  # noqa: E731
-    return keys, sentences, order_of
+    positions = int(np.maximum(lengths[:, None] - np.arange(max_n)[None, :], 0).sum()) if len(lengths) else 0
+    sentence = np.empty(positions, dtype=np.int32)
+    ngram = np.empty(positions, dtype=np.int32)
+    count = np.empty(positions, dtype=np.int32)
+    local_universe, spans, filled = [], [], 0
+    for lo, hi in chunks:
+        keys, local = keys_of(lo, hi)
+        universe = sorted_unique(keys)  # this chunk's n-grams; ids are remapped to global ones below
+        num = max(len(universe), 1)
+        pairs = np.sort(local * num + np.searchsorted(universe, keys))
+        starts = run_starts(pairs)
+        end = filled + len(starts)
+        distinct = pairs[starts]
+        sentence[filled:end] = distinct // num + lo
+        ngram[filled:end] = distinct % num
+        count[filled:end] = np.diff(np.append(starts, len(pairs)))
+        local_universe.append(universe)
+        spans.append((filled, end))
+        filled = end
+    uniq = sorted_unique(np.concatenate(local_universe)) if local_universe else np.zeros(0, np.int64)
+    for universe, (start, end) in zip(local_universe, spans):
+        ngram[start:end] = np.searchsorted(uniq, universe).astype(np.int32)[ngram[start:end]]
+    return sentence[:filled], ngram[:filled], count[:filled], np.asarray(order_of(uniq), dtype=np.int64)
 
 
 def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int = 4) -> CorpusNgrams:
@@ -198,24 +312,18 @@ def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int
     index: dict[str, int] = {}
     hyp_sentence = np.fromiter((index.setdefault(h, len(index)) for h in hypotheses),
                                dtype=np.int64, count=len(hypotheses))
-    refsets: dict[tuple[int, ...], int] = {}
-    item_refset = np.fromiter(
-        (refsets.setdefault(tuple(index.setdefault(s, len(index)) for s in r), len(refsets)) for r in references),
-        dtype=np.int64, count=len(references))
+    refsets: dict[tuple[str, ...], int] = {}
+    item_refset = np.fromiter((refsets.setdefault(tuple(r), len(refsets)) for r in references),
+                              dtype=np.int64, count=len(references))
     set_sizes = np.fromiter(map(len, refsets), dtype=np.int64, count=len(refsets))
     refset_offsets = np.zeros(len(refsets) + 1, dtype=np.int64)
     np.cumsum(set_sizes, out=refset_offsets[1:])
-    refset_sentences = np.fromiter((s for r in refsets for s in r), dtype=np.int64, count=int(set_sizes.sum()))
+    refset_sentences = np.fromiter((index.setdefault(s, len(index)) for r in refsets for s in r),
+                                   dtype=np.int64, count=int(set_sizes.sum()))
     tokens, lengths, vocab = _token_ids(list(index))
-    keys, sentence, order_of = _packed_ngrams(tokens, lengths, max_n, vocab)
-    uniq = sorted_unique(keys)
-    num = max(len(uniq), 1)
-    pairs = np.sort(sentence * num + np.searchsorted(uniq, keys))
-    starts = run_starts(pairs)
-    distinct = pairs[starts]
-    counts = np.diff(np.r_[starts, len(pairs)])
+    sentence, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab)
     offsets = np.zeros(len(index) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(distinct // num, minlength=len(index)), out=offsets[1:])
+    np.cumsum(np.bincount(sentence, minlength=len(index)), out=offsets[1:])
     return CorpusNgrams(
         num_items=len(hypotheses),
         max_n=max_n,
@@ -226,7 +334,7 @@ def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int
         refset_items=np.bincount(item_refset, minlength=len(refsets)),
         lengths=lengths,
         entry_offsets=offsets,
-        entry_ngram=(distinct % num).astype(np.int64),
-        entry_count=counts.astype(np.int64),
-        ngram_order=np.asarray(order_of(uniq), dtype=np.int64),
+        entry_ngram=ngram,
+        entry_count=count,
+        ngram_order=ngram_order,
     )

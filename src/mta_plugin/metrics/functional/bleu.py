@@ -23,16 +23,9 @@ _SMALL = 1e-9
 
 def _bleu_statistics(corpus: CorpusNgrams, n_gram: int) -> tuple[np.ndarray, ...]:
     """Per-sample ``(correct [I, n], guess [I, n], testlen [I], reflen [I])``."""
-    items = corpus.num_items
     testlen = corpus.lengths[corpus.hyp_sentence]
     guess = np.maximum(0, testlen[:, None] - np.arange(n_gram)[None, :])
-    table = corpus.refset_table()
-    correct = np.zeros(items * n_gram)
-    for item, entry, pos, found in corpus.hyp_matches():
-        order = corpus.ngram_order[corpus.entry_ngram[entry]]
-        keep = found & (order <= n_gram)
-        clipped = np.minimum(corpus.entry_count[entry[keep]], table.max_count[pos[keep]])
-        correct += np.bincount(item[keep] * n_gram + order[keep] - 1, weights=clipped, minlength=items * n_gram)
+    correct = corpus.match_statistics()[0][:, :n_gram]
     # closest reference length, ties to the shorter one: min over (|l - t|, l)
     ref_item, _, ref_sentence = corpus.item_refs()
     ref_len = corpus.lengths[ref_sentence]
@@ -41,7 +34,7 @@ def _bleu_statistics(corpus: CorpusNgrams, n_gram: int) -> tuple[np.ndarray, ...
     first = np.ones(len(best), dtype=bool)
     first[1:] = ref_item[best][1:] != ref_item[best][:-1]
     reflen = ref_len[best[first]]
-    return correct.reshape(items, n_gram), guess.astype(np.float64), testlen, reflen
+    return correct, guess.astype(np.float64), testlen, reflen
 
 
 def _bleu_from_counts(correct, guess, testlen, reflen, n_gram: int) -> np.ndarray:

@@ -15,40 +15,17 @@ import numpy as np
 import torch
 
 from mta_plugin.errors import MTAConfigError
-from mta_plugin.metrics.functional._arrays import expand_ranges
 from mta_plugin.metrics.functional._inputs import caption_inputs
 from mta_plugin.metrics.functional._ngrams import CorpusNgrams, corpus_ngrams
-
-
-def _tfidf(corpus: CorpusNgrams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per n-gram weight, TF-IDF value of every entry, L2 norm per (distinct sentence, order)."""
-    ref_len = np.log(float(corpus.num_items)) if corpus.num_items else 0.0
-    weight = ref_len - np.log(np.maximum(1.0, corpus.document_frequency()))
-    values = corpus.entry_count.astype(np.float64) * weight[corpus.entry_ngram]
-    sentences = len(corpus.lengths)
-    entry_sentence = np.repeat(np.arange(sentences), np.diff(corpus.entry_offsets))
-    sq = np.bincount(entry_sentence * corpus.max_n + corpus.entry_order - 1,
-                     weights=values**2, minlength=sentences * corpus.max_n)
-    return weight, values, np.sqrt(sq).reshape(sentences, corpus.max_n)
 
 
 def sentence_cider_array(corpus: CorpusNgrams, sigma: float = 6.0) -> np.ndarray:
     """Per-sample CIDEr-D, ``[I]`` (pycocoevalcap's second return value)."""
     n, items = corpus.max_n, corpus.num_items
-    weight, values, norms = _tfidf(corpus)
-    table = corpus.refset_table()
+    norms = corpus.sentence_norms()
+    _, val = corpus.match_statistics()
+    width = val.shape[1]
     refs_per_set = np.diff(corpus.refset_offsets)
-    width = int(refs_per_set.max()) if len(refs_per_set) else 1
-    val = np.zeros(items * width * n)
-    for item, entry, pos, found in corpus.hyp_matches():
-        entry, pos, item = entry[found], pos[found], item[found]
-        k, row = expand_ranges(table.row_start[pos], table.row_start[pos + 1])
-        gid = corpus.entry_ngram[entry[k]]
-        vh = values[entry[k]]
-        vr = table.row_count[row] * weight[gid]
-        index = (item[k] * width + table.row_ref[row]) * n + corpus.ngram_order[gid] - 1
-        val += np.bincount(index, weights=np.minimum(vh, vr) * vr, minlength=len(val))
-    val = val.reshape(items, width, n)
     # norms and length penalty of every (item, reference) pair
     ref_item, ref_pos, ref_sentence = corpus.item_refs()
     norm_h = norms[corpus.hyp_sentence[ref_item]]

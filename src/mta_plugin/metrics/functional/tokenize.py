@@ -16,7 +16,9 @@ Known differences with the jar (none occurs in TOD3Cap-style captions):
   (the jar adds a separate ``.`` that is then dropped anyway);
 * non-ASCII punctuation is split off as a single-character token and not normalised
   (the jar maps e.g. curly quotes to `````/``''`` and then drops them);
-* URLs, e-mail addresses, emoticons and SGML tags are split at punctuation.
+* URLs, e-mail addresses, emoticons (``:]``), ``@name``, ``#12`` and SGML tags are split at
+  punctuation, and a number's trailing period before other punctuation (``131.:``) is
+  split off; the jar keeps these together.
 
 :func:`tod3cap_tokenize` is what TOD3Cap's released evaluation does instead: split on
 whitespace and drop the standalone tokens ``","`` and ``"."`` (no lower-casing).
@@ -31,7 +33,11 @@ PTB_PUNCTUATIONS: frozenset[str] = frozenset(
     ["''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-",
      ".", "?", "!", ",", ":", "-", "--", "...", ";"]
 )
-"""Tokens that pycocoevalcap removes after the PTB tokenizer (case-sensitive, as there)."""
+"""Tokens that pycocoevalcap removes after the PTB tokenizer (case-sensitive, as there).
+
+Under ``-lowerCase`` the jar writes brackets as ``-lrb-`` ... , which this upper-case list
+does not remove: brackets stay in pycocoevalcap's tokens, and in :func:`ptb_tokenize`'s.
+"""
 
 _BRACKETS = {"(": "-lrb-", ")": "-rrb-", "[": "-lsb-", "]": "-rsb-", "{": "-lcb-", "}": "-rcb-"}
 _ABBREVIATIONS = frozenset(
@@ -76,9 +82,7 @@ def _split_word(word: str) -> list[str]:
     if match is None or "'" in match.group(1):
         return [word]  # o'clock, o'brien, ma'am: one word for the lexer
     stem, suffix = match.groups()
-    if suffix == "n't" and stem == "ca":
-        return ["ca", "n't"]
-    return [*_split_word(stem), suffix]
+    return [*_split_word(stem), suffix]  # can't -> ca n't, it's -> it 's
 
 
 def _ptb_tokens(text: str) -> list[str]:
