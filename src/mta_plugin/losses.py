@@ -71,8 +71,9 @@ def gather_with_grad(x: torch.Tensor) -> tuple[torch.Tensor, int]:
     """All-gather ``x`` (rows) across ranks keeping the gradient of the local slice.
 
     Returns the concatenation and the row offset of the local slice. Ranks may
-    hold different numbers of rows. Without an initialised process group this
-    is the identity.
+    hold different numbers of rows, zero included: every rank must call this
+    (the same number of times) whatever its row count, or the others wait for it
+    forever. Without an initialised process group this is the identity.
     """
     import torch.distributed as dist
 
@@ -83,6 +84,8 @@ def gather_with_grad(x: torch.Tensor) -> tuple[torch.Tensor, int]:
     counts = [torch.zeros_like(count) for _ in range(world)]
     dist.all_gather(counts, count)
     sizes = [int(c.item()) for c in counts]
+    if max(sizes) == 0:  # every rank empty: all ranks see the same sizes and skip together
+        return x, 0
     padded = x.new_zeros((max(sizes), *x.shape[1:]))
     padded[: x.shape[0]] = x.detach()
     parts = [torch.zeros_like(padded) for _ in range(world)]
@@ -114,6 +117,10 @@ def clip_contrastive_loss(
     """
     _check_pair(a, b, "clip_contrastive_loss")
     if a.shape[0] == 0:
+        if gather:
+            # The other ranks gather this rank's rows: take part with zero rows, or they hang.
+            gather_with_grad(a)
+            gather_with_grad(b)
         zero = _connected_zero(a, b) + _connected_zero(torch.as_tensor(logit_scale))
         return zero, a.new_zeros(())
     a_n = F.normalize(a, dim=-1, eps=1e-8)
@@ -137,10 +144,14 @@ class ClipContrastiveLoss(nn.Module):
     The temperature is stored as ``log(1/τ)`` (init ``τ = 0.07``); the scale
     ``exp(·)`` is clamped at ``max_logit_scale = 100`` as in CLIP.
 
+    ``logit_scale`` is a one-element vector, not a 0-d tensor: FSDP (both
+    ``FullyShardedDataParallel`` and ``fully_shard``) refuses scalar parameters.
+    Checkpoints written with the former 0-d shape still load.
+
     Example:
         >>> loss_fn = ClipContrastiveLoss()
-        >>> round(loss_fn.logit_scale.exp().item(), 3)
-        14.286
+        >>> round(loss_fn.logit_scale.exp().item(), 3), tuple(loss_fn.logit_scale.shape)
+        (14.286, (1,))
     """
 
     def __init__(
@@ -153,13 +164,20 @@ class ClipContrastiveLoss(nn.Module):
         super().__init__()
         if not temperature_init > 0:
             raise MTAConfigError(f"Expected `temperature_init` > 0, got {temperature_init}")
-        init = torch.tensor(math.log(1.0 / temperature_init))
+        init = torch.tensor([math.log(1.0 / temperature_init)])
         self.logit_scale = nn.Parameter(init, requires_grad=learnable_temperature)
         self.max_logit_scale = max_logit_scale
         self.gather_distributed = gather_distributed
 
     def scale(self) -> torch.Tensor:
-        return self.logit_scale.exp().clamp(max=self.max_logit_scale)
+        """The clamped scale ``exp(logit_scale)`` as a 0-d tensor."""
+        return self.logit_scale.exp().clamp(max=self.max_logit_scale).squeeze(0)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        key = prefix + "logit_scale"
+        if key in state_dict and state_dict[key].dim() == 0:  # written before logit_scale became [1]
+            state_dict[key] = state_dict[key].reshape(1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return clip_contrastive_loss(a, b, self.scale(), gather=self.gather_distributed)
