@@ -22,7 +22,6 @@ def test_layer_ablation_multirun(tmp_path):
     assert len(results) == 3, [str(p) for p in sweep.iterdir()]
     layers = []
     for path in results:
-        run_dir = path.parent
         payload = json.loads(path.read_text())
         layers.append(next(int(o.split("=")[1]) for o in payload["overrides"] if o.startswith("mta.bla.layer=")))
         assert payload["export"]["graph_identical"] is True and "NDS" in payload["metrics"]
