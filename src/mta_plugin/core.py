@@ -42,6 +42,7 @@ from torch import nn
 from mta_plugin.config import MTAConfig
 from mta_plugin.errors import MTAConfigError, MTAError, NonFiniteLossError, ShapeError, TapError
 from mta_plugin.heads import BLAHead, DCAHead, masked_mean_over_tokens
+from mta_plugin.heads._precision import no_autocast
 from mta_plugin.taps import TapSet, TapSpec
 from mta_plugin.text_targets import TextTargets, build_text_encoder
 
@@ -307,7 +308,8 @@ class MTA:
             _expect_rows(logits, rows, "dca_caption", self.taps["dca_caption"].spec, ndim=3)
             if caption_mask is None:
                 raise MTAError("Expected `caption_mask` [M, T] for DCA, got None")
-            features = masked_mean_over_tokens(logits, caption_mask.to(logits.device))
+            with no_autocast(logits.device):  # the reduction keeps the logits' own dtype (no autocast downcast)
+                features = masked_mean_over_tokens(logits, caption_mask.to(logits.device))
             out = self.heads.dca(cls_rows[keep], box_rows[keep], features[keep])
             parts["dca"], metrics["dca_top1"] = out.loss, out.top1
         num = int(keep.sum()) if keep.dtype == torch.bool else rows

@@ -16,6 +16,7 @@ from torch import nn
 
 from mta_plugin.errors import ShapeError
 from mta_plugin.heads._mlp import projection_mlp
+from mta_plugin.heads._precision import no_autocast
 from mta_plugin.losses import (
     ClipContrastiveLoss,
     check_objective,
@@ -67,7 +68,11 @@ class BLAHead(nn.Module):
         self.clip = ClipContrastiveLoss(temperature_init) if objective == "clip" else None
 
     def forward(self, object_tokens: torch.Tensor, text_embeddings: torch.Tensor) -> BLAOutput:
-        """``object_tokens`` ``[M, in_dim]`` and ``text_embeddings`` ``[M, text_dim]``, rows paired."""
+        """``object_tokens`` ``[M, in_dim]`` and ``text_embeddings`` ``[M, text_dim]``, rows paired.
+
+        Inputs of any float dtype are cast to the head's parameter dtype and the head runs with autocast
+        disabled (see :mod:`mta_plugin.heads._precision`); the loss has the parameters' dtype.
+        """
         if object_tokens.dim() != 2 or object_tokens.shape[-1] != self.in_dim:
             raise ShapeError(
                 f"Expected BLA object tokens of shape [M, {self.in_dim}], got {tuple(object_tokens.shape)}"
@@ -77,6 +82,10 @@ class BLAHead(nn.Module):
                 f"Expected BLA text embeddings of shape [{object_tokens.shape[0]}, {self.text_dim}], "
                 f"got {tuple(text_embeddings.shape)}"
             )
+        with no_autocast(object_tokens.device):  # fp32 head under bf16 autocast: see heads/_precision.py
+            return self._forward(object_tokens, text_embeddings)
+
+    def _forward(self, object_tokens: torch.Tensor, text_embeddings: torch.Tensor) -> BLAOutput:
         projected = self.proj(object_tokens.to(self.proj_dtype))
         target = text_embeddings.to(device=projected.device, dtype=projected.dtype).detach()
         if self.objective == "mse":

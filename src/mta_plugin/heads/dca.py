@@ -19,6 +19,7 @@ from torch import nn
 
 from mta_plugin.errors import MTAConfigError, ShapeError
 from mta_plugin.heads._mlp import projection_mlp
+from mta_plugin.heads._precision import no_autocast
 from mta_plugin.losses import (
     ClipContrastiveLoss,
     check_objective,
@@ -160,12 +161,19 @@ class DCAHead(nn.Module):
     def forward(
         self, cls_scores: torch.Tensor, boxes: torch.Tensor, caption_features: torch.Tensor
     ) -> DCAOutput:
+        """Rows paired: ``cls_scores [M, C]``, ``boxes [M, box_dim]``, ``caption_features [M, caption_dim]``.
+
+        Inputs of any float dtype are cast to the head's parameter dtype and the head runs with autocast
+        disabled (see :mod:`mta_plugin.heads._precision`); the loss has the parameters' dtype.
+        """
         rows = cls_scores.shape[0] if cls_scores.dim() == 2 else -1
         self._check("cls_scores", cls_scores, self.num_classes, rows)
         self._check("boxes", boxes, self.box_dim, rows)
         self._check("caption_features", caption_features, self.caption_dim, rows)
-        p_det = self.embed_detection(cls_scores, boxes)
-        p_cap = self.embed_caption(caption_features)
+        with no_autocast(cls_scores.device):  # fp32 head under bf16 autocast: see heads/_precision.py
+            return self._align(self.embed_detection(cls_scores, boxes), self.embed_caption(caption_features), rows)
+
+    def _align(self, p_det: torch.Tensor, p_cap: torch.Tensor, rows: int) -> DCAOutput:
         top1 = p_det.new_zeros(())
         if self.objective == "clip":
             assert self.clip is not None
