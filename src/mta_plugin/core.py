@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from mta_plugin.config import MTAConfig
-from mta_plugin.errors import MTAConfigError, MTAError, NonFiniteLossError, ShapeError, TapError
+from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError, ShapeError, TapError
 from mta_plugin.heads import BLAHead, DCAHead, masked_mean_over_tokens
 from mta_plugin.heads._precision import no_autocast
 from mta_plugin.taps import TapSet, TapSpec
@@ -84,6 +84,7 @@ class MTA:
         self.heads: MTAHeads
         self.text: TextTargets | None = None
         self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0}
+        self._warned_no_grad: set[str] = set()
 
     # ------------------------------------------------------------------ attach
     @classmethod
@@ -292,7 +293,7 @@ class MTA:
         rows = self._rows(captions, text_embeddings, query_index, caption_mask)
         keep = self._keep_mask(valid, rows)
         if cfg.bla.enabled:
-            tokens = self.taps["bla"].get()
+            tokens = self._tapped("bla")
             _expect_rows(tokens, rows, "bla", self.taps["bla"].spec)
             if text_embeddings is None:
                 if captions is None:
@@ -304,7 +305,7 @@ class MTA:
             parts["bla"], metrics["bla_cosine"] = out.loss, out.cosine
         if cfg.dca.enabled:
             cls_rows, box_rows = self._detection_rows(query_index, rows)
-            logits = self.taps["dca_caption"].get()
+            logits = self._tapped("dca_caption")
             _expect_rows(logits, rows, "dca_caption", self.taps["dca_caption"].spec, ndim=3)
             if caption_mask is None:
                 raise MTAError("Expected `caption_mask` [M, T] for DCA, got None")
@@ -318,6 +319,28 @@ class MTA:
         total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
         result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics)
         return self._check_finite(result)
+
+    def _tapped(self, name: str) -> Any:
+        """This step's capture of tap ``name``; warns once per tap if the capture cannot carry a gradient."""
+        value = self.taps[name].get()
+        if (
+            isinstance(value, torch.Tensor)
+            and not value.requires_grad
+            and torch.is_grad_enabled()
+            and name not in self._warned_no_grad
+        ):
+            self._warned_no_grad.add(name)
+            spec = self.taps[name].spec
+            warnings.warn(
+                f"Tap `{name}` on `{spec.module or '<root>'}{spec.select}` captured a tensor that does not require "
+                "grad: the alignment loss trains only the MTA head behind it, not the model before it. Likely causes: "
+                "reentrant activation checkpointing (`use_reentrant=True`) around that module whose inputs do not "
+                "require grad (its output then has no graph), a frozen or detached upstream module. "
+                "HINT: use `use_reentrant=False`, or make the checkpointed inputs require grad.",
+                MTAWarning,
+                stacklevel=3,
+            )
+        return value
 
     def _rows(self, captions, text_embeddings, query_index, caption_mask) -> int:
         counts = {}
@@ -359,7 +382,7 @@ class MTA:
             raise MTAError("Expected `query_index` (which detection query each captioned object is) for DCA")
         out = []
         for name in ("dca_cls", "dca_box"):
-            value = self.taps[name].get()
+            value = self._tapped(name)
             spec = self.taps[name].spec
             if not isinstance(value, torch.Tensor):
                 raise TapError(
