@@ -71,7 +71,28 @@ class AlignmentOutput:
 
 
 def _is_compiled(model: nn.Module) -> bool:
-    return getattr(model, "_compiled_call_impl", None) is not None or hasattr(model, "_orig_mod")
+    return getattr(model, "_compiled_call_impl", None) is not None or "_orig_mod" in model._modules
+
+
+def _compiled_on_tap_paths(model: nn.Module, paths: Sequence[str]) -> str | None:
+    """Describe the first compiled module on the way to a tap (root, an ancestor, or the tapped module)."""
+    for path in dict.fromkeys(paths):
+        parts = path.split(".") if path else []
+        for depth in range(len(parts) + 1):
+            where = ".".join(parts[:depth])
+            try:
+                module = model.get_submodule(where)
+            except AttributeError:
+                break  # a wrong path: TapSet raises its own error naming it
+            if _is_compiled(module):
+                inner = module._modules.get("_orig_mod")
+                how = (
+                    f"a torch.compile wrapper (OptimizedModule) around `{type(inner).__name__}`"
+                    if inner is not None
+                    else f"`{type(module).__name__}.compile()` was called on it"
+                )
+                return f"`{where or '<root>'}` ({how})"
+    return None
 
 
 class MTA:
@@ -114,12 +135,6 @@ class MTA:
         cfg = MTAConfig.from_dict(config)
         if not cfg.active:
             raise MTAConfigError("MTA is disabled (`mta.enabled: false` or both heads off): nothing to attach")
-        if _is_compiled(model):
-            raise MTAError(
-                "Expected MTA to attach before `torch.compile`: forward hooks added after the first "
-                "compiled call are silently ignored. HINT: attach in `setup` (the MTA callback does) "
-                "and compile afterwards."
-            )
         if hasattr(model, cfg.attribute):
             raise MTAConfigError(
                 f"Expected `{type(model).__name__}` to have no attribute `{cfg.attribute}` (MTA stores its heads "
@@ -132,6 +147,14 @@ class MTA:
             specs["bla"] = cfg.bla.tap_spec()
         if cfg.dca.enabled:
             specs.update(cfg.dca.tap_specs())
+        compiled = _compiled_on_tap_paths(model, [s.module for s in specs.values()])
+        if compiled is not None:
+            raise MTAError(
+                f"Expected MTA to attach before `torch.compile`, but {compiled} is already compiled: forward hooks "
+                "added after the first compiled call are silently ignored, so the heads would never see a feature. "
+                "HINT: attach first (the MTA callback attaches in `setup`), then compile; or attach to the "
+                "uncompiled module (`compiled._orig_mod`)."
+            )
         self.taps = TapSet(model, specs)  # resolves every path; raises before any hook exists
         if cfg.bla.enabled:
             encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
@@ -234,10 +257,12 @@ class MTA:
         """Undo :meth:`detach` with the very same head objects (optimizers keep working)."""
         if self.attached:
             return
-        if _is_compiled(self.model):
+        compiled = _compiled_on_tap_paths(self.model, [t.spec.module for t in self.taps])
+        if compiled is not None:
             warnings.warn(
-                "Re-attaching MTA hooks to a compiled model: hooks added after the first compiled call "
-                "are ignored by torch.compile.",
+                f"Re-attaching MTA hooks while {compiled} is compiled: hooks added after the first compiled call "
+                "are ignored by torch.compile (the heads would see nothing from a compiled forward).",
+                MTAWarning,
                 stacklevel=2,
             )
         self._place_heads()
