@@ -274,6 +274,20 @@ class NuScenesCaptionDataset(Dataset):
         }
 
 
+def _check_finite_gt(item: dict[str, Any]) -> None:
+    """A NaN/inf GT box would poison every loss of the batch: refuse it here, naming the sample."""
+    boxes = item["gt_boxes"]
+    finite = torch.isfinite(boxes).all(dim=1) if boxes.ndim == 2 else torch.isfinite(boxes).all().reshape(1)
+    if not bool(finite.all()):
+        rows = torch.nonzero(~finite).flatten().tolist()
+        tokens = list(item.get("ann_tokens") or [])
+        first = f", annotation {tokens[rows[0]]!r}" if rows[0] < len(tokens) else ""
+        raise DataFormatError(
+            f"Expected finite `gt_boxes` for sample {item.get('sample_token', '<unknown>')!r}, got NaN or "
+            f"inf in object row(s) {rows[:5]}{first}"
+        )
+
+
 def collate_caption_batch(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Collate dataset items into the batch contract.
 
@@ -294,6 +308,8 @@ def collate_caption_batch(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """
     if not items:
         raise MTAConfigError("Expected `items` to hold at least one dataset item, got none")
+    for item in items:
+        _check_finite_gt(item)
     return {
         "images": torch.stack([it["images"] for it in items]),
         "intrinsics": torch.stack([it["intrinsics"] for it in items]),

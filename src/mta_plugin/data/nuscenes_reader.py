@@ -263,6 +263,7 @@ class NuScenesReader:
             names.append(detection)
             attrs.append(self._attribute_of(ann))
         boxes = self._ego_boxes(kept, ego_from_global, report)
+        self._check_finite_boxes(sample, kept, boxes)
         report.num_objects += len(kept)
         log = self.tables.get("log", scene["log_token"], f"scene {scene['name']!r}")
         return SampleRecord(
@@ -280,6 +281,20 @@ class NuScenesReader:
             num_radar_pts=np.array([a["num_radar_pts"] for a in kept], dtype=np.int64),
             ann_tokens=tuple(a["token"] for a in kept),
         )
+
+    def _check_finite_boxes(
+        self, sample: dict[str, Any], anns: Sequence[dict[str, Any]], boxes: np.ndarray
+    ) -> None:
+        """Raise naming the sample and annotation when a box is NaN/inf (e.g. a zero quaternion)."""
+        bad = np.flatnonzero(~np.isfinite(boxes).all(axis=1))
+        if bad.size:
+            ann = anns[int(bad[0])]
+            raise DataFormatError(
+                f"Expected finite ego-frame boxes for sample {sample['token']!r}, got "
+                f"{bad.size} non-finite box(es), the first from sample_annotation {ann['token']!r} "
+                f"(translation {ann['translation']}, size {ann['size']}, rotation {ann['rotation']}) in "
+                f"`{self.tables.path_of('sample_annotation')}`; a zero quaternion or a broken ego pose?"
+            )
 
     def _camera(
         self, sample: dict[str, Any], channel: str, ego_from_global: np.ndarray

@@ -8,6 +8,7 @@ naming the file, the record (index and token) and the field at fault.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -34,7 +35,9 @@ TABLE_NAMES: tuple[str, ...] = (
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    # Python's json module decodes the non-standard literals NaN and Infinity: refuse them here,
+    # so a NaN box or pose is reported with its file and record instead of poisoning the losses.
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _is_vector(size: int) -> Callable[[Any], bool]:
@@ -66,12 +69,12 @@ def _is_str_list(value: Any) -> bool:
 _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "str": (_is_str, "a string"),
     "int": (_is_int, "an integer"),
-    "number": (_is_number, "a number"),
+    "number": (_is_number, "a finite number"),
     "bool": (lambda v: isinstance(v, bool), "a boolean"),
-    "vec3": (_is_vector(3), "a list of 3 numbers"),
-    "quat": (_is_vector(4), "a list of 4 numbers (quaternion w, x, y, z)"),
+    "vec3": (_is_vector(3), "a list of 3 numbers, all finite"),
+    "quat": (_is_vector(4), "a list of 4 numbers, all finite (quaternion w, x, y, z)"),
     "str_list": (_is_str_list, "a list of strings"),
-    "intrinsic": (_is_intrinsic, "a 3x3 list of numbers or an empty list"),
+    "intrinsic": (_is_intrinsic, "a 3x3 list of finite numbers or an empty list"),
 }
 
 TABLE_FIELDS: dict[str, dict[str, str]] = {
@@ -137,6 +140,14 @@ def _short(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def _record_label(record: dict[str, Any]) -> str:
+    """``token '…'`` plus ``, sample '…'`` for records that belong to a sample (annotations, sample_data)."""
+    label = f"token {_short(record.get('token'))}"
+    if isinstance(record.get("sample_token"), str):
+        label += f", sample {_short(record['sample_token'])}"
+    return label
+
+
 def check_table(name: str, records: Any, path: Path) -> list[dict[str, Any]]:
     """Check one decoded table against :data:`TABLE_FIELDS` and return it.
 
@@ -160,12 +171,12 @@ def check_table(name: str, records: Any, path: Path) -> list[dict[str, Any]]:
         for field, check, description in fields:
             if field not in record:
                 raise DataFormatError(
-                    f"Expected record {index} (token {_short(record.get('token'))}) of `{path}` "
+                    f"Expected record {index} ({_record_label(record)}) of `{path}` "
                     f"to have the field `{field}`, got the fields {sorted(record)}"
                 )
             if not check(record[field]):
                 raise DataFormatError(
-                    f"Expected `{field}` of record {index} (token {_short(record.get('token'))}) "
+                    f"Expected `{field}` of record {index} ({_record_label(record)}) "
                     f"of `{path}` to be {description}, got {_short(record[field])}"
                 )
         token = record["token"]
