@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -137,6 +137,15 @@ class CaptionTable:
     def record(self, token: str) -> dict[str, Any] | None:
         """The raw record of ``token`` (all sub-captions), or ``None``."""
         return self._records.get(token)
+
+    def unknown_tokens(self, is_known: Callable[[str], bool]) -> list[str]:
+        """Tokens of records that name no known ``sample_annotation`` (in file order).
+
+        Args:
+            is_known: Whether a token is a sample_annotation of the dataset, e.g.
+                ``lambda t: tables.has("sample_annotation", t)``.
+        """
+        return [token for token in self._records if not is_known(token)]
 
     def final_caption(self, token: str, stats: CaptionStats | None = None) -> str:
         """``final_caption`` of ``token`` or the fallback; counts the cause in ``stats``."""

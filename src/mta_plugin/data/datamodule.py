@@ -16,6 +16,7 @@ once with :func:`mta_plugin.data.splits.write_official_splits`.
 
 from __future__ import annotations
 
+import logging
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -39,6 +40,8 @@ from mta_plugin.data.nuscenes_tables import NuScenesTables
 from mta_plugin.data.splits import DEFAULT_SPLITS_FILE, read_splits
 from mta_plugin.data.synthetic.generator import generate_synthetic_dataset
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
+
+log = logging.getLogger(__name__)
 
 
 def _plain(value: Any) -> Any:
@@ -140,6 +143,8 @@ class NuScenesCaptionDataModule(L.LightningDataModule):
         self._captions: CaptionTable | None = None
         self._splits: dict[str, list[str]] | None = None
         self._datasets: dict[str, NuScenesCaptionDataset] = {}
+        self.caption_report: dict[str, int] = {}
+        """``records`` in the captions file and ``unknown_tokens`` among them (set when loaded)."""
 
     def _check_generator_args(self, kwargs: dict[str, Any]) -> None:
         for key in ("root", "version", "captions_file", "splits_file"):
@@ -187,7 +192,22 @@ class NuScenesCaptionDataModule(L.LightningDataModule):
             self._splits = read_splits(self.splits_path)
             self._captions = CaptionTable.from_file(self.captions_path, self.fallback_caption)
             self._reader = NuScenesReader(NuScenesTables(self.data_root, self.version))
+            self._report_unknown_caption_tokens(self._reader, self._captions)
         return self._reader, self._captions, self._splits
+
+    def _report_unknown_caption_tokens(self, reader: NuScenesReader, captions: CaptionTable) -> None:
+        """Count caption records keyed by a token that is no sample_annotation here; warn once."""
+        unknown = captions.unknown_tokens(lambda token: reader.tables.has("sample_annotation", token))
+        self.caption_report = {"records": len(captions), "unknown_tokens": len(unknown)}
+        if unknown:
+            message = (
+                f"{len(unknown)} of {len(captions)} caption records in `{self.captions_path}` name "
+                f"sample_annotation tokens that are not in "
+                f"`{reader.tables.path_of('sample_annotation')}` (e.g. {unknown[:3]}); they are "
+                "ignored. HINT: a captions file of another nuScenes version (trainval vs mini)?"
+            )
+            log.warning(message)
+            warnings.warn(message, MTAWarning, stacklevel=3)
 
     # -- datasets --------------------------------------------------------------------------
     def dataset(self, split: str) -> NuScenesCaptionDataset:
