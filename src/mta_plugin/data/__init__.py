@@ -6,7 +6,8 @@ Public entry points:
 * :func:`generate_synthetic_dataset` -- write a dataset in the real file formats
   (``python -m mta_plugin.data.synthetic ROOT`` on the command line).
 * :class:`NuScenesTables`, :class:`NuScenesReader`, :class:`CaptionTable`,
-  :func:`read_splits` / :func:`write_official_splits` -- the readers.
+  :func:`read_splits` / :func:`write_official_splits` -- the readers;
+  :func:`read_info_file` -- mmdet3d ``.pkl`` info files, only with ``allow_pickle=True``.
 * :class:`NuScenesCaptionDataset`, :func:`collate_caption_batch` -- dataset and batch contract.
 * :func:`draw_bev` -- BEV picture of GT and predicted boxes.
 """
@@ -27,6 +28,7 @@ from mta_plugin.data.dataset import (
     NuScenesCaptionDataset,
     collate_caption_batch,
 )
+from mta_plugin.data.info_files import InfoFile, read_info_file
 from mta_plugin.data.nuscenes_reader import (
     CameraRecord,
     NuScenesReader,
@@ -59,6 +61,7 @@ __all__ = [
     "CaptionStats",
     "CaptionTable",
     "FilterStats",
+    "InfoFile",
     "NuScenesCaptionDataModule",
     "NuScenesCaptionDataset",
     "NuScenesReader",
@@ -70,6 +73,7 @@ __all__ = [
     "draw_bev",
     "generate_synthetic_dataset",
     "official_splits",
+    "read_info_file",
     "read_splits",
     "time_of_day_of",
     "weather_of",

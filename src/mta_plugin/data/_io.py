@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from mta_plugin.data.info_files import is_pickle_file
 from mta_plugin.errors import DataFormatError
 
 
@@ -24,12 +25,18 @@ def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
         The decoded JSON value.
 
     Raises:
-        DataFormatError: If the file is missing, unreadable, not UTF-8 or not valid JSON
-            (a truncated download, for example).
+        DataFormatError: If the file is missing, unreadable, a pickle, not UTF-8 or not valid
+            JSON (a truncated download, for example).
     """
     path = Path(path)
     if not path.is_file():
         raise DataFormatError(f"Expected {what} `{path}` to exist, got no such file")
+    if is_pickle_file(path):
+        raise DataFormatError(
+            f"Expected {what} `{path}` to be JSON, got a pickle file; data files are never unpickled "
+            "(pickle can run code). HINT: for an mmdet3d / BEVFormer info file use "
+            "`mta_plugin.data.read_info_file(path, allow_pickle=True)` if you trust it."
+        )
     try:
         with path.open("r", encoding="utf-8") as handle:
             return json.load(handle)
