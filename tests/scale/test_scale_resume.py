@@ -21,11 +21,16 @@ import json
 import signal
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
 import torch
-from _scale_helpers import ResumableLoader, ToyScenes
+from _scale_helpers import ResumableLoader, ToyLit, ToyScenes, toy_mta_config
+
+from mta_plugin import MTACallback
+from mta_plugin.errors import MTAWarning
+from mta_plugin.text import HashingTextEncoder
 
 pytestmark = pytest.mark.slow
 
@@ -89,6 +94,9 @@ def test_killed_run_died_mid_epoch_after_a_checkpoint(runs: Path) -> None:
     assert empty >= 1  # the toy data has an empty step among the first three: the counter is exercised
     assert ckpt["callbacks"]["MTACallback"]["stats"] == {"steps": CHECKPOINT_STEP, "skipped_nonfinite": 0,
                                                          "empty_steps": empty}
+    # ... and so is the text cache handle: which encoder made the BLA targets, and where they are cached
+    assert ckpt["callbacks"]["MTACallback"]["text"] == {"identity": HashingTextEncoder(dim=12).identity, "dim": 12,
+                                                        "cache_dir": str(runs / "text_cache")}
 
 
 def test_resumed_parameters_equal_uninterrupted_run_bitwise(runs: Path) -> None:
@@ -132,3 +140,18 @@ def test_captions_in_the_shared_cache_are_not_encoded_again_after_resume(runs: P
     # the resumed run re-did steps 4 and 5, whose captions the killed run had put in the shared cache
     redone = _captions_of_step(CHECKPOINT_STEP + 1) | _captions_of_step(CHECKPOINT_STEP + 2)
     assert redone and redone <= set(killed)
+
+
+def test_resuming_with_another_text_encoder_warns() -> None:
+    def setup(encoder: HashingTextEncoder) -> MTACallback:
+        callback = MTACallback(toy_mta_config(), text_encoder=encoder)
+        callback.setup(None, ToyLit(), "fit")  # type: ignore[arg-type]  # setup does not use the trainer
+        return callback
+
+    saved = setup(HashingTextEncoder(dim=12)).state_dict()
+    assert saved["text"]["identity"] == "hashing:dim12:seed0:l2"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MTAWarning)
+        setup(HashingTextEncoder(dim=12)).load_state_dict(saved)  # the same encoder: silent
+    with pytest.warns(MTAWarning, match=r"another BLA text encoder.*identity.*hashing:dim12:seed0:l2.*seed1"):
+        setup(HashingTextEncoder(dim=12, seed=1)).load_state_dict(saved)

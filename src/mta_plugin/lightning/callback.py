@@ -10,12 +10,12 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
-from lightning.pytorch.utilities import rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from typing_extensions import override
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, get_mta
-from mta_plugin.errors import MTAError
+from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 
 
@@ -50,6 +50,7 @@ class MTACallback(pl.Callback):
         self.text_encoder = text_encoder
         self.inference_checkpoint = inference_checkpoint
         self._pending_state: dict[str, int] = {}
+        self._pending_text: dict[str, Any] | None = None
         self._mta: MTA | None = None
 
     @property
@@ -68,6 +69,7 @@ class MTACallback(pl.Callback):
             return
         self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
         self._mta.load_state_dict(self._pending_state)
+        self._check_text_handle()
         heads = sum(p.numel() for p in self._mta.heads.parameters())
         rank_zero_info(f"MTA attached: taps {self._mta.taps.describe()}; {heads:,} head parameters.")
 
@@ -110,13 +112,45 @@ class MTACallback(pl.Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        return {"stats": self._mta.state_dict() if self._mta is not None else dict(self._pending_state)}
+        state: dict[str, Any] = {
+            "stats": self._mta.state_dict() if self._mta is not None else dict(self._pending_state)
+        }
+        text = self._text_handle()
+        if text is not None:
+            state["text"] = text
+        elif self._pending_text is not None:
+            state["text"] = dict(self._pending_text)
+        return state
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self._pending_state = dict(state_dict.get("stats", {}))
+        self._pending_text = state_dict.get("text")
         if self._mta is not None:
             self._mta.load_state_dict(self._pending_state)
+            self._check_text_handle()
+
+    def _text_handle(self) -> dict[str, Any] | None:
+        """Which text encoder (identity, dim) and cache directory made the BLA targets of this run."""
+        text = self._mta.text if self._mta is not None else None
+        if text is None:
+            return None
+        identity = getattr(text.encoder, "identity", None)
+        return {"identity": None if identity is None else str(identity), "dim": text.dim,
+                "cache_dir": self.config.text_cache_dir}
+
+    def _check_text_handle(self) -> None:
+        saved, now = self._pending_text, self._text_handle()
+        if not saved or now is None:
+            return
+        changed = [k for k in ("identity", "dim") if saved.get(k) is not None and saved.get(k) != now[k]]
+        if changed:
+            rank_zero_warn(
+                f"Resuming with another BLA text encoder than the checkpoint's ({', '.join(changed)}: "
+                f"{[saved.get(k) for k in changed]} in the checkpoint, {[now[k] for k in changed]} now): the BLA "
+                "targets change mid-run. HINT: resume with the checkpoint's `mta.text_encoder`.",
+                category=MTAWarning,
+            )
 
 
 def _probe_for(pl_module: pl.LightningModule) -> Any:
