@@ -12,13 +12,15 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import pytest
 import torch
 from _scale_helpers import ToyStack, collate_toy, forward_hook_count, toy_losses, toy_mta_config, toy_sample
 from torch import nn
 
 from mta_plugin import MTA, compare_to_bare, inference_state_dict
-from mta_plugin.errors import MTAError
+from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import export_program, graph_signature
 from mta_plugin.text import HashingTextEncoder
 
@@ -82,10 +84,13 @@ def test_attached_before_compile_trains_like_eager_and_exports_bare(how: str, ea
     # export after compiled training: exactly the bare model
     x = _batches()[0]["x"]
     bare = Root()
-    bare.load_state_dict(inference_state_dict(root), strict=True)
-    report = compare_to_bare(root, bare, (x,))
+    # re-attaching after the export re-registers hooks on a model compiled in place: MTA says so
+    warns = pytest.warns(MTAWarning, match="Re-attaching MTA hooks while `<root>`")
+    with warns if how == "in_place" else nullcontext():
+        bare.load_state_dict(inference_state_dict(root), strict=True)
+        report = compare_to_bare(root, bare, (x,))
+        assert graph_signature(export_program(root, (x,))) == graph_signature(export_program(bare, (x,)))
     assert report.ok, report.as_dict()
-    assert graph_signature(export_program(root, (x,))) == graph_signature(export_program(bare, (x,)))
     assert hasattr(root, "mta") and forward_hook_count(root) == 4  # restored after the export
 
 
