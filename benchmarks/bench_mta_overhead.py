@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -131,28 +132,43 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def _paired(times: dict[Any, list[float]], num: Any, den: Any) -> dict[str, float]:
+    """Median and spread of the per-repetition ratios ``num / den`` (each pair ran back to back)."""
+    ratios = sorted(a / b for a, b in zip(times[num], times[den]))
+    q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
+    return {"median": statistics.median(ratios), "q1": q[0], "q3": q[2], "min": ratios[0], "max": ratios[-1]}
+
+
 def time_training(args: argparse.Namespace) -> dict[str, Any]:
     model, mta, batch = build(args)
     model.train()
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
     for mode in (False, True):  # warm-up both paths
         train_step(model, mta, batch, opt, mode)
-    times: dict[bool, list[float]] = {False: [], True: []}
+    wall: dict[bool, list[float]] = {False: [], True: []}
+    cpu: dict[bool, list[float]] = {False: [], True: []}
     for rep in range(args.reps):
         order = (False, True) if rep % 2 == 0 else (True, False)
         for mode in order:
             _sync(args.device)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             train_step(model, mta, batch, opt, mode)
             _sync(args.device)
-            times[mode].append(time.perf_counter() - t0)
-    off, on = statistics.median(times[False]), statistics.median(times[True])
+            wall[mode].append(time.perf_counter() - t0)
+            cpu[mode].append(time.process_time() - c0)
+    off, on = statistics.median(wall[False]), statistics.median(wall[True])
     return {
         "train_step_s_off": off,
         "train_step_s_on": on,
         "train_ratio_on_off": on / off,
-        "train_step_s_off_all": times[False],
-        "train_step_s_on_all": times[True],
+        "train_ratio_paired": _paired(wall, True, False),
+        # CPU time of this process: less sensitive than wall time to other processes on a shared machine
+        "train_cpu_s_off": statistics.median(cpu[False]),
+        "train_cpu_s_on": statistics.median(cpu[True]),
+        "train_cpu_ratio_on_off": statistics.median(cpu[True]) / statistics.median(cpu[False]),
+        "train_cpu_ratio_paired": _paired(cpu, True, False),
+        "train_step_s_off_all": wall[False],
+        "train_step_s_on_all": wall[True],
     }
 
 
@@ -166,10 +182,11 @@ def time_inference(args: argparse.Namespace) -> dict[str, Any]:
     inputs = (batch["images"][:1], batch["intrinsics"][:1], batch["cam2ego"][:1])
     report = compare_to_bare(model, bare, inputs)
     times: dict[str, list[float]] = {"bare": [], "detached": [], "attached_idle": []}
+    cpu: dict[str, list[float]] = {k: [] for k in times}
 
     def run(name: str) -> None:
         _sync(args.device)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             if name == "bare":
                 bare(*inputs)
@@ -180,6 +197,7 @@ def time_inference(args: argparse.Namespace) -> dict[str, Any]:
                 model(*inputs)  # hooks registered but not armed (validation-time cost)
         _sync(args.device)
         times[name].append(time.perf_counter() - t0)
+        cpu[name].append(time.process_time() - c0)
 
     for name in times:
         run(name)
@@ -188,12 +206,16 @@ def time_inference(args: argparse.Namespace) -> dict[str, Any]:
         for name in names:
             run(name)
     med = {k: statistics.median(v[1:]) for k, v in times.items()}
+    med_cpu = {k: statistics.median(v[1:]) for k, v in cpu.items()}
     return {
         "infer_s_bare": med["bare"],
         "infer_s_detached": med["detached"],
         "infer_s_attached_idle": med["attached_idle"],
         "infer_ratio_detached_bare": med["detached"] / med["bare"],
         "infer_ratio_attached_idle_bare": med["attached_idle"] / med["bare"],
+        "infer_ratio_paired": _paired({k: v[1:] for k, v in times.items()}, "detached", "bare"),
+        "infer_cpu_ratio_detached_bare": med_cpu["detached"] / med_cpu["bare"],
+        "infer_cpu_ratio_attached_idle_bare": med_cpu["attached_idle"] / med_cpu["bare"],
         "export": report.as_dict(),
     }
 
@@ -250,22 +272,27 @@ def main() -> None:
     result.update(time_inference(args))
     mem_off, mem_on = peak_memory(args, False), peak_memory(args, True)
     result.update(peak_mem_mib_off=mem_off, peak_mem_mib_on=mem_on, peak_mem_ratio_on_off=mem_on / mem_off)
+    tp, ip = result["train_ratio_paired"], result["infer_ratio_paired"]
     print(
         f"training step  off {result['train_step_s_off'] * 1e3:9.1f} ms   on {result['train_step_s_on'] * 1e3:9.1f} ms"
-        f"   ratio on/off {result['train_ratio_on_off']:.3f}"
+        f"   ratio on/off {result['train_ratio_on_off']:.3f}   (paired reps: median {tp['median']:.3f},"
+        f" IQR {tp['q1']:.3f}..{tp['q3']:.3f}; CPU time ratio {result['train_cpu_ratio_on_off']:.3f})"
     )
     print(f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off {mem_on / mem_off:.3f}")
     print(
         f"inference      bare {result['infer_s_bare'] * 1e3:8.1f} ms   "
         f"detached {result['infer_s_detached'] * 1e3:8.1f} ms"
-        f"   ratio {result['infer_ratio_detached_bare']:.3f}   (attached, idle hooks: "
-        f"{result['infer_ratio_attached_idle_bare']:.3f})"
+        f"   ratio {result['infer_ratio_detached_bare']:.3f}   (paired reps: median {ip['median']:.3f},"
+        f" IQR {ip['q1']:.3f}..{ip['q3']:.3f}; CPU time ratio {result['infer_cpu_ratio_detached_bare']:.3f};"
+        f" attached with idle hooks: {result['infer_ratio_attached_idle_bare']:.3f})"
     )
     print(
         f"export         graph identical {result['export']['graph_identical']}, outputs bitwise equal "
         f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
         f"{result['export']['bare_num_parameters']:,}"
     )
+    print(f"load average during the run: {os.getloadavg()[0]:.2f} (1 min), {args.threads} torch threads")
+    result["loadavg_1min_end"] = os.getloadavg()[0]
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
