@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,18 +107,18 @@ def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, ex
 
 
 def write_json_atomic(path: str | os.PathLike, payload: Mapping[str, Any]) -> Path:
-    """Write JSON so that the file is either the old one or the complete new one."""
+    """Write JSON so that the file is either the old one or the complete new one.
+
+    The text goes to a hidden temporary file next to ``path``, is flushed to disk and then moved
+    over ``path`` with ``os.replace``; an exception midway removes the temporary file and leaves
+    the previous ``path`` as it was. Non-finite floats become ``null`` (strict JSON).
+    """
+    from mta_plugin.data._io import atomic_open
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(payload), f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "w") as f:
+        json.dump(_jsonable(payload), f, indent=2, sort_keys=True, allow_nan=False)
+        f.write("\n")
     return path
 
 

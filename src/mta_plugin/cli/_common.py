@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,23 @@ def rebuild_bare(module: Any) -> Any:
     return bare.to(module.device)
 
 
+def save_program_atomic(program: torch.export.ExportedProgram, path: Path) -> Path:
+    """``torch.export.save`` to a temporary file next to ``path``, moved over it only when complete.
+
+    An exception midway (disk full, an unserialisable node) leaves the previous ``path`` intact and
+    no partial file behind.
+    """
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.export.save(program, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
 def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: bool = True,
                      program: bool = True) -> dict[str, Any]:
     """Export the bare inference graph and prove it equals the bare model's; returns the report."""
@@ -74,9 +92,7 @@ def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: 
     bare = rebuild_bare(module).eval()
     if program:
         ep = export_program(module, args)
-        tmp = directory / "model.pt2.tmp"
-        torch.export.save(ep, tmp)
-        os.replace(tmp, directory / "model.pt2")
+        save_program_atomic(ep, directory / "model.pt2")
         result = compare_to_bare(module, bare, args)
         report.update(result.as_dict())
         report["torch_export"] = str(directory / "model.pt2")

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._common import build_datamodule, build_model, export_artifacts, log, mta_config, output_dir
+from mta_plugin.data._io import atomic_open
 from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
 from mta_plugin.lightning import MTACallback
 
@@ -22,7 +23,8 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     """Everything ``mta-train`` does, callable from Python with a composed config."""
     start = time.perf_counter()
     out = output_dir(cfg)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    with atomic_open(out / "config.yaml") as handle:
+        handle.write(OmegaConf.to_yaml(cfg, resolve=True))
     pl.seed_everything(cfg.seed, workers=True)
     dm = build_datamodule(cfg, "fit")
     model = build_model(cfg, dm, out)
