@@ -305,8 +305,8 @@ def reference_scene(index: int, objects: int, seed: int = 0, hw: tuple[int, int]
     boxes = torch.cat([xy, torch.rand(objects, 1, generator=g), size, yaw, torch.zeros(objects, 2)], dim=1)
     labels = torch.randint(len(DETECTION_CLASSES), (objects,), generator=g)
     captions = [
-        f"a {COLOURS[int(torch.randint(len(COLOURS), (1,), generator=g))]} {DETECTION_CLASSES[int(c)].replace('_', ' ')}"
-        f" is {'left' if float(b[1]) > 0 else 'right'} of the ego car ."
+        f"a {COLOURS[int(torch.randint(len(COLOURS), (1,), generator=g))]}"
+        f" {DETECTION_CLASSES[int(c)].replace('_', ' ')} is {'left' if float(b[1]) > 0 else 'right'} of the ego car ."
         for c, b in zip(labels, boxes)
     ]
     return {
@@ -344,15 +344,17 @@ class ReferenceScenes(torch.utils.data.Dataset):
 REFERENCE_TINY = dict(
     preset="demo", embed_dims=32, num_queries=20, bev_h=10, bev_w=10, backbone_channels=[8, 16], ffn_dims=64,
     qformer_dim=64, qformer_depth=2, bev_token_stride=5, num_visual_tokens=2, llm_hidden_size=64,
-    llm_intermediate_size=128, llm_layers=1, adapter_layers=1, captions_per_sample=2, num_predictions=5, caption_sampling="first",
+    llm_intermediate_size=128, llm_layers=1, adapter_layers=1, captions_per_sample=2, num_predictions=5,
+    caption_sampling="first",
 )
 """A very small reference stack (two Q-Former blocks, one LLM layer) for the DDP and hostile-input tests."""
 
 
 def reference_mta_config(**dca: Any) -> dict[str, Any]:
     """The packaged default ``mta`` config adapted to :data:`REFERENCE_TINY` (ℓ = 1 of 2 blocks, hashing text)."""
-    import yaml
     from importlib.resources import files
+
+    import yaml
 
     cfg = yaml.safe_load((files("mta_plugin.conf") / "mta" / "default.yaml").read_text())
     cfg["text_cache_dir"] = None
