@@ -198,13 +198,19 @@ def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
     return ids, lengths, len(vocab)
 
 
+def _token_positions(lengths: np.ndarray, num_tokens: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sentence of every token and how many tokens its sentence has from it on (itself included)."""
+    sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
+    remaining = np.cumsum(lengths)[sentence_of] - np.arange(num_tokens, dtype=np.int64)
+    return sentence_of, remaining
+
+
 def _chunk_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) -> tuple[np.ndarray, np.ndarray]:
     """Packed keys ``t1 * base^(k-1) + ... + tk`` of all 1..max_n-grams of some sentences.
 
     Keys of order ``k`` lie in ``[base^(k-1), base^k)``, so orders never collide.
     """
-    sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
-    remaining = np.cumsum(lengths)[sentence_of] - np.arange(len(tokens), dtype=np.int64)
+    sentence_of, remaining = _token_positions(lengths, len(tokens))
     keys_all, sent_all = [], []
     key = np.zeros(len(tokens), dtype=np.int64)
     for k in range(1, max_n + 1):
@@ -222,8 +228,7 @@ def _dense_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) 
     Every order re-indexes (previous n-gram id, next token) densely; the order sits in the
     top bits.
     """
-    sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
-    remaining = np.cumsum(lengths)[sentence_of] - np.arange(len(tokens), dtype=np.int64)
+    sentence_of, remaining = _token_positions(lengths, len(tokens))
     keys_all, sent_all = [], []
     key = np.zeros(len(tokens), dtype=np.int64)
     for k in range(1, max_n + 1):
