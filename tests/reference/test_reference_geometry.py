@@ -59,11 +59,31 @@ def test_lift_averages_the_cameras_that_see_a_cell():
     # camera c's feature map is the constant c + 1
     feats = (torch.arange(6, dtype=torch.float32) + 1).view(1, 6, 1, 1, 1).expand(1, 6, 4, 12, 20)
     lifted = encoder.lift(feats, intrinsics[None], cam2ego[None], (H, W))
-    assert lifted.shape == (1, 4, 20, 20)
+    # 4 heights x 4 channels, heights folded into channels (lowest first)
+    assert lifted.shape == (1, 16, 20, 20)
     # cell (row 10, col 15) = (x 28.2, y 2.6): only the front camera (index 0) sees it
-    assert lifted[0, :, 10, 15].tolist() == pytest.approx([1.0] * 4, abs=1e-5)
+    assert lifted[0, :, 10, 15].tolist() == pytest.approx([1.0] * 16, abs=1e-5)
     # cell (row 10, col 4) = (x -28.2, y 2.6): only the back camera (index 3) sees it
-    assert lifted[0, :, 10, 4].tolist() == pytest.approx([4.0] * 4, abs=1e-5)
+    assert lifted[0, :, 10, 4].tolist() == pytest.approx([4.0] * 16, abs=1e-5)
+
+
+def test_lift_keeps_the_heights_apart():
+    """Each height of a pillar samples its own image row: the depth cue of the lift."""
+    intrinsics, cam2ego = _front_camera(translation=(0.0, 0.0, 1.5))
+    pc_range = (0.0, -1.0, -2.0, 20.0, 1.0, 2.0)  # one row of 10 cells along x, 2 m each
+    encoder = LiftBEVEncoder(1, 1, 10, pc_range, num_points_in_pillar=2)  # heights z = -1, +1
+    # feature = image row v (pixel centres), on a full-resolution map
+    rows = torch.arange(H, dtype=torch.float32).view(1, 1, 1, H, 1).expand(1, 1, 1, H, W)
+    lifted = encoder.lift(rows, intrinsics, cam2ego, (H, W))
+    assert lifted.shape == (1, 2, 1, 10)
+    for j in range(10):
+        x = 1.0 + 2.0 * j  # cell centre
+        for z_index, z in enumerate((-1.0, 1.0)):
+            v = H / 2 + F * (1.5 - z) / x  # pinhole: v = cy + f * (down) / depth
+            if 0 <= v <= H - 1:
+                assert lifted[0, z_index, 0, j].item() == pytest.approx(v, abs=1e-3), (j, z)
+            elif v > H:
+                assert lifted[0, z_index, 0, j].item() == 0.0  # below the image: no camera sees it
 
 
 def test_inverse_sigmoid_inverts_sigmoid():

@@ -5,10 +5,16 @@ to the image points its pillar projects to) and temporal self-attention. The ref
 keeps the geometry and drops the learned sampling: every BEV cell's pillar of
 ``num_points_in_pillar`` 3D points (ego frame, cell centre at evenly spaced heights) is projected
 with ``cam2ego`` and ``intrinsics`` into every camera, the image features are bilinearly sampled
-there (``grid_sample``), and the samples are averaged over all (camera, height) pairs that land
-inside an image in front of the camera. The lifted features, projected to ``embed_dims``, are
-added to the learnable BEV queries and their positional encoding, then refined by
-``num_layers`` residual 3x3 conv blocks. No temporal fusion (``prev_bev``) is done.
+there (``grid_sample``), and at each height the samples are averaged over the cameras in front
+of which the point lies inside the image. The heights are kept apart: as in Simple-BEV, the
+``num_points_in_pillar`` per-height maps are folded into channels (``[B, Z * C, H, W]``) and
+``input_proj`` (a 1x1 conv) maps them to ``embed_dims``. That vertical profile is the lift's
+depth cue: along a camera ray every cell samples the same pixels, but only at the object's own
+cell do the heights of the object (and not the ground in front of or the sky behind it) project
+onto it. Averaging over the heights as well, as an earlier version did, throws the cue away and
+smears each object evenly along its ray. The projected features are added to the learnable BEV
+queries and their positional encoding, then refined by ``num_layers`` residual 3x3 conv blocks.
+No temporal fusion (``prev_bev``) is done.
 
 Conventions (shared with BEVFormer): BEV row ``i`` runs along ego +y, column ``j`` along ego +x,
 flattened index ``i * bev_w + j``; the grid spans ``point_cloud_range``
@@ -131,6 +137,8 @@ class LiftBEVEncoder(nn.Module):
         ...           torch.zeros(16, 16), torch.zeros(1, 16, 4, 4))
         >>> bev.shape
         torch.Size([1, 16, 16])
+        >>> enc.lift(feats, K, torch.eye(4).expand(1, 6, 4, 4), (24, 40)).shape  # 4 heights x 16
+        torch.Size([1, 64, 4, 4])
     """
 
     def __init__(
@@ -146,12 +154,13 @@ class LiftBEVEncoder(nn.Module):
         self.embed_dims = embed_dims
         self.bev_h = bev_h
         self.bev_w = bev_w
+        self.num_points_in_pillar = int(num_points_in_pillar)
         self.register_buffer(
             "pillar_points",
             bev_pillar_points(bev_h, bev_w, point_cloud_range, num_points_in_pillar),
             persistent=False,
         )
-        self.input_proj = nn.Conv2d(embed_dims, embed_dims, 1)
+        self.input_proj = nn.Conv2d(self.num_points_in_pillar * embed_dims, embed_dims, 1)
         self.layers = nn.ModuleList([ResidualConvBlock(embed_dims) for _ in range(num_layers)])
 
     def lift(
@@ -161,7 +170,9 @@ class LiftBEVEncoder(nn.Module):
         cam2ego: torch.Tensor,
         image_hw: tuple[int, int],
     ) -> torch.Tensor:
-        """Average the image features seen by each BEV cell: ``[B, C, bev_h, bev_w]``."""
+        """Per height, the image features seen by each BEV cell, averaged over the cameras that
+        see it (0 where none does), heights folded into channels: ``[B, Z * C, bev_h, bev_w]``
+        with channel ``z * C + c`` = feature ``c`` at height ``z`` (lowest first)."""
         batch, cams, channels, feat_h, feat_w = img_feats.shape
         num_z, num_cells, _ = self.pillar_points.shape
         grid, valid = project_to_cameras(
@@ -177,9 +188,10 @@ class LiftBEVEncoder(nn.Module):
         )
         sampled = sampled.reshape(batch, cams, channels, num_z, num_cells)
         weight = valid.reshape(batch, cams, 1, num_z, num_cells).to(sampled.dtype)
-        total = (sampled * weight).sum(dim=(1, 3))
-        count = weight.sum(dim=(1, 3)).clamp_min(1.0)
-        return (total / count).reshape(batch, channels, self.bev_h, self.bev_w)
+        total = (sampled * weight).sum(dim=1)  # [B, C, Z, cells]
+        count = weight.sum(dim=1).clamp_min(1.0)
+        lifted = (total / count).transpose(1, 2)  # [B, Z, C, cells]
+        return lifted.reshape(batch, num_z * channels, self.bev_h, self.bev_w)
 
     def forward(
         self,
