@@ -23,19 +23,20 @@ def test_demo_preset_shapes_and_keys():
     model.pts_bbox_head.register_forward_hook(lambda m, a, o: head_out.update(o))
     out = model(*cams(batch))
     assert set(out) == {"bev_embed", "all_cls_scores", "all_bbox_preds", "cls_scores", "bbox_preds"}
-    assert out["bev_embed"].shape == (400, 2, 64)
-    assert out["all_cls_scores"].shape == (2, 2, 100, 10)
-    assert out["all_bbox_preds"].shape == (2, 2, 100, 10)
-    assert out["cls_scores"].shape == out["bbox_preds"].shape == (2, 100, 10)
+    assert out["bev_embed"].shape == (32 * 32, 2, 64)
+    assert out["all_cls_scores"].shape == (2, 2, 256, 10)
+    assert out["all_bbox_preds"].shape == (2, 2, 256, 10)
+    assert out["cls_scores"].shape == out["bbox_preds"].shape == (2, 256, 10)
     assert set(head_out) == {"bev_embed", "all_cls_scores", "all_bbox_preds", "enc_cls_scores",
                              "enc_bbox_preds"}
     # metric centres inside the point cloud range
     assert float(out["bbox_preds"][..., :2].detach().abs().max()) <= 51.2
 
     train = model.forward_train(batch)
-    assert set(train.losses) == {"loss_cls", "loss_bbox", "loss_det", "loss_lm"}
+    assert set(train.losses) == {"loss_cls", "loss_bbox", "loss_heatmap", "loss_det", "loss_lm"}
     assert all(v.dim() == 0 and torch.isfinite(v) for v in train.losses.values())
-    expected_det = 2.0 * train.losses["loss_cls"] + 0.25 * train.losses["loss_bbox"]
+    expected_det = (2.0 * train.losses["loss_cls"] + 0.25 * train.losses["loss_bbox"]
+                    + 1.0 * train.losses["loss_heatmap"])
     assert torch.allclose(train.losses["loss_det"], expected_det)
     targets = train.caption_targets
     rows = 2 * 8

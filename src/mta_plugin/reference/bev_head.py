@@ -15,6 +15,17 @@ Box centres are **metric** ego-frame metres, exactly like BEVFormer (its head de
 sigmoid reference into ``point_cloud_range``) and like :func:`mta_plugin.boxes.encode_boxes`, so
 ``decode_boxes(all_bbox_preds[-1])`` gives decoded boxes directly. The BEV encoder is the
 geometric lift of :mod:`mta_plugin.reference.bev_encoder`, not spatial cross-attention.
+
+**Grid-initialised reference points** (``reference_init="grid"``, the default; BEVFormer's own
+initialisation is ``"random"``): the initial reference point of query ``q`` is
+``sigmoid(transformer.reference_points(query_pos_q))`` in both cases, but with ``"grid"`` the
+``reference_points`` Linear starts as the identity on the first three channels of ``query_pos``
+(zero elsewhere, zero bias) and those channels start at the logits of a regular
+:func:`grid_reference_points` grid over the BEV (and of :data:`REFERENCE_Z`). Every query then
+starts in its own BEV cell, so the Hungarian matcher assigns each object to a nearby query from
+the first step and the decoder refines local offsets instead of first spreading random points
+over the range, which makes a DETR head converge in a few hundred steps. Both stay learnable;
+module names, parameter shapes and the output dict are the same for both initialisations.
 """
 
 from __future__ import annotations
@@ -23,6 +34,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from mta_plugin.boxes import BOX_CODE_SIZE, encode_boxes
@@ -34,6 +46,37 @@ from mta_plugin.reference.matching import Assignment, assign_queries
 
 DEFAULT_POINT_CLOUD_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 """BEVFormer's nuScenes range ``(x_min, y_min, z_min, x_max, y_max, z_max)``."""
+
+REFERENCE_INITS = ("grid", "random")
+"""Initialisations of the object queries' reference points (see the module docstring)."""
+
+REFERENCE_Z = 0.75
+"""Initial normalised height of grid reference points: ``z_min + 0.75 * (z_max - z_min)``
+(1.0 m in BEVFormer's range, about the centre height of a car standing on the ground)."""
+
+
+def grid_reference_points(num_queries: int) -> torch.Tensor:
+    """A near-square grid of ``num_queries`` BEV points ``(x, y)`` in (0, 1), at cell centres.
+
+    ``rows = floor(sqrt(Q))`` rows along y and ``cols = ceil(Q / rows)`` columns along x; point
+    ``q`` is row ``q // cols``, column ``q % cols`` (the last row may be incomplete).
+
+    Example:
+        >>> grid_reference_points(4)
+        tensor([[0.2500, 0.2500],
+                [0.7500, 0.2500],
+                [0.2500, 0.7500],
+                [0.7500, 0.7500]])
+    """
+    if int(num_queries) < 1:
+        raise MTAConfigError(f"Expected `num_queries` to be a positive int, got {num_queries}")
+    rows = max(1, math.isqrt(int(num_queries)))
+    cols = math.ceil(num_queries / rows)
+    index = torch.arange(num_queries)
+    x = (index % cols + 0.5) / cols
+    y = (index // cols + 0.5) / rows
+    return torch.stack([x, y], dim=-1)
+
 
 DEFAULT_CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 """BEVFormer's per-dimension L1 weights (velocity down-weighted)."""
@@ -58,13 +101,25 @@ class LearnedPositionalEncoding(nn.Module):
 
 class PerceptionTransformerLite(nn.Module):
     """BEV encoder + object decoder (BEVFormer's ``PerceptionTransformer`` without temporal
-    fusion or CAN-bus input)."""
+    fusion or CAN-bus input).
 
-    def __init__(self, encoder: LiftBEVEncoder, decoder: DetectionDecoder, embed_dims: int) -> None:
+    With ``bev_query_content`` the object queries' content is initialised with the BEV feature
+    at their initial reference point (bilinear, added to the learned ``query``), like the
+    encoder-initialised queries of two-stage Deformable DETR; BEVFormer does not do this.
+    """
+
+    def __init__(
+        self,
+        encoder: LiftBEVEncoder,
+        decoder: DetectionDecoder,
+        embed_dims: int,
+        bev_query_content: bool = False,
+    ) -> None:
         super().__init__()
         self.encoder = encoder
         self.decoder = decoder
         self.reference_points = nn.Linear(embed_dims, 3)
+        self.bev_query_content = bool(bev_query_content)
 
     def forward(
         self,
@@ -87,8 +142,21 @@ class PerceptionTransformerLite(nn.Module):
         query = query.unsqueeze(0).expand(batch, -1, -1)
         reference_points = self.reference_points(query_pos).sigmoid()
         bev_hw = (self.encoder.bev_h, self.encoder.bev_w)
+        if self.bev_query_content:
+            query = query + sample_bev(bev, bev_hw, reference_points[..., :2])
         hs, references = self.decoder(query, query_pos, reference_points, bev, bev_hw, reg_branches)
         return bev.transpose(0, 1), hs, references
+
+
+def sample_bev(bev: torch.Tensor, bev_hw: tuple[int, int], points: torch.Tensor) -> torch.Tensor:
+    """Bilinear BEV features ``[B, Q, C]`` at ``points`` ``[B, Q, 2]`` ((x, y) in [0, 1] of the
+    BEV extent; cell ``(i, j)``'s centre is at ``((j + 0.5) / bev_w, (i + 0.5) / bev_h)``) from
+    ``bev`` ``[B, bev_h * bev_w, C]`` (zeros outside)."""
+    batch, _, channels = bev.shape
+    bev_map = bev.transpose(1, 2).reshape(batch, channels, *bev_hw)
+    grid = (2.0 * points - 1.0).unsqueeze(2)  # [B, Q, 1, 2]
+    sampled = F.grid_sample(bev_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sampled.squeeze(-1).transpose(1, 2)
 
 
 def _cls_branch(embed_dims: int, num_classes: int, num_fcs: int) -> nn.Sequential:
@@ -129,6 +197,11 @@ class BEVFormerLiteHead(nn.Module):
         loss_bbox_weight: weight of ``loss_bbox`` in ``loss_det`` (BEVFormer: 0.25).
         match_cls_weight: focal cost weight of the assigner (BEVFormer: 2.0).
         match_reg_weight: L1 cost weight of the assigner (BEVFormer: 0.25).
+        reference_init: ``"grid"`` (default) or ``"random"`` (BEVFormer's); module docstring.
+        bev_query_content: initialise the query content from the BEV at the reference points
+            (:class:`PerceptionTransformerLite`; BEVFormer: no).
+        loss_heatmap_weight: weight of the auxiliary BEV centre-heatmap loss in ``loss_det``
+            (:meth:`heatmap_loss`; 0 turns it off; BEVFormer has none).
     """
 
     def __init__(
@@ -151,8 +224,15 @@ class BEVFormerLiteHead(nn.Module):
         loss_bbox_weight: float = 0.25,
         match_cls_weight: float = 2.0,
         match_reg_weight: float = 0.25,
+        reference_init: str = "grid",
+        bev_query_content: bool = True,
+        loss_heatmap_weight: float = 1.0,
     ) -> None:
         super().__init__()
+        if reference_init not in REFERENCE_INITS:
+            raise MTAConfigError(
+                f"Expected `reference_init` to be one of {REFERENCE_INITS}, got {reference_init!r}"
+            )
         _check_head_args(embed_dims, num_queries, num_layers, bev_h, bev_w, point_cloud_range)
         if len(code_weights) != BOX_CODE_SIZE:
             raise MTAConfigError(
@@ -173,11 +253,39 @@ class BEVFormerLiteHead(nn.Module):
             embed_dims, bev_h, bev_w, self.pc_range, num_points_in_pillar, num_encoder_layers
         )
         decoder = DetectionDecoder(num_layers, embed_dims, num_heads, num_points, ffn_dims)
-        self.transformer = PerceptionTransformerLite(encoder, decoder, embed_dims)
+        self.transformer = PerceptionTransformerLite(encoder, decoder, embed_dims, bev_query_content)
         self.cls_branches = nn.ModuleList(
             [_cls_branch(embed_dims, num_classes, num_reg_fcs) for _ in range(num_layers)]
         )
         self.reg_branches = nn.ModuleList([_reg_branch(embed_dims, num_reg_fcs) for _ in range(num_layers)])
+        # Auxiliary dense head (training only): per-class centre heatmap logits of the BEV.
+        self.loss_heatmap_weight = float(loss_heatmap_weight)
+        self.heatmap_branch = nn.Conv2d(embed_dims, num_classes, 1)
+        nn.init.normal_(self.heatmap_branch.weight, std=0.01)
+        nn.init.constant_(self.heatmap_branch.bias, -math.log((1 - 0.01) / 0.01))
+        self.reference_init = reference_init
+        if reference_init == "grid":
+            self._init_grid_references()
+
+    @torch.no_grad()
+    def _init_grid_references(self) -> None:
+        """Start every query's reference point on :func:`grid_reference_points` (module docstring)."""
+        dims = self.embed_dims
+        if dims < 3:
+            raise MTAConfigError(f"Expected `embed_dims` >= 3 for reference_init='grid', got {dims}")
+        linear = self.transformer.reference_points
+        linear.weight.zero_()
+        linear.weight[:, :3] = torch.eye(3)
+        linear.bias.zero_()
+        grid = grid_reference_points(self.num_queries)
+        z = torch.full((self.num_queries, 1), REFERENCE_Z)
+        # query_embedding = [query_pos | query]: the first three channels of query_pos.
+        self.query_embedding.weight[:, :3] = inverse_sigmoid(torch.cat([grid, z], dim=-1))
+
+    def initial_reference_points(self) -> torch.Tensor:
+        """The decoder's input reference points ``[num_queries, 3]`` (x, y, z in [0, 1])."""
+        query_pos = self.query_embedding.weight[:, : self.embed_dims]
+        return self.transformer.reference_points(query_pos).sigmoid()
 
     def forward(
         self,
@@ -243,10 +351,11 @@ class BEVFormerLiteHead(nn.Module):
             preds: the output of :meth:`forward`.
 
         Returns:
-            ``({"loss_cls", "loss_bbox", "loss_det"}, assignment)`` where ``loss_cls`` and
-            ``loss_bbox`` are unweighted sums over layers, ``loss_det = loss_cls_weight *
-            loss_cls + loss_bbox_weight * loss_bbox``, and ``assignment`` is the last layer's
-            per-sample :class:`Assignment`.
+            ``({"loss_cls", "loss_bbox", "loss_heatmap", "loss_det"}, assignment)`` where
+            ``loss_cls`` and ``loss_bbox`` are unweighted sums over layers, ``loss_heatmap`` is
+            :meth:`heatmap_loss` (absent when ``loss_heatmap_weight`` is 0), ``loss_det =
+            loss_cls_weight * loss_cls + loss_bbox_weight * loss_bbox + loss_heatmap_weight *
+            loss_heatmap``, and ``assignment`` is the last layer's per-sample :class:`Assignment`.
         """
         all_cls, all_bbox = preds["all_cls_scores"], preds["all_bbox_preds"]
         gt_codes = [encode_boxes(b.to(all_bbox.dtype)) for b in gt_boxes]
@@ -260,7 +369,55 @@ class BEVFormerLiteHead(nn.Module):
             loss_cls = loss_cls + layer_cls
             loss_bbox = loss_bbox + layer_bbox
         loss_det = self.loss_cls_weight * loss_cls + self.loss_bbox_weight * loss_bbox
-        return {"loss_cls": loss_cls, "loss_bbox": loss_bbox, "loss_det": loss_det}, assignment
+        losses = {"loss_cls": loss_cls, "loss_bbox": loss_bbox}
+        if self.loss_heatmap_weight > 0:
+            losses["loss_heatmap"] = self.heatmap_loss(gt_boxes, gt_labels, preds["bev_embed"])
+            loss_det = loss_det + self.loss_heatmap_weight * losses["loss_heatmap"]
+        losses["loss_det"] = loss_det
+        return losses, assignment
+
+    def heatmap_targets(
+        self, gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tensor]
+    ) -> torch.Tensor:
+        """CenterPoint-style targets ``[B, num_classes, bev_h, bev_w]``: per object, a Gaussian
+        (sigma = 1 cell) around the cell holding its centre, 1 at that cell, max over objects;
+        objects outside the BEV are skipped."""
+        device = gt_boxes[0].device if len(gt_boxes) else torch.device("cpu")
+        target = torch.zeros(len(gt_boxes), self.num_classes, self.bev_h, self.bev_w, device=device)
+        x0, y0, _, x1, y1, _ = self.pc_range
+        rows = torch.arange(self.bev_h, device=device, dtype=torch.float32).view(-1, 1)
+        cols = torch.arange(self.bev_w, device=device, dtype=torch.float32).view(1, -1)
+        for b, (boxes, labels) in enumerate(zip(gt_boxes, gt_labels)):
+            for box, label in zip(boxes.tolist(), labels.tolist()):
+                j = math.floor((box[0] - x0) / (x1 - x0) * self.bev_w)
+                i = math.floor((box[1] - y0) / (y1 - y0) * self.bev_h)
+                if not (0 <= i < self.bev_h and 0 <= j < self.bev_w and 0 <= label < self.num_classes):
+                    continue
+                gauss = torch.exp(-((rows - i) ** 2 + (cols - j) ** 2) / 2.0)
+                target[b, label] = torch.maximum(target[b, label], gauss)
+        return target
+
+    def heatmap_loss(
+        self,
+        gt_boxes: Sequence[torch.Tensor],
+        gt_labels: Sequence[torch.Tensor],
+        bev_embed: torch.Tensor,
+    ) -> torch.Tensor:
+        """Auxiliary CenterNet focal loss of ``heatmap_branch(bev)`` against
+        :meth:`heatmap_targets`: ``-(1 - p)^2 log p`` at the centre cells and
+        ``-(1 - t)^4 p^2 log(1 - p)`` elsewhere, summed and divided by the number of centres
+        (at least 1). It supervises every BEV cell, so the lift and BEV convs learn where the
+        objects are much sooner than through the sparse Hungarian-matched losses alone."""
+        bev = bev_embed.permute(1, 2, 0).reshape(bev_embed.shape[1], -1, self.bev_h, self.bev_w)
+        logits = self.heatmap_branch(bev)
+        target = self.heatmap_targets(gt_boxes, gt_labels).to(logits.dtype)
+        pos = target.eq(1.0)
+        log_p = F.logsigmoid(logits)
+        log_not_p = F.logsigmoid(-logits)
+        prob = logits.sigmoid()
+        pos_loss = -((1 - prob) ** 2 * log_p)[pos].sum()
+        neg_loss = -(((1 - target) ** 4) * prob**2 * log_not_p)[~pos].sum()
+        return (pos_loss + neg_loss) / max(int(pos.sum()), 1)
 
     def _layer_loss(
         self,

@@ -34,23 +34,26 @@ from mta_plugin.reference.tokenizer import build_word_tokenizer, load_tokenizer,
 _DEMO: dict[str, Any] = {
     # detector
     "num_classes": 10,
-    "backbone_channels": [16, 32, 64],
+    "backbone_channels": [32, 64],  # output stride 4: 40x23 feature maps of 160x90 images
     "embed_dims": 64,
-    "num_queries": 100,
+    "num_queries": 256,  # a 16x16 grid of reference points (reference_init="grid")
     "num_layers": 2,
-    "bev_h": 20,
-    "bev_w": 20,
+    "bev_h": 32,  # 3.2 m cells
+    "bev_w": 32,
     "point_cloud_range": list(DEFAULT_POINT_CLOUD_RANGE),
-    "num_points_in_pillar": 4,
+    "num_points_in_pillar": 8,  # 1 m apart in z; the lift keeps them apart (depth cue)
     "num_encoder_layers": 2,
     "num_heads": 4,
     "num_points": 4,
     "ffn_dims": 128,
+    "reference_init": "grid",
+    "bev_query_content": True,
+    "loss_heatmap_weight": 1.0,
     # caption head
     "qformer_dim": 128,
     "qformer_heads": 4,
     "qformer_depth": 8,
-    "bev_token_stride": 4,
+    "bev_token_stride": 8,  # 4x4 BEV tokens
     "num_visual_tokens": 4,
     # language model
     "llm_path": None,
@@ -66,7 +69,7 @@ _DEMO: dict[str, Any] = {
     "max_caption_tokens": 40,
     "box_input": "gt",
     "caption_sampling": "random",
-    "num_predictions": 10,
+    "num_predictions": 30,
 }
 
 _PAPER_CHANGES: dict[str, Any] = {
@@ -76,6 +79,7 @@ _PAPER_CHANGES: dict[str, Any] = {
     "num_layers": 6,
     "bev_h": 50,
     "bev_w": 50,
+    "num_points_in_pillar": 4,
     "num_encoder_layers": 3,
     "num_heads": 8,
     "ffn_dims": 512,
@@ -109,7 +113,7 @@ def preset(name: str) -> dict[str, Any]:
 
     Example:
         >>> preset("paper")["num_queries"], preset("demo")["bev_h"]
-        (900, 20)
+        (900, 32)
     """
     if name not in PRESETS:
         raise MTAConfigError(f"Expected `preset` to be one of {sorted(PRESETS)}, got {name!r}")
@@ -199,7 +203,8 @@ def _build_head(cfg: dict[str, Any]) -> BEVFormerLiteHead:
     keys = (
         "num_classes", "embed_dims", "num_queries", "num_layers", "bev_h", "bev_w",
         "point_cloud_range", "num_points_in_pillar", "num_encoder_layers", "num_heads",
-        "num_points", "ffn_dims",
+        "num_points", "ffn_dims", "reference_init", "bev_query_content",
+        "loss_heatmap_weight",
     )
     return BEVFormerLiteHead(**{k: cfg[k] for k in keys})
 

@@ -127,11 +127,10 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             batch_size=size,
         )
         total = loss + loss_mta
-        self.log_dict(
-            {"train/loss": total.detach(), "train/loss_det": loss_det.detach(), "train/loss_lm": loss_lm.detach(),
-             "train/loss_cls": out.losses["loss_cls"].detach(), "train/loss_bbox": out.losses["loss_bbox"].detach()},
-            batch_size=size, on_step=True, on_epoch=True, prog_bar=False,
-        )
+        logged = {"train/loss": total.detach(), "train/loss_det": loss_det.detach(), "train/loss_lm": loss_lm.detach()}
+        logged.update({f"train/{k}": out.losses[k].detach() for k in ("loss_cls", "loss_bbox", "loss_heatmap")
+                       if k in out.losses})
+        self.log_dict(logged, batch_size=size, on_step=True, on_epoch=True, prog_bar=False)
         self.log("loss", total.detach(), batch_size=size, prog_bar=True, logger=False)
         return total
 

@@ -45,8 +45,9 @@ class TrainOutput:
     """What :meth:`TOD3CapLite.forward_train` returns.
 
     Attributes:
-        losses: ``loss_cls``, ``loss_bbox`` (sums over decoder layers), ``loss_det``
-            (``2.0 * loss_cls + 0.25 * loss_bbox`` by default) and ``loss_lm``.
+        losses: ``loss_cls``, ``loss_bbox`` (sums over decoder layers), ``loss_heatmap`` (the
+            auxiliary BEV heatmap loss), ``loss_det`` (``2.0 * loss_cls + 0.25 * loss_bbox +
+            1.0 * loss_heatmap`` by default) and ``loss_lm``.
         caption_targets: per caption row (``R = B * M`` rows, in the order of the Q-Former and
             LLM batch): ``captions`` list[str]; ``query_index`` int64 ``[R, 2]`` (batch index,
             query index into ``all_cls_scores[-1]``); ``caption_mask`` bool ``[R, T]``, True at
