@@ -7,5 +7,8 @@ defaults:
   - override /data: synthetic
   - override /trainer: cpu
 task_name: demo
+optimizer: {lr: 1.0e-3, weight_decay: 0.01, scheduler: cosine, warmup_steps: 20}
 trainer:
-  max_epochs: 3
+  max_epochs: 5
+  # No validation during fit: evaluate.after_fit scores the final model on val once.
+  check_val_every_n_epoch: 1000
