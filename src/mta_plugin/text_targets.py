@@ -49,6 +49,19 @@ class TextTargets:
 
             self._disk = CaptionEmbeddingCache(cache_dir, encoder)
 
+    def warm(self, captions: Sequence[str], progress: bool = True) -> int:
+        """Fill the on-disk cache with ``captions`` before training; returns how many were encoded.
+
+        The distinct captions are encoded in sorted order, so the batches they are encoded in, and
+        with them the last bits of each embedding (padding changes a transformer's arithmetic), do
+        not depend on which step first met a caption: a run with a cold cache and a run with a warm
+        one train on bitwise-equal targets. Without a cache directory this does nothing (the memo
+        fills lazily) and returns 0.
+        """
+        if self._disk is None:
+            return 0
+        return int(self._disk.warm(sorted(set(captions)), progress=progress))
+
     def __call__(self, captions: Sequence[str]) -> torch.Tensor:
         missing = list(dict.fromkeys(c for c in captions if c not in self._memo))
         if missing:

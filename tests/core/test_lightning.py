@@ -220,3 +220,47 @@ def test_to_onnx_exports_the_bare_model(tmp_path):
     assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node]
     assert sorted(i.name for i in a.graph.initializer) == sorted(i.name for i in b.graph.initializer)
     assert model.mta is get_mta(model).heads  # restored after export
+
+
+class BatchSensitiveEncoder(HashTextEncoder):
+    """Hashing vectors plus a tiny shift that depends on the batch, like padding in a transformer."""
+
+    def __init__(self) -> None:
+        super().__init__(12)
+        self.calls: list[list[str]] = []
+
+    def encode(self, captions):
+        self.calls.append(list(captions))
+        return super().encode(captions) + 1e-6 * len(captions)
+
+
+def _step_captions() -> list[list[str]]:
+    return [make_step_inputs(seed=s)[4] for s in range(3)]
+
+
+def test_warm_cache_gives_the_same_targets_whatever_the_order_and_lazy_encoding_would_not(tmp_path):
+    from mta_plugin.text_targets import TextTargets
+
+    steps = _step_captions()
+    every = [c for step in steps for c in step]
+    warmed = []
+    for name, order in (("a", every), ("b", list(reversed(every)))):
+        targets = TextTargets(BatchSensitiveEncoder(), str(tmp_path / name))
+        assert targets.warm(order, progress=False) == len(set(every))
+        assert targets.warm(order, progress=False) == 0  # nothing left to encode
+        warmed.append(torch.cat([targets(step) for step in steps]))
+    assert torch.equal(warmed[0], warmed[1])
+    lazy = TextTargets(BatchSensitiveEncoder(), str(tmp_path / "lazy"))  # encodes per step: other batches
+    assert not torch.equal(torch.cat([lazy(step) for step in steps]), warmed[0])
+    assert TextTargets(BatchSensitiveEncoder()).warm(every, progress=False) == 0  # no cache directory
+
+
+def test_callback_warms_the_cache_before_the_first_step(tmp_path):
+    encoder = BatchSensitiveEncoder()
+    every = [c for step in _step_captions() for c in step]
+    cb = MTACallback(_cfg(text_cache_dir=str(tmp_path / "cache")), text_encoder=encoder,
+                     warm_captions=lambda: every)
+    trainer = _trainer(tmp_path, [cb], steps=4)
+    trainer.fit(LitStack(), _loader(), _loader())
+    # one sorted pass over the distinct captions at setup; training steps found everything cached
+    assert encoder.calls == [sorted(set(every))]

@@ -30,7 +30,8 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     model = build_model(cfg, dm, out)
     mta_cfg = mta_config(cfg)
     callbacks: list[pl.Callback] = [
-        MTACallback(mta_cfg, inference_checkpoint=out / "checkpoints" / "inference.ckpt"),
+        MTACallback(mta_cfg, inference_checkpoint=out / "checkpoints" / "inference.ckpt",
+                    warm_captions=_train_captions(dm) if cfg.get("warm_text_cache", True) else None),
         ModelCheckpoint(dirpath=out / "checkpoints", save_last=cfg.checkpoint.save_last,
                         every_n_epochs=cfg.checkpoint.every_n_epochs, save_top_k=-1),
     ]
@@ -62,6 +63,13 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     write_json_atomic(out / "results.json", results)
     _print_summary(results, out)
     return results
+
+
+def _train_captions(dm: Any) -> Any:
+    """The training split's captions, read when MTA warms its text cache (None if the datamodule can't list them)."""
+    if not callable(getattr(dm, "all_captions", None)):
+        return None
+    return lambda: dm.all_captions("train")
 
 
 def _overrides() -> list[str]:

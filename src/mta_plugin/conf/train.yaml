@@ -16,6 +16,9 @@ task_name: train
 seed: 0
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
 optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
+# encode the training captions into mta.text_cache_dir before fit, in sorted order: each caption once,
+# none during training steps, and the same BLA targets whether the cache was cold or warm
+warm_text_cache: true
 evaluate:
   after_fit: true
   split: val

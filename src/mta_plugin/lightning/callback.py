@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,10 @@ class MTACallback(pl.Callback):
         config: the ``mta`` config (mapping or :class:`~mta_plugin.config.MTAConfig`).
         text_encoder: a frozen text encoder object overriding ``config.text_encoder``.
         inference_checkpoint: path of a checkpoint of the bare model written at the end of fit.
+        warm_captions: captions (or a callable returning them, e.g. ``lambda: dm.all_captions("train")``)
+            to encode into ``mta.text_cache_dir`` once at ``setup``, on global rank 0 while the other
+            ranks wait, in a canonical order (see :meth:`~mta_plugin.text_targets.TextTargets.warm`).
+            Ignored without a cache directory.
 
     Example:
         >>> cb = MTACallback({"enabled": False})
@@ -45,9 +49,11 @@ class MTACallback(pl.Callback):
         config: MTAConfig | Mapping[str, Any] | None = None,
         text_encoder: Any = None,
         inference_checkpoint: str | os.PathLike | None = None,
+        warm_captions: Sequence[str] | Callable[[], Sequence[str]] | None = None,
     ) -> None:
         self.config = MTAConfig.from_dict(config)
         self.text_encoder = text_encoder
+        self.warm_captions = warm_captions
         self.inference_checkpoint = inference_checkpoint
         self._pending_state: dict[str, int] = {}
         self._pending_text: dict[str, Any] | None = None
@@ -70,6 +76,7 @@ class MTACallback(pl.Callback):
         self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
         self._mta.load_state_dict(self._pending_state)
         self._check_text_handle()
+        self._warm_text_cache(trainer)
         heads = sum(p.numel() for p in self._mta.heads.parameters())
         rank_zero_info(f"MTA attached: taps {self._mta.taps.describe()}; {heads:,} head parameters.")
 
@@ -138,6 +145,16 @@ class MTACallback(pl.Callback):
         identity = getattr(text.encoder, "identity", None)
         return {"identity": None if identity is None else str(identity), "dim": text.dim,
                 "cache_dir": self.config.text_cache_dir}
+
+    def _warm_text_cache(self, trainer: pl.Trainer) -> None:
+        if self.warm_captions is None or self._mta is None or self._mta.text is None:
+            return
+        if trainer.is_global_zero:
+            captions = self.warm_captions() if callable(self.warm_captions) else self.warm_captions
+            encoded = self._mta.text.warm(list(captions), progress=True)
+            if encoded:
+                rank_zero_info(f"MTA text cache: encoded {encoded:,} new captions before training.")
+        trainer.strategy.barrier("mta_warm_text_cache")
 
     def _check_text_handle(self) -> None:
         saved, now = self._pending_text, self._text_handle()
