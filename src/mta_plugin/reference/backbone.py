@@ -73,7 +73,7 @@ class ImageBackbone(nn.Module):
         Returns:
             Feature maps ``[N, out_channels, ceil(H / stride), ceil(W / stride)]``.
         """
-        if images.dim() != 4 or images.shape[1] != 3:
+        if not torch.jit.is_tracing() and (images.dim() != 4 or images.shape[1] != 3):
             raise ShapeError(
                 f"Expected `images` to be [N, 3, H, W], got {tuple(images.shape)}"
             )

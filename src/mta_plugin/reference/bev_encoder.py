@@ -96,8 +96,8 @@ def project_to_cameras(
     depth = pixels[..., 2]
     uv = pixels[..., :2] / depth.clamp_min(min_depth).unsqueeze(-1)
     height, width = image_hw
-    size = torch.tensor([width, height], dtype=uv.dtype, device=uv.device)
-    grid = (uv + 0.5) / size * 2.0 - 1.0
+    # per-axis division instead of a [w, h] tensor: the same arithmetic, and no traced constant in ONNX export
+    grid = torch.stack(((uv[..., 0] + 0.5) / width, (uv[..., 1] + 0.5) / height), dim=-1) * 2.0 - 1.0
     valid = (depth > min_depth) & (grid.abs() <= 1.0).all(dim=-1)
     return grid, valid
 
@@ -215,7 +215,7 @@ class LiftBEVEncoder(nn.Module):
         Returns:
             BEV features ``[B, bev_h * bev_w, C]``.
         """
-        if img_feats.dim() != 5 or img_feats.shape[2] != self.embed_dims:
+        if not torch.jit.is_tracing() and (img_feats.dim() != 5 or img_feats.shape[2] != self.embed_dims):
             raise ShapeError(
                 f"Expected `img_feats` to be [B, N, {self.embed_dims}, h, w], "
                 f"got {tuple(img_feats.shape)}"

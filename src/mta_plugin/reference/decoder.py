@@ -89,8 +89,8 @@ class DeformableBEVAttention(nn.Module):
         value = self.value_proj(bev).reshape(batch, bev_h, bev_w, heads, head_dim)
         value = value.permute(0, 3, 4, 1, 2).reshape(batch * heads, head_dim, bev_h, bev_w)
         offsets = self.sampling_offsets(query).reshape(batch, num_query, heads, points, 2)
-        scale = torch.tensor([bev_w, bev_h], dtype=query.dtype, device=query.device)
-        locations = reference_points.reshape(batch, num_query, 1, 1, 2) + offsets / scale
+        offsets = torch.stack((offsets[..., 0] / bev_w, offsets[..., 1] / bev_h), dim=-1)  # cells -> [0, 1]
+        locations = reference_points.reshape(batch, num_query, 1, 1, 2) + offsets
         grid = (2.0 * locations - 1.0).permute(0, 2, 1, 3, 4)
         grid = grid.reshape(batch * heads, num_query, points, 2)
         sampled = F.grid_sample(value, grid, mode="bilinear", padding_mode="zeros", align_corners=False)

@@ -407,6 +407,8 @@ def _check_generation(max_new_tokens: int, top_p: float | None, temperature: flo
 
 
 def _check_cameras(images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> None:
+    if torch.jit.is_tracing():  # shapes are fixed by the example inputs of a trace (ONNX export)
+        return
     if images.dim() != 5 or images.shape[2] != 3:
         raise ShapeError(f"Expected `images` to be [B, N, 3, H, W], got {tuple(images.shape)}")
     lead = tuple(images.shape[:2])
