@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -64,19 +62,12 @@ def rebuild_bare(module: Any) -> Any:
 
 
 def save_program_atomic(program: torch.export.ExportedProgram, path: Path) -> Path:
-    """``torch.export.save`` to a temporary file next to ``path``, moved over it only when complete.
+    """``torch.export.save`` through :func:`~mta_plugin.data._io.atomic_open`: the previous ``path`` stays intact
+    and no partial file is left when saving fails midway (disk full, an unserialisable node)."""
+    from mta_plugin.data._io import atomic_open
 
-    An exception midway (disk full, an unserialisable node) leaves the previous ``path`` intact and
-    no partial file behind.
-    """
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.export.save(program, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "wb") as handle:
+        torch.export.save(program, handle)
     return path
 
 
