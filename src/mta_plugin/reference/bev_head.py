@@ -388,13 +388,16 @@ class BEVFormerLiteHead(nn.Module):
         rows = torch.arange(self.bev_h, device=device, dtype=torch.float32).view(-1, 1)
         cols = torch.arange(self.bev_w, device=device, dtype=torch.float32).view(1, -1)
         for b, (boxes, labels) in enumerate(zip(gt_boxes, gt_labels)):
-            for box, label in zip(boxes.tolist(), labels.tolist()):
-                j = math.floor((box[0] - x0) / (x1 - x0) * self.bev_w)
-                i = math.floor((box[1] - y0) / (y1 - y0) * self.bev_h)
-                if not (0 <= i < self.bev_h and 0 <= j < self.bev_w and 0 <= label < self.num_classes):
-                    continue
-                gauss = torch.exp(-((rows - i) ** 2 + (cols - j) ** 2) / 2.0)
-                target[b, label] = torch.maximum(target[b, label], gauss)
+            boxes, labels = boxes.to(device=device, dtype=torch.float64), labels.to(device).long()
+            j = torch.floor((boxes[:, 0] - x0) / (x1 - x0) * self.bev_w)
+            i = torch.floor((boxes[:, 1] - y0) / (y1 - y0) * self.bev_h)
+            keep = (i >= 0) & (i < self.bev_h) & (j >= 0) & (j < self.bev_w)
+            keep &= (labels >= 0) & (labels < self.num_classes)
+            i, j = i[keep].float().view(-1, 1, 1), j[keep].float().view(-1, 1, 1)
+            gauss = torch.exp(-((rows - i) ** 2 + (cols - j) ** 2) / 2.0)  # [n, bev_h, bev_w]
+            cells = gauss.reshape(len(gauss), self.bev_h * self.bev_w)
+            index = labels[keep].view(-1, 1).expand_as(cells)
+            target[b].view(self.num_classes, -1).scatter_reduce_(0, index, cells, "amax")  # max per class
         return target
 
     def heatmap_loss(
