@@ -69,6 +69,9 @@ class DCAConfig:
     num_classes: int | None = None
     box_dim: int | None = None
     caption_dim: int | None = None
+    # Φ^cap sees the LM vocabulary (V = 32,000 .. 128,256): a factorised first layer V → r, hidden width D
+    caption_rank: int | None = 64
+    caption_hidden_dim: int | None = None
 
     def tap_specs(self) -> dict[str, TapSpec]:
         specs = {}

@@ -219,18 +219,20 @@ class MTA:
         if cfg.dca.enabled:
             d = cfg.dca
             dca = DCAHead(
-                dims["num_classes"],
-                dims["box_dim"],
-                dims["caption_dim"],
-                d.dim,
-                d.num_prompts,
-                d.hidden_dim,
-                d.num_layers,
-                d.objective,
-                d.temperature_init,
-                d.max_logit_scale,
-                d.gather_distributed,
-                d.cls_activation,
+                num_classes=dims["num_classes"],
+                box_dim=dims["box_dim"],
+                caption_dim=dims["caption_dim"],
+                dim=d.dim,
+                num_prompts=d.num_prompts,
+                hidden_dim=d.hidden_dim,
+                num_layers=d.num_layers,
+                objective=d.objective,
+                temperature_init=d.temperature_init,
+                max_logit_scale=d.max_logit_scale,
+                gather_distributed=d.gather_distributed,
+                cls_activation=d.cls_activation,
+                caption_hidden_dim=d.caption_hidden_dim,
+                caption_rank=d.caption_rank,
             )
         heads = MTAHeads(bla, dca)
         param = next((p for p in self.model.parameters()), None)

@@ -88,10 +88,15 @@ class DCAHead(nn.Module):
     Args:
         num_classes: width of the class scores ĉ (10 for nuScenes).
         box_dim: width of the box code b̂ (10 for BEVFormer).
-        caption_dim: width of the caption logits ô (the LM vocabulary size).
+        caption_dim: width of the caption logits ô (the LM vocabulary size V: 32,000 to 128,256 for real LLMs).
         dim: D, the prompt width; Φ^cls and Φ^box each give D/2 (D must be even).
         num_prompts: N.
-        hidden_dim, num_layers: shape of the Φ MLPs.
+        hidden_dim, num_layers: shape of the Φ MLPs (``hidden_dim=None``: ``max(in, out)`` for Φ^cls and Φ^box).
+        caption_hidden_dim: hidden width of Φ^cap (``None``: ``hidden_dim`` if given, else D). Never
+            ``max(in, out)``: that is a V × V layer (16.5 B parameters at V = 128,256).
+        caption_rank: rank r of Φ^cap's first layer, ``Linear(V, r, bias=False)`` before the MLP, so Φ^cap costs
+            ``V·r`` (8.2 M parameters at V = 128,256, r = 64) instead of ``V·hidden``; ``None``: a full-width
+            first layer ``Linear(V, hidden)``.
         objective: ``"clip"`` (paper), ``"mse"`` or ``"cosine"``.
         temperature_init, max_logit_scale, gather_distributed: CLIP loss settings.
         cls_activation: ``"none"`` (use ĉ as given), ``"sigmoid"`` or ``"softmax"``.
@@ -117,6 +122,8 @@ class DCAHead(nn.Module):
         max_logit_scale: float = 100.0,
         gather_distributed: bool = False,
         cls_activation: str = "none",
+        caption_hidden_dim: int | None = None,
+        caption_rank: int | None = 64,
     ) -> None:
         super().__init__()
         self.objective = check_objective(objective, "dca.objective")
@@ -131,7 +138,9 @@ class DCAHead(nn.Module):
         half = dim // 2
         self.cls_proj = projection_mlp(num_classes, half, hidden_dim, num_layers, "dca.cls_proj")
         self.box_proj = projection_mlp(box_dim, half, hidden_dim, num_layers, "dca.box_proj")
-        self.cap_proj = projection_mlp(caption_dim, dim, hidden_dim, num_layers, "dca.cap_proj")
+        self.cap_proj = projection_mlp(
+            caption_dim, dim, caption_hidden_dim or hidden_dim or dim, num_layers, "dca.cap_proj", rank=caption_rank
+        )
         self.prompts = PromptPool(num_prompts, dim)
         self.clip = (
             ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)

@@ -28,7 +28,9 @@ dca:
   objective: clip         # clip | mse | cosine
   num_prompts: 16         # N (not given in the paper)
   dim: 256                # D (not given in the paper)
-  hidden_dim: null
+  hidden_dim: null        # hidden width of Φ^cls / Φ^box (null: max(in, out))
+  caption_rank: 64        # Φ^cap's first layer V → 64 (V = LM vocabulary: 8.2 M params at 128,256); null: V → hidden
+  caption_hidden_dim: null  # hidden width of Φ^cap (null: hidden_dim, else D); never V-wide
   num_layers: 2
   temperature_init: 0.07
   max_logit_scale: 100.0
