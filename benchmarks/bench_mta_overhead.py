@@ -8,15 +8,23 @@ with ``mta.text_cache_dir``.
     python benchmarks/bench_mta_overhead.py                 # paper dimensions on CPU (slow: ~3 s/step)
     python benchmarks/bench_mta_overhead.py --preset demo --reps 20
     python benchmarks/bench_mta_overhead.py --device cuda   # peak memory from the CUDA allocator
+    python benchmarks/bench_mta_overhead.py --vocab 128256  # the LM at Llama 3's vocabulary (frozen, adapter-only)
+
+``--vocab V`` gives the stack's LM a real vocabulary (32,000 LLaMA-7B, 92,544 InternLM2, 128,256 Llama 3.x):
+its token embeddings and ``lm_head`` are resized to V rows and frozen with the rest of the LM, as in the paper
+(only the LLaMA-Adapter trains), so the caption logits DCA reads are ``[M, T, V]``.
 
 Paper dimensions (preset ``paper``): 900 queries, 6 decoder layers, 256-d, 50x50 BEV, 8 Q-Former
 blocks of 768 / 16 heads, 8 captioned objects per sample. Peak memory on CPU is the peak RSS of one
-child process per mode (the CPU allocator has no per-step peak counter).
+child process per mode during two training steps after a warm-up step (the kernel's VmHWM, reset through
+``/proc/self/clear_refs``; the CPU allocator has no per-step peak counter); the "off" child is the stack built
+without MTA heads.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -31,6 +39,7 @@ import torch
 from mta_plugin import MTA, compare_to_bare
 from mta_plugin.reference import build_reference_stack
 from mta_plugin.reference.lit import probe_batch
+from mta_plugin.reference.llm import set_llm_trainable
 
 MTA_CONFIG = {
     "bla": {"tap": {"module": "caption_head.visual_blocks.{layer_index}", "select": "[:, 0]"}, "layer": 4},
@@ -91,18 +100,32 @@ def _to(batch: dict[str, Any], device: str) -> dict[str, Any]:
     return {k: move(v) for k, v in batch.items()}
 
 
+def resize_vocabulary(model: torch.nn.Module, vocab: int, trainable: str) -> None:
+    """Give the stack's LM a real vocabulary of ``vocab`` rows (the word-level ids stay valid)."""
+    llm = model.caption_head.llm
+    base = llm.get_base_model()
+    if vocab < base.get_input_embeddings().weight.shape[0]:
+        raise SystemExit(f"--vocab {vocab} is smaller than the tokenizer's vocabulary")
+    base.resize_token_embeddings(vocab, mean_resizing=False)
+    set_llm_trainable(llm, trainable)
+
+
 def build(args: argparse.Namespace) -> tuple[torch.nn.Module, MTA, dict[str, Any]]:
     torch.manual_seed(0)
     batch = make_batch(args.batch_size, args.objects, tuple(args.image_size), args.device)
     corpus = [c for caps in batch["gt_captions"] for c in caps]
-    model = build_reference_stack(args.preset, caption_corpus=corpus).to(args.device)
+    overrides = {"llm_trainable": args.llm_trainable} if args.llm_trainable else {}
+    model = build_reference_stack(args.preset, caption_corpus=corpus, **overrides)
+    if args.vocab:
+        resize_vocabulary(model, args.vocab, args.llm_trainable or "adapter")
+    model = model.to(args.device)
     mta = MTA.attach(model, MTA_CONFIG, probe=lambda: model.forward_train(batch))
     mta.text(corpus)  # warm the caption-embedding memo: BLA targets are cached in a real run
     return model, mta, batch
 
 
 def train_step(
-    model: torch.nn.Module, mta: MTA, batch: dict[str, Any], opt: torch.optim.Optimizer, with_mta: bool
+    model: torch.nn.Module, mta: MTA | None, batch: dict[str, Any], opt: torch.optim.Optimizer, with_mta: bool
 ) -> None:
     opt.zero_grad(set_to_none=True)
     if with_mta:
@@ -120,7 +143,7 @@ def train_step(
                 ).loss
             )
     else:
-        with mta.detached():
+        with mta.detached() if mta is not None else contextlib.nullcontext():
             out = model.forward_train(batch)
             loss = 10 * out.losses["loss_det"] + out.losses["loss_lm"]
     loss.backward()
@@ -137,6 +160,20 @@ def _paired(times: dict[Any, list[float]], num: Any, den: Any) -> dict[str, floa
     ratios = sorted(a / b for a, b in zip(times[num], times[den]))
     q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
     return {"median": statistics.median(ratios), "q1": q[0], "q3": q[2], "min": ratios[0], "max": ratios[-1]}
+
+
+def sizes(model: torch.nn.Module, mta: MTA) -> dict[str, int]:
+    with mta.detached():
+        stack = sum(p.numel() for p in model.parameters())
+        trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    dca = mta.heads.dca
+    return {
+        "stack_params": stack,
+        "stack_trainable": trainable,
+        "head_params": sum(p.numel() for p in mta.heads.parameters()),
+        "cap_proj_params": sum(p.numel() for p in dca.cap_proj.parameters()) if dca is not None else 0,
+        "vocab": dca.caption_dim if dca is not None else 0,
+    }
 
 
 def time_training(args: argparse.Namespace) -> dict[str, Any]:
@@ -167,6 +204,7 @@ def time_training(args: argparse.Namespace) -> dict[str, Any]:
         "train_cpu_s_on": statistics.median(cpu[True]),
         "train_cpu_ratio_on_off": statistics.median(cpu[True]) / statistics.median(cpu[False]),
         "train_cpu_ratio_paired": _paired(cpu, True, False),
+        "sizes": sizes(model, mta),
         "train_step_s_off_all": wall[False],
         "train_step_s_on_all": wall[True],
     }
@@ -238,10 +276,35 @@ def peak_memory(args: argparse.Namespace, with_mta: bool) -> float:
 def child(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     model, mta, batch = build(args)
+    if args.child_mode == "off":  # the bare stack: no head parameters in memory at all
+        mta.remove()
+        mta = None
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
-    for _ in range(3):
+    train_step(model, mta, batch, opt, args.child_mode == "on")  # optimizer state now exists
+    reset = _reset_peak_rss()  # measure the training steps' peak, not the build's
+    for _ in range(2):
         train_step(model, mta, batch, opt, args.child_mode == "on")
-    print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    peak = _peak_rss_mib(reset)
+    print(json.dumps({"peak_rss_mib": peak, "peak_of": "training steps" if reset else "process lifetime"}))
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS counter (VmHWM) of this process; False where the kernel does not allow it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mib(after_reset: bool) -> float:
+    if after_reset:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def main() -> None:
@@ -253,6 +316,11 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, nargs=2, default=[320, 180], metavar=("W", "H"))
     parser.add_argument("--reps", type=int, default=6)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--vocab", type=int, default=None, help="LM vocabulary size (default: the word-level one)")
+    parser.add_argument(
+        "--llm-trainable", choices=["adapter", "adapter+vocab"], default=None,
+        help="what of the LM trains (default: the preset's; 'adapter' with --vocab, as the paper)",
+    )
     parser.add_argument("--child-mode", choices=["on", "off"], default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", default=None, help="also write the results to this file")
     args = parser.parse_args()
@@ -261,6 +329,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     result: dict[str, Any] = {
         "preset": args.preset,
+        "vocab": args.vocab,
         "device": args.device,
         "batch_size": args.batch_size,
         "image_size": args.image_size,
@@ -273,6 +342,11 @@ def main() -> None:
     mem_off, mem_on = peak_memory(args, False), peak_memory(args, True)
     result.update(peak_mem_mib_off=mem_off, peak_mem_mib_on=mem_on, peak_mem_ratio_on_off=mem_on / mem_off)
     tp, ip = result["train_ratio_paired"], result["infer_ratio_paired"]
+    sizes = result["sizes"]
+    print(
+        f"parameters     stack {sizes['stack_params']:,} ({sizes['stack_trainable']:,} trainable), MTA heads "
+        f"{sizes['head_params']:,} (Φ^cap {sizes['cap_proj_params']:,}); LM vocabulary {sizes['vocab']:,}"
+    )
     print(
         f"training step  off {result['train_step_s_off'] * 1e3:9.1f} ms   on {result['train_step_s_on'] * 1e3:9.1f} ms"
         f"   ratio on/off {result['train_ratio_on_off']:.3f}   (paired reps: median {tp['median']:.3f},"
