@@ -4,12 +4,15 @@
 Llama 3.x). The options, each reducing ô over the caption's tokens first (masked mean), then projecting
 to the prompt width D = 256:
 
-* ``old``       the 0.1 default: an MLP with hidden width max(V, D), a V × V layer (counted, never built);
-* ``width``     MLP V → D → D (``dca.caption_rank: null``);
-* ``rank64``    first layer factorised V → 64 → D → D (``dca.caption_rank: 64``, the default);
-* ``rank16``    the same with rank 16;
-* ``lm_embed``  ô reduced through the LM's own output embedding, mean_t softmax(ô_t) · W_out, so Φ^cap's
-               input is the LM width d (an extra input the user would name; measured here, not shipped).
+* ``old``          the 0.1 default: an MLP with hidden width max(V, D), a V × V layer (counted, never built);
+* ``width_raw``    MLP V → D → D on the raw token-mean logits (``caption_rank: null, caption_norm: none``);
+* ``width``        the same after a layer norm over V (``caption_rank: null``);
+* ``rank64_raw``   first layer factorised V → 64 → D → D, raw logits (``caption_norm: none``);
+* ``rank64``       factorised, after the layer norm over V (the default: ``caption_rank: 64, caption_norm:
+                  layernorm``);
+* ``rank16``       the same with rank 16;
+* ``lm_embed``     ô reduced through the LM's own output embedding, mean_t softmax(ô_t) · W_out, so Φ^cap's
+                  input is the LM width d (an extra input the user would name; measured here, not shipped).
 
 For each: parameters, time and peak memory of one forward + backward + AdamW step of the DCA head with
 M captioned objects (the ``[M, T, V]`` logits' gradient included, since DCA trains the captioner through
@@ -35,7 +38,7 @@ from torch import nn
 
 from mta_plugin.heads import DCAHead, masked_mean_over_tokens
 
-D, LATENT, D_LM, CLASSES, BOX = 256, 16, 256, 10, 10
+D, LATENT, D_LM, CLASSES, BOX = 256, 8, 256, 10, 10
 
 
 class LMEmbeddingDCA(nn.Module):
@@ -44,7 +47,7 @@ class LMEmbeddingDCA(nn.Module):
     def __init__(self, w_out: torch.Tensor) -> None:
         super().__init__()
         self.w_out = w_out  # the LM's (frozen) output embedding [V, d]; not a parameter of the head
-        self.inner = DCAHead(CLASSES, BOX, w_out.shape[1], dim=D, caption_rank=None)
+        self.inner = DCAHead(CLASSES, BOX, w_out.shape[1], dim=D, caption_rank=None, caption_norm="none")
 
     def forward(self, cls: torch.Tensor, box: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor):
         probs = logits.softmax(dim=-1)  # an [M, T, V] temporary: the cost of this option
@@ -55,9 +58,9 @@ class LMEmbeddingDCA(nn.Module):
 class LogitDCA(nn.Module):
     """The shipped path: masked mean of the logits, then the DCA head (Φ^cap as configured)."""
 
-    def __init__(self, vocab: int, rank: int | None) -> None:
+    def __init__(self, vocab: int, rank: int | None, norm: str) -> None:
         super().__init__()
-        self.inner = DCAHead(CLASSES, BOX, vocab, dim=D, caption_rank=rank)
+        self.inner = DCAHead(CLASSES, BOX, vocab, dim=D, caption_rank=rank, caption_norm=norm)
 
     def forward(self, cls: torch.Tensor, box: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor):
         return self.inner(cls, box, masked_mean_over_tokens(logits, mask))
@@ -74,7 +77,8 @@ def build(option: str, vocab: int, w_out: torch.Tensor) -> nn.Module:
     torch.manual_seed(0)
     if option == "lm_embed":
         return LMEmbeddingDCA(w_out)
-    return LogitDCA(vocab, {"width": None, "rank64": 64, "rank16": 16}[option])
+    rank = {"width": None, "rank64": 64, "rank16": 16}[option.removesuffix("_raw")]
+    return LogitDCA(vocab, rank, "none" if option.endswith("_raw") else "layernorm")
 
 
 class Task:
@@ -93,7 +97,7 @@ class Task:
         z = torch.randn(m, LATENT, generator=self.g)
         cls = z @ self.to_cls + 0.1 * torch.randn(m, CLASSES, generator=self.g)
         box = z @ self.to_box + 0.1 * torch.randn(m, BOX, generator=self.g)
-        hidden = (z @ self.to_hidden)[:, None] + 0.5 * torch.randn(m, self.tokens, D_LM, generator=self.g)
+        hidden = (z @ self.to_hidden)[:, None] + 0.3 * torch.randn(m, self.tokens, D_LM, generator=self.g)
         logits = hidden @ self.w_out.t()
         mask = torch.ones(m, self.tokens, dtype=torch.bool)
         mask[:, : self.tokens // 4] = False  # the visual-prefix positions carry no caption token
@@ -132,8 +136,8 @@ def _status_kib(field: str) -> int:
     raise RuntimeError(f"no {field} in /proc/self/status")
 
 
-def learnability(model: nn.Module, task: Task, steps: int, m: int, held_out: int) -> dict[str, float]:
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+def learnability(model: nn.Module, task: Task, steps: int, m: int, held_out: int, lr: float) -> dict[str, float]:
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr)
     for _ in range(steps):
         opt.zero_grad(set_to_none=True)
         model(*task.sample(m)).loss.backward()
@@ -154,16 +158,20 @@ def learnability(model: nn.Module, task: Task, steps: int, m: int, held_out: int
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--vocab", type=int, nargs="+", default=[32_000, 128_256])
-    parser.add_argument("--objects", type=int, default=8, help="captioned objects per step (M)")
+    parser.add_argument("--objects", type=int, default=8, help="captioned objects per step (M) for the cost")
+    parser.add_argument("--learn-objects", type=int, default=32, help="objects per step of the learnability check")
     parser.add_argument("--tokens", type=int, default=32, help="logit positions per object (T)")
     parser.add_argument("--reps", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=200, help="training steps of the learnability check")
+    parser.add_argument("--steps", type=int, default=800, help="training steps of the learnability check")
+    parser.add_argument("--learn-vocab", type=int, nargs="*", default=[32_000],
+                        help="vocabularies at which the learnability check runs (it is the slow part)")
     parser.add_argument("--held-out", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    options = ["width", "rank64", "rank16", "lm_embed"]
+    options = ["width_raw", "width", "rank64_raw", "rank64", "rank16", "lm_embed"]
     rows: list[dict[str, Any]] = []
     for vocab in args.vocab:
         task = Task(vocab, args.tokens)
@@ -173,13 +181,16 @@ def main() -> None:
             row: dict[str, Any] = {"vocab": vocab, "option": option}
             row["params"] = sum(p.numel() for p in model.parameters())
             row.update(step_cost(model, task.sample(args.objects), args.reps))
-            model = build(option, vocab, task.w_out)
-            row.update(learnability(model, Task(vocab, args.tokens, seed=1), args.steps, args.objects, args.held_out))
+            if vocab in args.learn_vocab:
+                model = build(option, vocab, task.w_out)
+                learn_task = Task(vocab, args.tokens, seed=1)
+                row.update(learnability(model, learn_task, args.steps, args.learn_objects, args.held_out, args.lr))
             rows.append(row)
             print(json.dumps(row), flush=True)
     print()
     print(f"M = {args.objects} objects, T = {args.tokens} positions, D = {D}, {args.threads} thread(s), "
-          f"{args.steps} training steps, top-1 among {args.held_out} held-out objects; "
+          f"learnability: {args.steps} steps of {args.learn_objects} objects at lr {args.lr}, top-1 among "
+          f"{args.held_out} held-out objects (chance {1 / args.held_out:.3f}); "
           f"load average {os.getloadavg()[0]:.2f}")
     print("| V | option | head parameters | step (ms) | first step's memory (MiB) | held-out top-1 |")
     print("|---|---|---|---|---|---|")
@@ -188,8 +199,9 @@ def main() -> None:
             print(f"| {r['vocab']:,} | old (hidden max(V, D)) | {r['params']:,} | not built | "
                   f"{r['params'] * 16 / 2**30:.1f} GiB with AdamW | — |")
         else:
+            top1 = f"{r['top1']:.3f}" if "top1" in r else "not run"
             print(f"| {r['vocab']:,} | {r['option']} | {r['params']:,} | {r['step_ms']:.1f} | "
-                  f"{r['first_step_mib']:.0f} | {r['top1']:.3f} |")
+                  f"{r['first_step_mib']:.0f} | {top1} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=2)

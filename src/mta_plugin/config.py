@@ -72,6 +72,7 @@ class DCAConfig:
     # Φ^cap sees the LM vocabulary (V = 32,000 .. 128,256): a factorised first layer V → r, hidden width D
     caption_rank: int | None = 64
     caption_hidden_dim: int | None = None
+    caption_norm: str = "layernorm"
 
     def tap_specs(self) -> dict[str, TapSpec]:
         specs = {}

@@ -233,6 +233,7 @@ class MTA:
                 cls_activation=d.cls_activation,
                 caption_hidden_dim=d.caption_hidden_dim,
                 caption_rank=d.caption_rank,
+                caption_norm=d.caption_norm,
             )
         heads = MTAHeads(bla, dca)
         param = next((p for p in self.model.parameters()), None)

@@ -101,18 +101,25 @@ def test_bla_objectives_finite(objective):
     assert torch.isfinite(out.loss)
 
 
-def test_dca_forward_equals_manual_composition():
+@pytest.mark.parametrize("caption_norm", ["layernorm", "none"])
+def test_dca_forward_equals_manual_composition(caption_norm):
     torch.manual_seed(0)
-    head = DCAHead(num_classes=4, box_dim=3, caption_dim=6, dim=4, num_prompts=3, num_layers=1)
-    c, b, o = torch.randn(5, 4), torch.randn(5, 3), torch.randn(5, 6)
+    head = DCAHead(num_classes=4, box_dim=3, caption_dim=6, dim=4, num_prompts=3, num_layers=1,
+                   caption_norm=caption_norm)
+    c, b, o_in = torch.randn(5, 4), torch.randn(5, 3), torch.randn(5, 6) * 7 + 30  # logits: offset and scale
+    o = o_in
     x_det = torch.cat([head.cls_proj(c), head.box_proj(b)], dim=1)
     p = head.prompts.prompts
     p_det = torch.softmax(x_det @ p.t(), dim=1) @ p
+    if caption_norm == "layernorm":  # over the vocabulary, biased variance, eps 1e-5, no affine
+        o = (o - o.mean(1, keepdim=True)) / torch.sqrt(o.var(1, unbiased=False, keepdim=True) + 1e-5)
     p_cap = torch.softmax(head.cap_proj(o) @ p.t(), dim=1) @ p
     want = _manual_clip(p_det.detach(), p_cap.detach(), head.clip.scale().item())
-    assert head(c, b, o).loss.item() == pytest.approx(want, rel=1e-5)
+    assert head(c, b, o_in).loss.item() == pytest.approx(want, rel=1e-5)
     with pytest.raises(ShapeError, match="cls_scores"):
-        head(torch.randn(5, 3), b, o)
+        head(torch.randn(5, 3), b, o_in)
+    with pytest.raises(MTAConfigError, match="caption_norm"):
+        DCAHead(4, 3, 6, dim=4, caption_norm="batchnorm")
     with pytest.raises(MTAConfigError, match="even"):
         DCAHead(4, 3, 6, dim=5)
 
@@ -131,3 +138,13 @@ def test_empty_step_is_zero_and_connected_to_every_parameter(objective):
         for name, p in module.named_parameters():
             assert p.grad is not None, name
             assert torch.all(p.grad == 0), name
+
+
+def test_dca_caption_side_ignores_the_logits_shared_offset_and_scale():
+    """softmax(ô) is unchanged by ô + c and barely by a common scale; with the default layernorm Φ^cap is too."""
+    torch.manual_seed(0)
+    head = DCAHead(num_classes=4, box_dim=3, caption_dim=50, dim=8, num_prompts=4)
+    o = torch.randn(6, 50)
+    torch.testing.assert_close(head.embed_caption(o * 3.0 + 25.0), head.embed_caption(o), atol=1e-5, rtol=1e-4)
+    raw = DCAHead(num_classes=4, box_dim=3, caption_dim=50, dim=8, num_prompts=4, caption_norm="none")
+    assert not torch.allclose(raw.embed_caption(o + 25.0), raw.embed_caption(o), atol=1e-3)

@@ -97,6 +97,11 @@ class DCAHead(nn.Module):
         caption_rank: rank r of Φ^cap's first layer, ``Linear(V, r, bias=False)`` before the MLP, so Φ^cap costs
             ``V·r`` (8.2 M parameters at V = 128,256, r = 64) instead of ``V·hidden``; ``None``: a full-width
             first layer ``Linear(V, hidden)``.
+        caption_norm: ``"layernorm"`` (default) normalises the token-reduced logits over the vocabulary (zero mean,
+            unit variance, no parameters) before Φ^cap; ``"none"`` feeds them as they are. LM logits carry a large
+            offset shared by every token (softmax ignores it) that dominates a linear layer of the raw logits:
+            on ``benchmarks/bench_dca_caption_projection.py`` the raw-logit heads stay near chance where the
+            normalised ones align (see the README's maths section).
         objective: ``"clip"`` (paper), ``"mse"`` or ``"cosine"``.
         temperature_init, max_logit_scale, gather_distributed: CLIP loss settings.
         cls_activation: ``"none"`` (use ĉ as given), ``"sigmoid"`` or ``"softmax"``.
@@ -124,6 +129,7 @@ class DCAHead(nn.Module):
         cls_activation: str = "none",
         caption_hidden_dim: int | None = None,
         caption_rank: int | None = 64,
+        caption_norm: str = "layernorm",
     ) -> None:
         super().__init__()
         self.objective = check_objective(objective, "dca.objective")
@@ -133,6 +139,11 @@ class DCAHead(nn.Module):
             raise MTAConfigError(
                 f"Expected `dca.cls_activation` to be one of ('none', 'sigmoid', 'softmax'), got {cls_activation!r}"
             )
+        if caption_norm not in ("layernorm", "none"):
+            raise MTAConfigError(
+                f"Expected `dca.caption_norm` to be one of ('layernorm', 'none'), got {caption_norm!r}"
+            )
+        self.caption_norm = caption_norm
         self.num_classes, self.box_dim, self.caption_dim = num_classes, box_dim, caption_dim
         self.cls_activation = cls_activation
         half = dim // 2
@@ -165,7 +176,10 @@ class DCAHead(nn.Module):
 
     def embed_caption(self, caption_features: torch.Tensor) -> torch.Tensor:
         """``p_cap`` for token-reduced caption logits ``[M, caption_dim]``."""
-        return self.prompts(self.cap_proj(caption_features.to(self.prompts.prompts.dtype)))
+        x = caption_features.to(self.prompts.prompts.dtype)
+        if self.caption_norm == "layernorm":
+            x = nn.functional.layer_norm(x, x.shape[-1:])
+        return self.prompts(self.cap_proj(x))
 
     def forward(
         self, cls_scores: torch.Tensor, boxes: torch.Tensor, caption_features: torch.Tensor
