@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from mta_plugin.errors import MTAConfigError
+from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.losses import check_objective
 from mta_plugin.taps import TapSpec
 
@@ -45,7 +45,7 @@ class BLAConfig:
             raise MTAConfigError(
                 f"Expected `mta.bla.tap.module` placeholders to be {{layer}} or {{layer_index}}, got {err}"
             ) from None
-        return TapSpec(module, spec.select)
+        return TapSpec(module, spec.select, spec.call)
 
 
 @dataclass
@@ -87,7 +87,7 @@ class MTAConfig:
     Example:
         >>> cfg = MTAConfig.from_dict({"bla": {"tap": "qformer.3|[:, 0]"}, "dca": {"enabled": False}})
         >>> cfg.bla.tap_spec(), cfg.dca.enabled
-        (TapSpec(module='qformer.3', select='[:, 0]'), False)
+        (TapSpec(module='qformer.3', select='[:, 0]', call=None), False)
     """
 
     enabled: bool = True
@@ -139,6 +139,38 @@ class MTAConfig:
     @property
     def active(self) -> bool:
         return self.enabled and (self.bla.enabled or self.dca.enabled)
+
+    def differences(self, other: MTAConfig) -> list[str]:
+        """Dotted keys (``"bla.layer"``) whose values differ between two configs, in field order.
+
+        Tap specs are compared as resolved specs, so ``"m|[0]"`` equals ``{module: m, select: "[0]"}``.
+
+        Example:
+            >>> a = MTAConfig.from_dict({"bla": {"tap": "q.{layer}"}, "dca": {"enabled": False}})
+            >>> b = MTAConfig.from_dict({"bla": {"tap": "q.{layer}", "layer": 2}, "dca": {"enabled": False}})
+            >>> a.differences(b)
+            ['bla.layer']
+        """
+        return _differences(self, other, "")
+
+
+def _differences(a: Any, b: Any, prefix: str) -> list[str]:
+    if dataclasses.is_dataclass(a) and type(a) is type(b) and not isinstance(a, TapSpec):
+        found: list[str] = []
+        for f in dataclasses.fields(a):
+            found += _differences(getattr(a, f.name), getattr(b, f.name), f"{prefix}{f.name}.")
+        return found
+    key = prefix.rstrip(".")
+    if key.endswith("tap"):  # bla.tap, dca.cls_tap, ...: compare what the spec means, not how it is written
+        a, b = _coerced(a), _coerced(b)
+    return [] if a == b else [key]
+
+
+def _coerced(value: Any) -> Any:
+    try:
+        return TapSpec.coerce(value, "tap")
+    except MTAError:
+        return value
 
 
 def _build(kind: type, data: Mapping[str, Any], where: str, **fixed: Any) -> Any:

@@ -31,13 +31,15 @@ Example (a stack without Lightning):
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+import weakref
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError, ShapeError, TapError
@@ -68,6 +70,8 @@ class AlignmentOutput:
     num_objects: int = 0
     skipped: bool = False
     metrics: dict[str, torch.Tensor] = field(default_factory=dict)
+    dca_empty_rows: int = 0
+    dca_skipped: bool = False
 
 
 def _is_compiled(model: nn.Module) -> bool:
@@ -104,8 +108,13 @@ class MTA:
         self.taps: TapSet
         self.heads: MTAHeads
         self.text: TextTargets | None = None
-        self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0}
+        self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0, "dca_empty_rows": 0,
+                      "dca_skipped_steps": 0}
         self._warned_no_grad: set[str] = set()
+        self._warned_empty_captions = False
+        self._text_arg: Any = None
+        self._watch: _OptimizerWatch | None = None
+        self._watch_finished = False
 
     # ------------------------------------------------------------------ attach
     @classmethod
@@ -118,8 +127,11 @@ class MTA:
     ) -> MTA:
         """Validate the config against ``model``, register hooks and add the heads.
 
-        Attaching a model that already carries an attached controller returns that
-        controller (idempotent); a detached one is re-attached.
+        Attaching a model that already carries a controller with an equal config
+        returns that controller (idempotent; a detached one is re-attached). A
+        different config (or another text encoder) is refused with
+        :class:`MTAConfigError` naming the keys that differ: the old taps and
+        heads would otherwise keep training silently.
 
         Args:
             model: the user's stack (an ``nn.Module``; a LightningModule works as-is).
@@ -128,11 +140,12 @@ class MTA:
             probe: a callable running one training-like forward of ``model``; used to
                 infer head dimensions left ``None`` in the config.
         """
-        existing = getattr(model, _CONTROLLER_ATTR, None)
-        if isinstance(existing, MTA):
+        cfg = MTAConfig.from_dict(config)
+        existing = get_mta(model)
+        if existing is not None:
+            existing._refuse_other_config(cfg, text_encoder)
             existing.reattach()
             return existing
-        cfg = MTAConfig.from_dict(config)
         if not cfg.active:
             raise MTAConfigError("MTA is disabled (`mta.enabled: false` or both heads off): nothing to attach")
         if hasattr(model, cfg.attribute):
@@ -141,7 +154,7 @@ class MTA:
                 "there); set `mta.attribute` to another name"
             )
         self = cls()
-        self.model, self.config = model, cfg
+        self.model, self.config, self._text_arg = model, cfg, text_encoder
         specs: dict[str, TapSpec] = {}
         if cfg.bla.enabled:
             specs["bla"] = cfg.bla.tap_spec()
@@ -169,6 +182,19 @@ class MTA:
             self.detach()
             raise
         return self
+
+    def _refuse_other_config(self, cfg: MTAConfig, text_encoder: Any) -> None:
+        """Raise unless ``cfg`` (and ``text_encoder``, when given) equal what this controller was built with."""
+        differ = self.config.differences(cfg)
+        if text_encoder is not None and text_encoder is not self._text_arg and text_encoder != self._text_arg:
+            differ.append("text_encoder (argument)")
+        if differ:
+            raise MTAConfigError(
+                f"Expected the config of a second `MTA.attach` on `{type(self.model).__name__}` to equal the attached "
+                f"one, but {', '.join(f'`{k}`' for k in differ)} differ: the model keeps its first taps and heads. "
+                "HINT: call `get_mta(model).remove()` first (it drops the old heads; build the optimizer again "
+                "afterwards), then attach with the new config."
+            )
 
     def _dimensions(self, probe: Callable[[], Any] | None) -> dict[str, int]:
         cfg = self.config
@@ -248,6 +274,7 @@ class MTA:
 
     def detach(self) -> None:
         """Remove every hook and the heads: the model is exactly the bare model again."""
+        self._close_watch()
         self.taps.detach()
         attr = self.config.attribute
         if getattr(self.model, attr, None) is self.heads:
@@ -291,6 +318,29 @@ class MTA:
         with self.taps.step():
             yield self
 
+    def parameters(self) -> Iterator[nn.Parameter]:
+        """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""
+        return self.heads.parameters()
+
+    # ------------------------------------------------------ optimizer watch
+    def _watch_optimizer(self) -> None:
+        """Warn once if an optimizer step updates the model but none of the heads (called from :meth:`compute`)."""
+        if self._watch_finished:
+            return
+        if self._watch is None:
+            self._watch = _OptimizerWatch(self.model, list(self.heads.parameters()))
+        message = self._watch.check()
+        if self._watch.done:
+            self._close_watch()
+            self._watch_finished = True
+        if message is not None:
+            warnings.warn(message, MTAWarning, stacklevel=3)
+
+    def _close_watch(self) -> None:
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
+
     # --------------------------------------------------------------- compute
     def compute(
         self,
@@ -313,6 +363,7 @@ class MTA:
         """
         cfg = self.config
         self.stats["steps"] += 1
+        self._watch_optimizer()
         metrics: dict[str, torch.Tensor] = {}
         parts: dict[str, torch.Tensor] = {}
         rows = self._rows(captions, text_embeddings, query_index, caption_mask)
@@ -328,22 +379,50 @@ class MTA:
             target = text_embeddings.to(tokens.device)
             out = self.heads.bla(tokens[keep], target[keep])
             parts["bla"], metrics["bla_cosine"] = out.loss, out.cosine
+        empty_rows, dca_skipped = 0, False
         if cfg.dca.enabled:
             cls_rows, box_rows = self._detection_rows(query_index, rows)
             logits = self._tapped("dca_caption")
             _expect_rows(logits, rows, "dca_caption", self.taps["dca_caption"].spec, ndim=3)
-            if caption_mask is None:
-                raise MTAError("Expected `caption_mask` [M, T] for DCA, got None")
+            mask = _checked_caption_mask(caption_mask, logits).to(logits.device)
+            dca_keep, empty_rows, dca_skipped = self._dca_rows(keep, mask)
             with no_autocast(logits.device):  # the reduction keeps the logits' own dtype (no autocast downcast)
-                features = masked_mean_over_tokens(logits, caption_mask.to(logits.device))
-            out = self.heads.dca(cls_rows[keep], box_rows[keep], features[keep])
+                features = masked_mean_over_tokens(logits, mask)
+            out = self.heads.dca(cls_rows[dca_keep], box_rows[dca_keep], features[dca_keep])
             parts["dca"], metrics["dca_top1"] = out.loss, out.top1
         num = int(keep.sum()) if keep.dtype == torch.bool else rows
         if num == 0:
             self.stats["empty_steps"] += 1
         total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
-        result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics)
+        result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics, empty_rows,
+                                 dca_skipped)
         return self._check_finite(result)
+
+    def _dca_rows(self, keep: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, int, bool]:
+        """Leave rows whose caption mask is empty out of DCA (their feature would be a zero vector); count them.
+
+        Returns the rows DCA uses, how many kept rows had an empty mask, and whether
+        DCA is skipped this step because every kept row was empty (its loss is then a
+        connected zero, so DDP still sees every head parameter used).
+        """
+        nonempty = mask.any(dim=1).to(keep.device)
+        empty = int((keep & ~nonempty).sum())
+        dca_keep = keep & nonempty
+        skipped = bool(keep.any()) and not bool(dca_keep.any())
+        self.stats["dca_empty_rows"] += empty
+        self.stats["dca_skipped_steps"] += int(skipped)
+        if empty and not self._warned_empty_captions:
+            self._warned_empty_captions = True
+            warnings.warn(
+                f"{empty} captioned object(s) of this step have an all-False `caption_mask` row: they are left out "
+                "of DCA (a masked mean over no token is a zero vector) and counted in `stats['dca_empty_rows']` "
+                f"(logged as `{self.config.log_prefix}/dca_empty_rows`); a step where every row is empty skips DCA "
+                "(`dca_skipped_steps`). HINT: mark padded rows with `valid=False`; check that the mask is True at "
+                "the logits positions of each caption's tokens.",
+                MTAWarning,
+                stacklevel=3,
+            )
+        return dca_keep, empty, skipped
 
     def _tapped(self, name: str) -> Any:
         """This step's capture of tap ``name``; warns once per tap if the capture cannot carry a gradient."""
@@ -442,10 +521,105 @@ class MTA:
         return AlignmentOutput(zero, None, None, result.num_objects, True, {})
 
     def state_dict(self) -> dict[str, int]:
+        """The controller's counters (steps, empty steps, skipped steps, empty caption rows)."""
         return dict(self.stats)
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         self.stats.update({k: int(v) for k, v in state.items() if k in self.stats})
+
+
+def optimizer_param_groups(
+    model: nn.Module,
+    lr: float | None = None,
+    weight_decay: float | None = None,
+    params: Iterable[nn.Parameter] | None = None,
+) -> list[dict[str, Any]]:
+    """Optimizer parameter groups for ``model``: its own trainable parameters, then the MTA heads.
+
+    Only the hyper-parameters you give are written into the groups; every other one
+    is the optimizer's own default (AdamW's ``weight_decay=0.01`` stays 0.01). So with
+    MTA off, ``AdamW(optimizer_param_groups(model, lr=lr), lr=lr)`` trains exactly
+    like ``AdamW(model.parameters(), lr=lr)``. The heads' group (``name: "mta"``)
+    takes ``mta.lr`` / ``mta.weight_decay`` when they are set, else the same values
+    as the model's group.
+
+    Args:
+        model: the user's model, with or without an attached controller.
+        lr: learning rate of the model's group (optional: the optimizer's ``lr`` otherwise).
+        weight_decay: weight decay of the model's group (optional: the optimizer's default otherwise).
+        params: the model parameters to train (default: every trainable parameter of ``model``);
+            head parameters are moved out of it into their own group.
+
+    Example:
+        >>> net = nn.Linear(2, 2)
+        >>> [sorted(g) for g in optimizer_param_groups(net, lr=0.1)]
+        [['lr', 'params']]
+    """
+    given = {k: v for k, v in (("lr", lr), ("weight_decay", weight_decay)) if v is not None}
+    mta = get_mta(model)
+    heads = [] if mta is None else [p for p in mta.parameters() if p.requires_grad]
+    head_ids = {id(p) for p in heads}
+    base = [p for p in (params if params is not None else model.parameters()) if p.requires_grad]
+    groups: list[dict[str, Any]] = [{"params": [p for p in base if id(p) not in head_ids], **given}]
+    if heads:
+        assert mta is not None
+        own = {k: v for k, v in (("lr", mta.config.lr), ("weight_decay", mta.config.weight_decay)) if v is not None}
+        groups.append({"params": heads, **given, **own, "name": "mta"})
+    return groups
+
+
+class _OptimizerWatch:
+    """Notices, by the second step, an optimizer that updates the model but none of the MTA heads.
+
+    "Updated" means: held by a ``torch.optim.Optimizer`` that stepped (seen through the
+    global step post-hook, which also covers fused optimizers that leave the version
+    counters alone), or changed in place (the tensor's version counter moved: manual
+    SGD and optimizers outside ``torch.optim``). Checked from one ``compute`` to the next.
+    """
+
+    def __init__(self, model: nn.Module, heads: list[nn.Parameter]) -> None:
+        self.heads = [p for p in heads if p.requires_grad]
+        head_ids = {id(p) for p in heads}
+        self.others = [p for p in model.parameters() if p.requires_grad and id(p) not in head_ids]
+        self.stepped: set[int] = set()
+        self.versions: tuple[list[int], list[int]] | None = None
+        self.done = not self.heads or not self.others
+        ref = weakref.ref(self)
+
+        def on_step(optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
+            watch = ref()
+            if watch is not None:
+                watch.stepped.update(id(p) for g in optimizer.param_groups for p in g["params"])
+
+        self._handle = register_optimizer_step_post_hook(on_step)
+
+    def check(self) -> str | None:
+        """The warning to give now, or None (no decision yet, or the heads are being optimized)."""
+        if self.done:
+            return None
+        now = ([p._version for p in self.heads], [p._version for p in self.others])
+        before, self.versions = self.versions, now
+        stepped, self.stepped = self.stepped, set()
+        if before is None:
+            return None
+        heads_moved = now[0] != before[0] or any(id(p) in stepped for p in self.heads)
+        model_moved = now[1] != before[1] or any(id(p) in stepped for p in self.others)
+        if heads_moved:
+            self.done = True
+            return None
+        if not model_moved:
+            return None  # no optimizer step since the last compute (gradient accumulation): decide later
+        self.done = True
+        return (
+            f"The last optimizer step updated the model but none of the {len(self.heads)} MTA head parameters: "
+            "the heads do not train. The optimizer was likely built before `MTA.attach` (the heads did not exist "
+            "yet) or from a parameter list taken before it. HINT: build the optimizer after attach "
+            "(`model.parameters()` then includes the heads, or use `mta_plugin.core.optimizer_param_groups(model, "
+            "lr=...)`), or add them: `optimizer.add_param_group({'params': list(mta.parameters())})`."
+        )
+
+    def close(self) -> None:
+        self._handle.remove()
 
 
 def get_mta(model: nn.Module) -> MTA | None:
@@ -478,6 +652,29 @@ def _expect_rows(value: Any, rows: int, name: str, spec: TapSpec, ndim: int = 2)
             f"Expected tap `{name}` on `{spec.module}{spec.select}` to give a {ndim}-d tensor "
             f"with {rows} rows, got {got}.{hint}"
         )
+
+
+def _checked_caption_mask(mask: Any, logits: torch.Tensor) -> torch.Tensor:
+    """``caption_mask`` as given, after checking it is a bool ``[M, T]`` tensor matching the caption logits."""
+    if mask is None:
+        raise MTAError("Expected `caption_mask` [M, T] for DCA, got None")
+    if not isinstance(mask, torch.Tensor):
+        raise MTAError(f"Expected `caption_mask` to be a bool tensor [M, T], got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        values = f" with values in [{int(mask.min())}, {int(mask.max())}]" if mask.numel() else ""
+        raise MTAError(
+            f"Expected `caption_mask` to be a bool tensor (True at the logits positions of each caption's tokens), "
+            f"got {mask.dtype}{values}. Integer token ids or a float weighting would be averaged as weights, "
+            "silently. HINT: pass a bool mask, e.g. `labels != pad_id` or `attention_mask.bool()`, aligned with "
+            "the logits' positions."
+        )
+    expected = tuple(logits.shape[:2])
+    if tuple(mask.shape) != expected:
+        raise ShapeError(
+            f"Expected `caption_mask` to have shape {list(expected)} (rows, positions of the caption logits), "
+            f"got {list(mask.shape)}"
+        )
+    return mask
 
 
 def _check_index(index: torch.Tensor, size: int, name: str) -> None:

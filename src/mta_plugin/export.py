@@ -14,6 +14,7 @@ When no MTA controller is attached they simply export the model as it is.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -99,7 +100,14 @@ def graph_signature(program: torch.export.ExportedProgram) -> list[tuple[str, st
 
 @dataclass
 class ExportReport:
-    """Outcome of :func:`compare_to_bare`."""
+    """Outcome of :func:`compare_to_bare`: booleans for the verdict, and where the first difference is.
+
+    ``graph_difference``, ``state_dict_difference`` and ``output_difference`` are
+    ``None`` when that part is identical, else one sentence naming the first
+    differing graph node (both sides), state_dict key or output leaf (its path in
+    the output pytree, e.g. ``out.boxes[1]``). :attr:`summary` is the short human
+    version of the whole report.
+    """
 
     graph_identical: bool
     state_dict_identical: bool
@@ -107,6 +115,11 @@ class ExportReport:
     bare_num_parameters: int
     max_abs_diff: float
     outputs_bitwise_equal: bool
+    graph_difference: str | None = None
+    state_dict_difference: str | None = None
+    output_difference: str | None = None
+    num_graph_nodes: int = 0
+    num_output_tensors: int = 0
 
     @property
     def ok(self) -> bool:
@@ -117,48 +130,214 @@ class ExportReport:
             and self.outputs_bitwise_equal
         )
 
+    @property
+    def summary(self) -> str:
+        """One line: what is identical, or each part that differs with its first difference."""
+        if self.ok:
+            return (
+                f"identical to the bare model: {self.num_graph_nodes} graph nodes, state_dict keys and shapes, "
+                f"{self.num_parameters:,} parameters, {self.num_output_tensors} output tensor(s) bitwise equal"
+            )
+        parts = [d for d in (self.graph_difference, self.state_dict_difference, self.output_difference) if d]
+        if self.num_parameters != self.bare_num_parameters:
+            parts.append(f"{self.num_parameters:,} parameters vs {self.bare_num_parameters:,} in the bare model")
+        return "differs from the bare model: " + "; ".join(parts)
+
+    def __str__(self) -> str:
+        return self.summary
+
     def as_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "ok": self.ok}
+        return {**asdict(self), "ok": self.ok, "summary": self.summary}
 
 
-def _flatten(value: Any) -> list[torch.Tensor]:
-    if isinstance(value, torch.Tensor):
-        return [value]
+_SCALAR = (type(None), bool, int, float, complex, str, torch.dtype, torch.device)
+
+
+def flatten_outputs(value: Any, path: str = "out") -> tuple[list[tuple[str, Any]], list[tuple[str, str]]]:
+    """Leaves ``[(path, value)]`` and containers ``[(path, type name)]`` of an output pytree.
+
+    Walks tensors, numbers, strings and ``None`` (leaves) inside tuples, lists,
+    mappings (Hugging Face ``ModelOutput`` included), dataclasses and NamedTuples,
+    nested. Paths read like Python: ``out[0]``, ``out['boxes']``, ``out.logits``.
+    Anything else is a leaf too, so that it is compared (by ``==``) instead of dropped.
+
+    Example:
+        >>> leaves, _ = flatten_outputs({"a": (torch.zeros(1), None)})
+        >>> [p for p, _ in leaves]
+        ["out['a'][0]", "out['a'][1]"]
+    """
+    leaves: list[tuple[str, Any]] = []
+    containers: list[tuple[str, str]] = []
+    _walk(value, path, leaves, containers)
+    return leaves, containers
+
+
+def _walk(value: Any, path: str, leaves: list, containers: list) -> None:
+    if isinstance(value, (torch.Tensor, *_SCALAR)):
+        leaves.append((path, value))
+        return
+    items = _children(value, path)
+    if items is None:
+        leaves.append((path, value))
+        return
+    containers.append((path, type(value).__qualname__))
+    for child_path, child in items:
+        _walk(child, child_path, leaves, containers)
+
+
+def _children(value: Any, path: str) -> list[tuple[str, Any]] | None:
+    if hasattr(value, "to_tuple") and isinstance(value, Mapping):  # Hugging Face ModelOutput
+        return [(f"{path}.{k}", v) for k, v in value.items()]
     if isinstance(value, Mapping):
-        return [t for k in sorted(value) for t in _flatten(value[k])]
+        return [(f"{path}[{k!r}]", v) for k, v in value.items()]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return [(f"{path}.{f.name}", getattr(value, f.name)) for f in dataclasses.fields(value)]
+    if isinstance(value, tuple) and hasattr(value, "_fields"):  # NamedTuple
+        return [(f"{path}.{name}", v) for name, v in zip(value._fields, value)]
     if isinstance(value, tuple | list):
-        return [t for v in value for t in _flatten(v)]
-    if hasattr(value, "to_tuple"):
-        return _flatten(value.to_tuple())
-    return []
+        return [(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    return None
 
 
-def compare_to_bare(model: nn.Module, bare: nn.Module, args: Any, strict: bool = False) -> ExportReport:
+def compare_outputs(out: Any, ref: Any) -> tuple[bool, float, str | None, int]:
+    """Compare two output pytrees leaf by leaf.
+
+    Returns ``(bitwise_equal, max_abs_diff, first_difference, num_tensors)``;
+    ``max_abs_diff`` is ``inf`` when the structures or shapes differ, and a pytree
+    without any tensor never counts as equal (there would be nothing to prove).
+    """
+    leaves, kinds = flatten_outputs(out)
+    ref_leaves, ref_kinds = flatten_outputs(ref)
+    structure = _first_mismatch(kinds, ref_kinds, "container") or _first_mismatch(
+        [(p, _kind(v)) for p, v in leaves], [(p, _kind(v)) for p, v in ref_leaves], "leaf"
+    )
+    tensors = [(p, a, b) for (p, a), (_, b) in zip(leaves, ref_leaves) if isinstance(a, torch.Tensor)]
+    if structure is not None:
+        return False, float("inf"), structure, len(tensors)
+    if not tensors:
+        return False, float("inf"), "the outputs contain no tensor to compare", 0
+    first, worst = None, 0.0
+    for (path, a), (_, b) in zip(leaves, ref_leaves):
+        diff = _leaf_difference(a, b)
+        if diff is None:
+            continue
+        message, amount = diff
+        first = first or f"output `{path}`: {message}"
+        worst = max(worst, amount)
+    return first is None, worst, first, len(tensors)
+
+
+def _kind(value: Any) -> str:
+    return "Tensor" if isinstance(value, torch.Tensor) else type(value).__qualname__
+
+
+def _first_mismatch(mine: list[tuple[str, str]], bare: list[tuple[str, str]], what: str) -> str | None:
+    for (path, kind), (bare_path, bare_kind) in zip(mine, bare):
+        if path != bare_path:
+            return f"output {what} `{path}` in the model vs `{bare_path}` in the bare model"
+        if kind != bare_kind:
+            return f"output `{path}` is a {kind} in the model vs a {bare_kind} in the bare model"
+    if len(mine) != len(bare):
+        longer, side = (mine, "model") if len(mine) > len(bare) else (bare, "bare model")
+        return (f"{len(mine)} output {what}(s) in the model vs {len(bare)} in the bare model "
+                f"(first extra in the {side}: `{longer[min(len(mine), len(bare))][0]}`)")
+    return None
+
+
+def _leaf_difference(a: Any, b: Any) -> tuple[str, float] | None:
+    """``None`` when two leaves are bitwise equal, else (what differs, max abs difference)."""
+    if not isinstance(a, torch.Tensor):
+        return None if a == b else (f"{a!r} vs {b!r}", float("inf"))
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return f"{a.dtype} {tuple(a.shape)} vs {b.dtype} {tuple(b.shape)}", float("inf")
+    if torch.equal(a, b):
+        return None
+    amount = (a.double() - b.double()).abs().max().item() if a.is_floating_point() or a.is_complex() else float(
+        (a.long() - b.long()).abs().max().item()
+    )
+    return f"max abs difference {amount:.6g}", amount
+
+
+def _graph_difference(program: torch.export.ExportedProgram, bare: torch.export.ExportedProgram) -> str | None:
+    nodes, bare_nodes = list(program.graph.nodes), list(bare.graph.nodes)
+    for i, (a, b) in enumerate(zip(nodes, bare_nodes)):
+        if (a.op, str(a.target)) != (b.op, str(b.target)):
+            hint = ""
+            if a.op == b.op == "placeholder" and str(a.target).startswith("args_"):
+                hint = (
+                    " HINT: the model's `forward` takes `*args` (e.g. a composed LightningModule inheriting "
+                    "`forward` from `LightningModule`); define `forward` with the bare model's signature."
+                )
+            return (
+                f"graph node #{i}: `{a.op} {a.target}` in the model vs `{b.op} {b.target}` in the bare model.{hint}"
+            )
+    if len(nodes) != len(bare_nodes):
+        longer = nodes if len(nodes) > len(bare_nodes) else bare_nodes
+        extra = longer[min(len(nodes), len(bare_nodes))]
+        return (f"{len(nodes)} graph nodes in the model vs {len(bare_nodes)} in the bare model "
+                f"(first extra: `{extra.op} {extra.target}`)")
+    return None
+
+
+def _state_dict_difference(sd: Mapping[str, torch.Tensor], bare_sd: Mapping[str, torch.Tensor]) -> str | None:
+    keys, bare_keys = list(sd), list(bare_sd)
+    for i, (k, b) in enumerate(zip(keys, bare_keys)):
+        if k != b:
+            return f"state_dict key #{i}: `{k}` in the model vs `{b}` in the bare model"
+        if sd[k].shape != bare_sd[k].shape or sd[k].dtype != bare_sd[k].dtype:
+            return (f"state_dict `{k}`: {sd[k].dtype} {tuple(sd[k].shape)} in the model vs "
+                    f"{bare_sd[k].dtype} {tuple(bare_sd[k].shape)} in the bare model")
+    if len(keys) != len(bare_keys):
+        longer = keys if len(keys) > len(bare_keys) else bare_keys
+        return (f"{len(keys)} state_dict keys in the model vs {len(bare_keys)} in the bare model "
+                f"(first extra: `{longer[min(len(keys), len(bare_keys))]}`)")
+    return None
+
+
+def compare_to_bare(
+    model: nn.Module,
+    bare: nn.Module,
+    args: Any,
+    strict: bool = False,
+    program: torch.export.ExportedProgram | None = None,
+) -> ExportReport:
     """Export ``model`` through MTA's path and ``bare`` directly; compare everything that must match.
 
     ``bare`` is the user's model without MTA and with the same weights, e.g. a
-    fresh instance loaded with :func:`inference_state_dict` ``(model)``.
+    fresh instance loaded with :func:`inference_state_dict` ``(model)``. Outputs may
+    be any pytree (tensors in tuples, lists, dicts, dataclasses, NamedTuples, Hugging
+    Face ``ModelOutput``s, nested); the report names the first difference of each part.
+
+    Args:
+        model: the model with MTA attached (or not).
+        bare: the model built without MTA, same weights.
+        args: example positional inputs (a tuple, or one tensor).
+        strict: passed to ``torch.export.export``.
+        program: ``export_program(model, args)`` if already made (it is not exported again).
     """
     args = _normalise_args(args)
-    program = export_program(model, args, strict=strict)
+    if program is None:
+        program = export_program(model, args, strict=strict)
     bare_program = export_program(bare, args, strict=strict)
     with detached(model):
         sd, bare_sd = model.state_dict(), bare.state_dict()
         n_params = sum(p.numel() for p in model.parameters())
-        sd_same = list(sd) == list(bare_sd) and all(
-            sd[k].shape == bare_sd[k].shape and sd[k].dtype == bare_sd[k].dtype for k in sd
-        )
     with torch.no_grad():
-        out = _flatten(program.module()(*args))
-        ref = _flatten(bare_program.module()(*args))
-    same_len = len(out) == len(ref) and len(out) > 0
-    diffs = [(a.float() - b.float()).abs().max().item() if a.numel() else 0.0 for a, b in zip(out, ref)]
-    bitwise = same_len and all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(out, ref))
+        bitwise, max_diff, output_diff, num_tensors = compare_outputs(
+            program.module()(*args), bare_program.module()(*args)
+        )
+    graph_diff = _graph_difference(program, bare_program)
+    sd_diff = _state_dict_difference(sd, bare_sd)
     return ExportReport(
-        graph_identical=graph_signature(program) == graph_signature(bare_program),
-        state_dict_identical=sd_same,
+        graph_identical=graph_diff is None,
+        state_dict_identical=sd_diff is None,
         num_parameters=n_params,
         bare_num_parameters=sum(p.numel() for p in bare.parameters()),
-        max_abs_diff=max(diffs) if (same_len and diffs) else float("inf"),
+        max_abs_diff=max_diff,
         outputs_bitwise_equal=bitwise,
+        graph_difference=graph_diff,
+        state_dict_difference=sd_diff,
+        output_difference=output_diff,
+        num_graph_nodes=len(program.graph.nodes),
+        num_output_tensors=num_tensors,
     )

@@ -11,15 +11,19 @@ the loss being built:
 
 * a tap captures only while its :class:`TapSet` is *armed* (one training step)
   and ``torch.is_grad_enabled()``;
-* one slot per step: the first call after :meth:`TapSet.arm` wins. Later calls
-  in the same step (activation-checkpoint recomputation during backward, a
-  second forward of the same module) are counted but never overwrite it;
+* one slot per step, filled by the call the tap's *call policy* names
+  (``call: first | last | <index>``). Without a policy the module must run once
+  per step: a second call (a decoy of the same shape, a second forward) makes
+  :meth:`Tap.get` raise :class:`TapError` naming the module and the count;
+* calls during backward (activation-checkpoint recomputation) are counted
+  apart and never fill or overwrite the slot;
 * :meth:`TapSet.disarm` clears every slot, so no tensor outlives its step.
 """
 
 from __future__ import annotations
 
 import difflib
+from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -32,37 +36,70 @@ from torch.utils.hooks import RemovableHandle
 from mta_plugin.errors import TapError
 from mta_plugin.selectors import Selector, describe_value
 
+CallPolicy = str | int | None
+_SPEC_KEYS = ("module", "select", "call")
+
 
 @dataclass(frozen=True)
 class TapSpec:
-    """Where a head reads its input: a module path and a selector on its output.
+    """Where a head reads its input: a module path, a selector on its output, and which call counts.
 
     Args:
         module: dotted path from the root module, list indices included
             (``"caption_head.visual_blocks.3"``); ``""`` is the root itself.
         select: an output selector, see :mod:`mta_plugin.selectors`.
+        call: which call of the module in a training step the tap keeps:
+            ``"first"``, ``"last"`` or an index (``0`` = first, ``-1`` = last).
+            ``None`` (the default) expects exactly one call per step and refuses
+            a second one, so that a decoy call can never be aligned silently.
     """
 
     module: str
     select: str = ""
+    call: CallPolicy = None
+
+    def __post_init__(self) -> None:
+        check_call_policy(self.call, f"call of tap `{self.module}`")
 
     @classmethod
     def coerce(cls, value: TapSpec | Mapping[str, Any] | str, name: str) -> TapSpec:
-        """Build a spec from a spec, a ``{module, select}`` mapping, or ``"path|selector"``."""
+        """Build a spec from a spec, a ``{module, select, call}`` mapping, or ``"path|selector[|call]"``."""
         if isinstance(value, TapSpec):
             return value
         if isinstance(value, str):
-            path, _, select = value.partition("|")
-            return cls(path.strip(), select.strip())
+            path, _, rest = value.partition("|")
+            select, _, call = rest.partition("|")
+            return cls(path.strip(), select.strip(), _parse_call(call.strip(), name))
         if isinstance(value, Mapping):
-            unknown = set(value) - {"module", "select"}
+            unknown = set(value) - set(_SPEC_KEYS)
             if "module" not in value or unknown:
                 raise TapError(
-                    f"Expected tap `{name}` to have keys `module` (and optional `select`), "
+                    f"Expected tap `{name}` to have keys `module` (and optional `select`, `call`), "
                     f"got {sorted(value)}"
                 )
-            return cls(str(value["module"]), str(value.get("select") or ""))
+            call = value.get("call")
+            check_call_policy(call, f"{name}.call")
+            return cls(str(value["module"]), str(value.get("select") or ""), call)
         raise TapError(f"Expected tap `{name}` to be a mapping or a string, got {type(value).__name__}")
+
+
+def check_call_policy(call: Any, name: str) -> None:
+    """Refuse a call policy that is not ``None``, ``"first"``, ``"last"`` or an int."""
+    if call is None or call in ("first", "last"):
+        return
+    if isinstance(call, int) and not isinstance(call, bool):
+        return
+    raise TapError(f"Expected `{name}` to be 'first', 'last' or an int call index, got {call!r}")
+
+
+def _parse_call(text: str, name: str) -> CallPolicy:
+    if not text:
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        check_call_policy(text, f"{name} (third `|` field)")
+        return text
 
 
 def resolve_module(root: nn.Module, path: str) -> nn.Module:
@@ -97,6 +134,8 @@ class Tap:
         self.value: Any = None
         self.fired = 0
         self.fired_without_grad = 0
+        self.recomputed = 0
+        self._recent: deque[Any] = deque(maxlen=_keep_last(spec.call))
 
     @property
     def attached(self) -> bool:
@@ -115,6 +154,8 @@ class Tap:
         self.value = None
         self.fired = 0
         self.fired_without_grad = 0
+        self.recomputed = 0
+        self._recent.clear()
 
     def _hook(self, module: nn.Module, args: Any, output: Any) -> None:
         if not self._owner.armed:
@@ -122,14 +163,22 @@ class Tap:
         if not torch.is_grad_enabled():
             self.fired_without_grad += 1
             return
+        if torch._C._current_graph_task_id() != -1:
+            # Running inside backward: activation-checkpoint recomputation, never the step's own call.
+            self.recomputed += 1
+            return
+        index = self.fired
         self.fired += 1
-        if self.fired == 1:
+        call = self.spec.call
+        if _keep_last(call):
+            self._recent.append(self.selector(output, where=self.spec.module or "<root>"))
+        elif index == (0 if call in (None, "first") else call):
             self.value = self.selector(output, where=self.spec.module or "<root>")
 
     def get(self) -> Any:
         """The value captured in this step, or a :class:`TapError` saying why there is none."""
         if self.fired:
-            return self.value
+            return self._chosen()
         if self.fired_without_grad:
             raise TapError(
                 f"Tap `{self.name}` on `{self.spec.module}` fired only with grad disabled this step. "
@@ -146,6 +195,44 @@ class Tap:
             "the module was not called by the forward pass (check the path, and that the "
             "captioning branch runs in training)."
         )
+
+    def _chosen(self) -> Any:
+        call, where = self.spec.call, f"`{self.spec.module or '<root>'}` (tap `{self.name}`)"
+        if call is None and self.fired > 1:
+            raise TapError(
+                f"Expected module {where} to run once per training step, but it ran {self.fired} times: "
+                "MTA cannot tell which call to align. HINT: say which call the tap keeps with "
+                "`call: first`, `call: last` or `call: <index>` in the tap spec, e.g. "
+                f"{{module: '{self.spec.module}', select: '{self.spec.select}', call: last}}."
+            )
+        if _keep_last(call):
+            if len(self._recent) < _keep_last(call):
+                raise TapError(self._too_few(where))
+            return self._recent[0]
+        if isinstance(call, int) and call >= self.fired:
+            raise TapError(self._too_few(where))
+        return self.value
+
+    def _too_few(self, where: str) -> str:
+        return (
+            f"Expected module {where} to run at least {_calls_needed(self.spec.call)} times this training step "
+            f"(`call: {self.spec.call}`), but it ran {self.fired} times."
+        )
+
+
+def _keep_last(call: CallPolicy) -> int:
+    """How many of the most recent calls a policy needs to remember (0: it keeps one fixed call)."""
+    if call == "last":
+        return 1
+    if isinstance(call, int) and call < 0:
+        return -call
+    return 0
+
+
+def _calls_needed(call: CallPolicy) -> int:
+    if isinstance(call, int):
+        return -call if call < 0 else call + 1
+    return 1
 
 
 class TapSet:
@@ -227,6 +314,7 @@ class TapSet:
     def describe(self) -> str:
         return ", ".join(
             f"{t.name}={t.spec.module}{t.spec.select}"
-            + (f" -> {describe_value(t.value)}" if t.fired else "")
+            + (f" (call {t.spec.call})" if t.spec.call is not None else "")
+            + (f" -> {describe_value(t.value)}" if t.fired and t.value is not None else "")
             for t in self
         )

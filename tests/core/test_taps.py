@@ -56,14 +56,14 @@ def test_selector_forms():
 
 def test_captures_once_per_step_only_when_armed_with_grad():
     net = Net()
-    taps = TapSet(net, {"b0": TapSpec("blocks.0")})
+    taps = TapSet(net, {"b0": TapSpec("blocks.0", call="first")})
     taps.attach()
     net(torch.randn(2, 3))
     assert taps["b0"].fired == 0  # not armed: outside a training step
     with taps.step():
         x1 = torch.randn(2, 3)
         first = net.blocks[0](net.enc(x1))
-        net(torch.randn(2, 3))  # a second call in the same step must not overwrite
+        net(torch.randn(2, 3))  # a second call in the same step must not overwrite (`call: first`)
         assert taps["b0"].fired == 2
         torch.testing.assert_close(taps["b0"].get(), first)
         with torch.no_grad():
@@ -127,7 +127,7 @@ def test_non_reentrant_checkpoint_recompute_does_not_overwrite_capture():
         captured = taps["b1"].get()
         assert captured.requires_grad
         (captured.sum() + out["out"].sum()).backward()  # backward recomputes block forwards
-        assert taps["b1"].fired == 2  # forward + recompute, first one kept
+        assert (taps["b1"].fired, taps["b1"].recomputed) == (1, 1)  # recompute in backward: counted apart
         assert taps["b1"].get() is captured
     assert net.blocks[1].weight.grad is not None
 

@@ -69,9 +69,8 @@ class MTACallback(pl.Callback):
             rank_zero_info("MTA is disabled: no hooks, no heads (baseline run).")
             return
         existing = get_mta(pl_module)
-        if existing is not None:
-            existing.reattach()
-            self._mta = existing
+        if existing is not None:  # a later stage, or attached by hand: the same config, or an error naming keys
+            self._mta = MTA.attach(pl_module, self.config, self.text_encoder)
             return
         self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
         self._mta.load_state_dict(self._pending_state)

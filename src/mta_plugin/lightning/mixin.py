@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from mta_plugin.core import MTA, get_mta
+from mta_plugin.core import MTA, get_mta, optimizer_param_groups
 from mta_plugin.export import detached, export_program, inference_state_dict
 
 
@@ -64,6 +64,9 @@ class MTAMixin:
             values[key] = value
         values["num_objects"] = float(out.num_objects)
         values["skipped_nonfinite"] = float(mta.stats["skipped_nonfinite"])
+        if mta.config.dca.enabled:
+            values["dca_empty_rows"] = float(out.dca_empty_rows)
+            values["dca_skipped_steps"] = float(mta.stats["dca_skipped_steps"])
         self.log_dict(  # type: ignore[attr-defined]
             {f"{prefix}/{k}": v for k, v in values.items()}, batch_size=size, on_step=True, on_epoch=True
         )
@@ -75,29 +78,18 @@ class MTAMixin:
         return [] if mta is None else list(mta.heads.parameters())
 
     def mta_optimizer_param_groups(
-        self, lr: float, weight_decay: float = 0.0, params: Sequence[torch.nn.Parameter] | None = None
+        self,
+        lr: float | None = None,
+        weight_decay: float | None = None,
+        params: Sequence[torch.nn.Parameter] | None = None,
     ) -> list[dict[str, Any]]:
         """Parameter groups: the model's trainable parameters, then the heads with ``mta.lr`` / ``mta.weight_decay``.
 
-        ``params`` defaults to every trainable parameter of the module; head
-        parameters are moved out of it into their own group (or kept in the first
-        group's settings when ``mta.lr`` is unset).
+        Only the hyper-parameters given here are written into the groups; the rest are
+        the optimizer's own defaults, so with MTA off the run is exactly
+        ``Optimizer(self.parameters(), lr)``. See :func:`mta_plugin.core.optimizer_param_groups`.
         """
-        base = [p for p in (params if params is not None else self.parameters()) if p.requires_grad]  # type: ignore[attr-defined]
-        heads = self.mta_parameters()
-        head_ids = {id(p) for p in heads}
-        groups: list[dict[str, Any]] = [
-            {"params": [p for p in base if id(p) not in head_ids], "lr": lr, "weight_decay": weight_decay}
-        ]
-        if heads:
-            cfg = self.mta_controller.config  # type: ignore[union-attr]
-            groups.append({
-                "params": heads,
-                "lr": cfg.lr if cfg.lr is not None else lr,
-                "weight_decay": cfg.weight_decay if cfg.weight_decay is not None else weight_decay,
-                "name": "mta",
-            })
-        return groups
+        return optimizer_param_groups(self, lr, weight_decay, params)  # type: ignore[arg-type]
 
     def mta_inference_state_dict(self) -> dict[str, torch.Tensor]:
         """State dict of the bare model: loads with ``strict=True`` into the model built without MTA."""
