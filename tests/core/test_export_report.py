@@ -162,3 +162,17 @@ def test_a_given_program_is_not_exported_again():
     x = torch.randn(5, 4)
     program = export_program(model, (x,))
     assert compare_to_bare(model, bare, (x,), program=program).ok
+
+
+def test_plain_torch_export_of_an_attached_model_ships_the_heads():
+    """What the README warns of: the heads are a submodule, so a plain export carries every head tensor."""
+    from mta_plugin import get_mta
+
+    model, bare = _attached("namedtuple")
+    x = torch.randn(5, 4)
+    plain = torch.export.export(model.eval(), (x,), strict=False)
+    heads = [k for k in plain.state_dict if k.startswith("mta.")]
+    assert len(heads) == len(get_mta(model).heads.state_dict()) > 0
+    report = compare_to_bare(model, bare, (x,), program=plain)
+    assert not report.graph_identical and "`placeholder p_mta_" in report.graph_difference
+    assert report.outputs_bitwise_equal  # the hooks are not armed: the computation itself is the bare one

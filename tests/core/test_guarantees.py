@@ -338,3 +338,13 @@ def test_optimizer_that_trains_the_heads_gives_no_warning(how):
     before = copy.deepcopy(list(mta.parameters()))
     _plain_training(model, mta, opt, steps=1)
     assert any(not torch.equal(a, b) for a, b in zip(before, mta.parameters()))
+
+
+def test_plain_loop_recipe_builds_the_optimizer_after_attach_and_trains_the_heads(capsys):
+    import runpy
+
+    recipe = Path(__file__).parents[2] / "examples" / "recipes" / "plain_pytorch_loop.py"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MTAWarning)
+        runpy.run_path(str(recipe), run_name="__main__")
+    assert "heads trained: 416 parameters" in capsys.readouterr().out
