@@ -186,7 +186,7 @@ class MTA:
     def _refuse_other_config(self, cfg: MTAConfig, text_encoder: Any) -> None:
         """Raise unless ``cfg`` (and ``text_encoder``, when given) equal what this controller was built with."""
         differ = self.config.differences(cfg)
-        if text_encoder is not None and text_encoder is not self._text_arg and text_encoder != self._text_arg:
+        if text_encoder is not None and not _same_encoder(text_encoder, self._text_arg):
             differ.append("text_encoder (argument)")
         if differ:
             raise MTAConfigError(
@@ -626,6 +626,14 @@ def get_mta(model: nn.Module) -> MTA | None:
     """The controller attached to ``model`` (also after :meth:`MTA.detach`), or None."""
     found = getattr(model, _CONTROLLER_ATTR, None)
     return found if isinstance(found, MTA) else None
+
+
+def _same_encoder(a: Any, b: Any) -> bool:
+    """Two text-encoder arguments that give the same targets: the same object, equal specs, or equal identities."""
+    if a is b or (isinstance(a, Mapping) and a == b):
+        return True
+    ident_a, ident_b = getattr(a, "identity", None), getattr(b, "identity", None)
+    return ident_a is not None and ident_a == ident_b and getattr(a, "dim", None) == getattr(b, "dim", None)
 
 
 def _item(x: torch.Tensor | None) -> str:

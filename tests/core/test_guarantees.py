@@ -126,7 +126,8 @@ def test_second_attach_with_another_config_is_refused_naming_the_keys():
     with pytest.raises(MTAConfigError, match=r"`bla.layer`, `dca.weight`"):
         MTA.attach(model, mta_config(DictStack, layer=2, dca__weight=0.5))
     with pytest.raises(MTAConfigError, match="text_encoder"):
-        MTA.attach(model, mta_config(DictStack, layer=1), text_encoder=HashingTextEncoder(12))
+        MTA.attach(model, mta_config(DictStack, layer=1), text_encoder=HashingTextEncoder(10))
+    assert MTA.attach(model, mta_config(DictStack, layer=1), text_encoder=HashingTextEncoder(12)) is mta  # same id
     assert model.caption_head.visual_blocks[0] is mta.taps["bla"].module  # still the old taps, untouched
     # the same config written another way is equal: the same controller comes back
     same = mta_config(DictStack, layer=1)
