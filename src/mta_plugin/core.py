@@ -108,8 +108,10 @@ class MTA:
         self.taps: TapSet
         self.heads: MTAHeads
         self.text: TextTargets | None = None
-        self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0, "dca_empty_rows": 0,
-                      "dca_skipped_steps": 0}
+        self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0}
+        # What the step inputs made MTA leave out (issue 9): captioned rows with an empty caption_mask, and steps
+        # whose rows were all empty (DCA skipped). Kept apart from `stats`, whose keys checkpoints already hold.
+        self.input_stats = {"dca_empty_rows": 0, "dca_skipped_steps": 0}
         self._warned_no_grad: set[str] = set()
         self._warned_empty_captions = False
         self._text_arg: Any = None
@@ -318,6 +320,14 @@ class MTA:
         with self.taps.step():
             yield self
 
+    def begin_step(self) -> None:
+        """Start capturing for one training step (what :meth:`step` does on entry; for callbacks)."""
+        self.taps.arm()
+
+    def end_step(self) -> None:
+        """Stop capturing and drop every captured tensor (what :meth:`step` does on exit, also on error)."""
+        self.taps.disarm()
+
     def parameters(self) -> Iterator[nn.Parameter]:
         """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""
         return self.heads.parameters()
@@ -409,13 +419,13 @@ class MTA:
         empty = int((keep & ~nonempty).sum())
         dca_keep = keep & nonempty
         skipped = bool(keep.any()) and not bool(dca_keep.any())
-        self.stats["dca_empty_rows"] += empty
-        self.stats["dca_skipped_steps"] += int(skipped)
+        self.input_stats["dca_empty_rows"] += empty
+        self.input_stats["dca_skipped_steps"] += int(skipped)
         if empty and not self._warned_empty_captions:
             self._warned_empty_captions = True
             warnings.warn(
                 f"{empty} captioned object(s) of this step have an all-False `caption_mask` row: they are left out "
-                "of DCA (a masked mean over no token is a zero vector) and counted in `stats['dca_empty_rows']` "
+                "of DCA (a masked mean over no token is a zero vector) and counted in `input_stats['dca_empty_rows']` "
                 f"(logged as `{self.config.log_prefix}/dca_empty_rows`); a step where every row is empty skips DCA "
                 "(`dca_skipped_steps`). HINT: mark padded rows with `valid=False`; check that the mask is True at "
                 "the logits positions of each caption's tokens.",
@@ -521,11 +531,13 @@ class MTA:
         return AlignmentOutput(zero, None, None, result.num_objects, True, {})
 
     def state_dict(self) -> dict[str, int]:
-        """The controller's counters (steps, empty steps, skipped steps, empty caption rows)."""
-        return dict(self.stats)
+        """The controller's counters: ``stats`` (steps, empty, non-finite) and ``input_stats`` (empty caption rows)."""
+        return {**self.stats, **self.input_stats}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
-        self.stats.update({k: int(v) for k, v in state.items() if k in self.stats})
+        """Restore counters saved by :meth:`state_dict` (older checkpoints without ``input_stats`` keys load too)."""
+        for counters in (self.stats, self.input_stats):
+            counters.update({k: int(v) for k, v in state.items() if k in counters})
 
 
 def optimizer_param_groups(

@@ -106,7 +106,7 @@ def test_stack_a_tuple_gpt2_plain_loop_trains_exports_loads_and_resumes(tmp_path
     resumed_mta.load_state_dict(state["mta"])
     _plain_run(range(2, STEPS), resumed, resumed_opt, resumed_mta)
     _assert_same_state(resumed, model)
-    assert resumed_mta.stats == mta.stats
+    assert resumed_mta.state_dict() == mta.state_dict()
 
 
 def test_stack_a_mta_off_is_bitwise_the_bare_training():
@@ -176,7 +176,7 @@ def test_lightning_stack_trains_logs_exports_loads_and_resumes(tmp_path, cls, co
     resumed = cls()
     _fit(tmp_path / "resumed", resumed, [MTACallback(config, text_encoder=_encoder())], STEPS, tmp_path / "mid.ckpt")
     _assert_same_state(resumed, model)
-    assert get_mta(resumed).stats == get_mta(model).stats
+    assert get_mta(resumed).state_dict() == get_mta(model).state_dict()
 
 
 @pytest.mark.parametrize(("cls", "config"), LIGHTNING)

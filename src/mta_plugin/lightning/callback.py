@@ -18,6 +18,8 @@ from mta_plugin.core import MTA, get_mta
 from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 
+_INPUT_COUNTERS = ("dca_empty_rows", "dca_skipped_steps")  # MTA.input_stats, saved apart from `stats`
+
 
 class MTACallback(pl.Callback):
     """Attach the BLA/DCA heads to a LightningModule and run their taps.
@@ -97,19 +99,19 @@ class MTACallback(pl.Callback):
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
     ) -> None:
         if self._mta is not None:
-            self._mta.taps.arm()
+            self._mta.begin_step()
 
     @override
     def on_train_batch_end(
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
         if self._mta is not None:
-            self._mta.taps.disarm()
+            self._mta.end_step()
 
     @override
     def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:
         if self._mta is not None:
-            self._mta.taps.disarm()
+            self._mta.end_step()
 
     @override
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -118,8 +120,10 @@ class MTACallback(pl.Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
+        counters = self._mta.state_dict() if self._mta is not None else dict(self._pending_state)
         state: dict[str, Any] = {
-            "stats": self._mta.state_dict() if self._mta is not None else dict(self._pending_state)
+            "stats": {k: v for k, v in counters.items() if k not in _INPUT_COUNTERS},
+            "input_stats": {k: v for k, v in counters.items() if k in _INPUT_COUNTERS},
         }
         text = self._text_handle()
         if text is not None:
@@ -130,7 +134,7 @@ class MTACallback(pl.Callback):
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._pending_state = dict(state_dict.get("stats", {}))
+        self._pending_state = {**state_dict.get("stats", {}), **state_dict.get("input_stats", {})}
         self._pending_text = state_dict.get("text")
         if self._mta is not None:
             self._mta.load_state_dict(self._pending_state)

@@ -66,7 +66,7 @@ class MTAMixin:
         values["skipped_nonfinite"] = float(mta.stats["skipped_nonfinite"])
         if mta.config.dca.enabled:
             values["dca_empty_rows"] = float(out.dca_empty_rows)
-            values["dca_skipped_steps"] = float(mta.stats["dca_skipped_steps"])
+            values["dca_skipped_steps"] = float(mta.input_stats["dca_skipped_steps"])
         self.log_dict(  # type: ignore[attr-defined]
             {f"{prefix}/{k}": v for k, v in values.items()}, batch_size=size, on_step=True, on_epoch=True
         )
