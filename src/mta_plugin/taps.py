@@ -132,9 +132,10 @@ class Tap:
         self._owner = owner
         self._handle: RemovableHandle | None = None
         self.value: Any = None
-        self.fired = 0
+        self.fired = 0  # calls with grad enabled, recomputation during backward included
+        self.calls = 0  # of those, the step's own forward calls (what the call policy counts)
+        self.recomputed = 0  # of those, calls during backward (activation-checkpoint recomputation)
         self.fired_without_grad = 0
-        self.recomputed = 0
         self._recent: deque[Any] = deque(maxlen=_keep_last(spec.call))
 
     @property
@@ -153,8 +154,9 @@ class Tap:
     def clear(self) -> None:
         self.value = None
         self.fired = 0
-        self.fired_without_grad = 0
+        self.calls = 0
         self.recomputed = 0
+        self.fired_without_grad = 0
         self._recent.clear()
 
     def _hook(self, module: nn.Module, args: Any, output: Any) -> None:
@@ -163,12 +165,13 @@ class Tap:
         if not torch.is_grad_enabled():
             self.fired_without_grad += 1
             return
+        self.fired += 1
         if torch._C._current_graph_task_id() != -1:
             # Running inside backward: activation-checkpoint recomputation, never the step's own call.
             self.recomputed += 1
             return
-        index = self.fired
-        self.fired += 1
+        index = self.calls
+        self.calls += 1
         call = self.spec.call
         if _keep_last(call):
             self._recent.append(self.selector(output, where=self.spec.module or "<root>"))
@@ -177,7 +180,7 @@ class Tap:
 
     def get(self) -> Any:
         """The value captured in this step, or a :class:`TapError` saying why there is none."""
-        if self.fired:
+        if self.calls:
             return self._chosen()
         if self.fired_without_grad:
             raise TapError(
@@ -198,9 +201,9 @@ class Tap:
 
     def _chosen(self) -> Any:
         call, where = self.spec.call, f"`{self.spec.module or '<root>'}` (tap `{self.name}`)"
-        if call is None and self.fired > 1:
+        if call is None and self.calls > 1:
             raise TapError(
-                f"Expected module {where} to run once per training step, but it ran {self.fired} times: "
+                f"Expected module {where} to run once per training step, but it ran {self.calls} times: "
                 "MTA cannot tell which call to align. HINT: say which call the tap keeps with "
                 "`call: first`, `call: last` or `call: <index>` in the tap spec, e.g. "
                 f"{{module: '{self.spec.module}', select: '{self.spec.select}', call: last}}."
@@ -209,14 +212,14 @@ class Tap:
             if len(self._recent) < _keep_last(call):
                 raise TapError(self._too_few(where))
             return self._recent[0]
-        if isinstance(call, int) and call >= self.fired:
+        if isinstance(call, int) and call >= self.calls:
             raise TapError(self._too_few(where))
         return self.value
 
     def _too_few(self, where: str) -> str:
         return (
             f"Expected module {where} to run at least {_calls_needed(self.spec.call)} times this training step "
-            f"(`call: {self.spec.call}`), but it ran {self.fired} times."
+            f"(`call: {self.spec.call}`), but it ran {self.calls} times."
         )
 
 
@@ -315,6 +318,6 @@ class TapSet:
         return ", ".join(
             f"{t.name}={t.spec.module}{t.spec.select}"
             + (f" (call {t.spec.call})" if t.spec.call is not None else "")
-            + (f" -> {describe_value(t.value)}" if t.fired and t.value is not None else "")
+            + (f" -> {describe_value(t.value)}" if t.calls and t.value is not None else "")
             for t in self
         )

@@ -127,7 +127,8 @@ def test_non_reentrant_checkpoint_recompute_does_not_overwrite_capture():
         captured = taps["b1"].get()
         assert captured.requires_grad
         (captured.sum() + out["out"].sum()).backward()  # backward recomputes block forwards
-        assert (taps["b1"].fired, taps["b1"].recomputed) == (1, 1)  # recompute in backward: counted apart
+        assert taps["b1"].fired == 2  # forward + recompute, first one kept
+        assert (taps["b1"].calls, taps["b1"].recomputed) == (1, 1)  # the recompute is not a second call
         assert taps["b1"].get() is captured
     assert net.blocks[1].weight.grad is not None
 
