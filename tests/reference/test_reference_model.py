@@ -6,6 +6,7 @@ import pytest
 import torch
 from _reference_helpers import SMALL_HW, cams, corpus_of, make_batch, tiny_model
 
+from mta_plugin.boxes import encode_boxes
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
 from mta_plugin.reference import (
     build_reference_stack,
@@ -136,14 +137,28 @@ def test_peft_adapter_is_the_only_trainable_part_of_the_llm():
 def test_box_input_pred_lets_the_lm_loss_reach_the_regression_branch():
     batch = make_batch(1, (3,), **SMALL_HW)
     grads = {}
-    for mode in ("gt", "pred"):
-        model = tiny_model(batch, box_input=mode)
-        model.forward_train(batch).losses["loss_lm"].backward()
+    for mode in ("gt", "pred", None):  # None: the default, which must be "pred" (paper Eq. 1)
+        model = tiny_model(batch) if mode is None else tiny_model(batch, box_input=mode)
+        seen = {}
+        model.caption_head.register_forward_pre_hook(lambda m, a: seen.update(codes=a[1]))
+        out = model.forward_train(batch)
+        out.losses["loss_lm"].backward()
         grad = model.pts_bbox_head.reg_branches[-1][-1].weight.grad
         grads[mode] = 0.0 if grad is None else float(grad.abs().sum())
         # the BEV feeds the caption head in both modes
         assert model.pts_bbox_head.bev_embedding.weight.grad.abs().sum() > 0
-    assert grads["gt"] == 0.0 and grads["pred"] > 0.0
+        # the box token is the matched query's predicted code (pred) or the GT's code (gt)
+        b, q = out.caption_targets["query_index"].unbind(1)
+        predicted = out.det_outputs["all_bbox_preds"][-1][b, q].detach()
+        if mode == "gt":
+            gt = batch["gt_boxes"][0][out.caption_targets["gt_index"]]
+            torch.testing.assert_close(seen["codes"], encode_boxes(gt))
+            assert not seen["codes"].requires_grad
+        else:
+            torch.testing.assert_close(seen["codes"].detach(), predicted, rtol=0, atol=0)
+            assert seen["codes"].requires_grad
+    assert grads["gt"] == 0.0 and grads["pred"] > 0.0 and grads[None] == grads["pred"]
+    assert preset("demo")["box_input"] == preset("paper")["box_input"] == "pred"
 
 
 def test_torch_export_of_the_inference_graph():

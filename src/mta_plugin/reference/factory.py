@@ -67,7 +67,7 @@ _DEMO: dict[str, Any] = {
     # captioning
     "captions_per_sample": 8,
     "max_caption_tokens": 40,
-    "box_input": "gt",
+    "box_input": "pred",  # the matched query's predicted box code, with gradient (paper Eq. 1)
     "caption_sampling": "random",
     "num_predictions": 30,
 }

@@ -15,9 +15,12 @@ captioned; when fewer are matched, matched ones are repeated (``valid=False``) a
 none gets M padding rows (``valid=False``, empty caption, all-False ``caption_mask``), so the
 caption batch always has ``B * M`` rows. The LM loss covers ``caption_mask & valid``.
 
-Box token input while training (``box_input``): ``"gt"`` (default, teacher forcing: the matched
-GT's box code, as TOD3Cap trains) or ``"pred"`` (the matched query's last-layer box code, with
-gradient). At inference the predicted box code is always used.
+Box token input while training (``box_input``): ``"pred"`` (default: the matched query's
+last-layer box code, with gradient, so the LM loss also trains the detection head's box branch;
+the paper's Eq. 1 takes d₀ from the detection head, and TOD3Cap's ``LLaMA_adapter`` is fed
+``bbox_preds[pos_inds]``) or ``"gt"`` (teacher forcing with the matched GT's box code, no
+gradient into the box branch; an ablation, not what either paper trains). At inference the
+predicted box code is always used.
 """
 
 from __future__ import annotations
@@ -124,7 +127,7 @@ class TOD3CapLite(nn.Module):
         tokenizer: the caption tokenizer (bos / eos / pad ids are read from it).
         captions_per_sample: M, captioned objects per sample and step (TOD3Cap: 8).
         max_caption_tokens: captions are truncated to this many tokens (before ``</s>``).
-        box_input: ``"gt"`` or ``"pred"`` box token while training (module docstring).
+        box_input: ``"pred"`` (default) or ``"gt"`` box token while training (module docstring).
         caption_sampling: ``"random"`` (a random subset when more than M objects are matched,
             in training mode) or ``"first"`` (the M lowest GT indices).
         num_predictions: default K of :meth:`predict`.
@@ -138,7 +141,7 @@ class TOD3CapLite(nn.Module):
         tokenizer: Any,
         captions_per_sample: int = 8,
         max_caption_tokens: int = 40,
-        box_input: str = "gt",
+        box_input: str = "pred",
         caption_sampling: str = "random",
         num_predictions: int = 10,
     ) -> None:
