@@ -140,7 +140,7 @@ def test_box_input_pred_lets_the_lm_loss_reach_the_regression_branch():
     for mode in ("gt", "pred", None):  # None: the default, which must be "pred" (paper Eq. 1)
         model = tiny_model(batch) if mode is None else tiny_model(batch, box_input=mode)
         seen = {}
-        model.caption_head.register_forward_pre_hook(lambda m, a: seen.update(codes=a[1]))
+        model.caption_head.register_forward_pre_hook(lambda m, a, seen=seen: seen.update(codes=a[1]))
         out = model.forward_train(batch)
         out.losses["loss_lm"].backward()
         grad = model.pts_bbox_head.reg_branches[-1][-1].weight.grad
