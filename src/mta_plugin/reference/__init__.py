@@ -45,9 +45,11 @@ from mta_plugin.reference.llm import (
 from mta_plugin.reference.losses import sigmoid_focal_loss, weighted_l1_loss
 from mta_plugin.reference.matching import Assignment, assign_queries, hungarian_match
 from mta_plugin.reference.model import TOD3CapLite, TrainOutput, decode_detections
+from mta_plugin.reference.nms_free_coder import BEVFORMER_POST_CENTER_RANGE, NMSFreeCoder
 from mta_plugin.reference.tokenizer import build_word_tokenizer, load_tokenizer, save_tokenizer
 
 __all__ = [
+    "BEVFORMER_POST_CENTER_RANGE",
     "LLM_TRAINABLE",
     "PRESETS",
     "Assignment",
@@ -55,6 +57,7 @@ __all__ = [
     "ImageBackbone",
     "LLaMAAdapterCaptioner",
     "LiftBEVEncoder",
+    "NMSFreeCoder",
     "RelationBlock",
     "TOD3CapLite",
     "TrainOutput",

@@ -29,6 +29,7 @@ from mta_plugin.reference.llm import (
     set_llm_trainable,
 )
 from mta_plugin.reference.model import TOD3CapLite
+from mta_plugin.reference.nms_free_coder import BEVFORMER_POST_CENTER_RANGE, NMSFreeCoder
 from mta_plugin.reference.tokenizer import build_word_tokenizer, load_tokenizer, save_tokenizer
 
 _DEMO: dict[str, Any] = {
@@ -69,7 +70,11 @@ _DEMO: dict[str, Any] = {
     "max_caption_tokens": 40,
     "box_input": "pred",  # the matched query's predicted box code, with gradient (paper Eq. 1)
     "caption_sampling": "random",
-    "num_predictions": 30,
+    "num_predictions": 30,  # (query, class) pairs captioned at evaluation (TOD3Cap: 64)
+    # detection evaluation boxes: BEVFormer's NMSFreeCoder (top pairs, post-center range)
+    "det_max_num": 300,
+    "det_score_threshold": None,
+    "det_post_center_range": list(BEVFORMER_POST_CENTER_RANGE),
 }
 
 _PAPER_CHANGES: dict[str, Any] = {
@@ -95,13 +100,16 @@ _PAPER_CHANGES: dict[str, Any] = {
     "adapter_layers": 3,
     "adapter_len": 10,
     "max_caption_tokens": 64,
-    "num_predictions": 100,
+    "num_predictions": 64,  # TOD3Cap captions the top 64 (query, class) pairs
 }
 
 PRESETS: dict[str, dict[str, Any]] = {"demo": _DEMO, "paper": {**_DEMO, **_PAPER_CHANGES}}
 """``demo``: small, trains on 2 CPU cores. ``paper``: TOD3Cap's sizes (900 queries, 6 layers,
 256-d, 50x50 BEV, 8 Q-Former blocks of 768 / 16 heads, 100 BEV + 1 box tokens, 10 visual
-tokens) with a small LLM unless ``llm_path`` is given.
+tokens, the top 64 (query, class) pairs captioned at evaluation) with a small LLM unless
+``llm_path`` is given. Both presets decode the detection-metric boxes as BEVFormer does
+(``det_max_num=300``, no score threshold, ``det_post_center_range`` =
+``[-61.2, -61.2, -10, 61.2, 61.2, 10]``; :mod:`mta_plugin.reference.nms_free_coder`).
 
 ``llm_trainable="auto"`` means ``"adapter"`` for a checkpoint given by ``llm_path`` (LLaMA-Adapter:
 only adaption prompts and gates train) and ``"adapter+vocab"`` for the in-code random LLM (also
@@ -165,6 +173,9 @@ def build_reference_stack(
         box_input=cfg["box_input"],
         caption_sampling=cfg["caption_sampling"],
         num_predictions=cfg["num_predictions"],
+        detection_coder=NMSFreeCoder(
+            cfg["det_max_num"], cfg["det_score_threshold"], cfg["det_post_center_range"]
+        ),
     )
     model.build_config = cfg
     return model

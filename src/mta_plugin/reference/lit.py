@@ -140,7 +140,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
 
     # ------------------------------------------------------------ evaluation
     def build_metrics(self) -> dict[str, Any]:
-        from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
+        from mta_plugin.metrics import DenseCaptioning
+        from mta_plugin.reference.detection_metric import ReferenceDetection
 
         cfg = self.metrics_cfg
         scorers = ("bleu", "cider", "rouge") + (("meteor",) if cfg["meteor"] else ())
@@ -149,7 +150,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
                                           mode=cfg["mode"]),
         }
         if cfg["detection"]:
-            metrics["detection"] = NuScenesDetection(class_frequencies=self.class_frequencies)
+            # scores the NMS-free `det_*` boxes of predict (top 300 pairs), not the captioned ones
+            metrics["detection"] = ReferenceDetection(class_frequencies=self.class_frequencies)
         return metrics
 
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:

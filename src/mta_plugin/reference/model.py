@@ -34,9 +34,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mta_plugin.boxes import BOX_CODE_SIZE, DECODED_BOX_SIZE, decode_boxes, encode_boxes
+from mta_plugin.boxes import BOX_CODE_SIZE, DECODED_BOX_SIZE, encode_boxes
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
 from mta_plugin.reference.matching import Assignment
+from mta_plugin.reference.nms_free_coder import NMSFreeCoder
 
 BOX_INPUTS = ("gt", "pred")
 CAPTION_SAMPLING = ("random", "first")
@@ -84,34 +85,22 @@ class CaptionRows:
 def decode_detections(
     cls_scores: torch.Tensor, bbox_preds: torch.Tensor, num_boxes: int
 ) -> list[dict[str, torch.Tensor]]:
-    """Top-``num_boxes`` queries per sample by their best sigmoid class score.
+    """The boxes TOD3Cap captions: the top ``num_boxes`` (query, class) pairs per sample.
+
+    The sigmoid class scores ``[Q, C]`` are flattened and ranked, so one query may appear with
+    several classes; no threshold and no range filter (TOD3Cap's ``bevformer.py`` captions the
+    top 64 pairs). The boxes for the detection metrics come from :attr:`TOD3CapLite.detection_coder`.
 
     Args:
         cls_scores: ``[B, Q, num_classes]`` logits (last decoder layer).
         bbox_preds: ``[B, Q, 10]`` box codes.
-        num_boxes: boxes kept per sample (at most ``Q``).
+        num_boxes: pairs kept per sample (at most ``Q * num_classes``).
 
     Returns:
         Per sample ``{"boxes": [K, 9] decoded, "scores": [K], "labels": [K] int64,
         "query_index": [K] int64, "box_codes": [K, 10]}``, sorted by score.
     """
-    probs = cls_scores.sigmoid()
-    best, labels = probs.max(dim=-1)
-    k = min(int(num_boxes), best.shape[1])
-    scores, query_index = best.topk(k, dim=1)
-    out = []
-    for b in range(cls_scores.shape[0]):
-        codes = bbox_preds[b, query_index[b]]
-        out.append(
-            {
-                "boxes": decode_boxes(codes),
-                "scores": scores[b],
-                "labels": labels[b, query_index[b]],
-                "query_index": query_index[b],
-                "box_codes": codes,
-            }
-        )
-    return out
+    return NMSFreeCoder(max_num=int(num_boxes), post_center_range=None).decode(cls_scores, bbox_preds)
 
 
 class TOD3CapLite(nn.Module):
@@ -130,7 +119,11 @@ class TOD3CapLite(nn.Module):
         box_input: ``"pred"`` (default) or ``"gt"`` box token while training (module docstring).
         caption_sampling: ``"random"`` (a random subset when more than M objects are matched,
             in training mode) or ``"first"`` (the M lowest GT indices).
-        num_predictions: default K of :meth:`predict`.
+        num_predictions: default K of :meth:`predict`: the (query, class) pairs captioned
+            (TOD3Cap: 64).
+        detection_coder: how :meth:`predict` decodes the boxes for the detection metrics
+            (default :class:`~mta_plugin.reference.nms_free_coder.NMSFreeCoder`: BEVFormer's
+            top 300 query × class pairs inside its post-center range).
     """
 
     def __init__(
@@ -144,6 +137,7 @@ class TOD3CapLite(nn.Module):
         box_input: str = "pred",
         caption_sampling: str = "random",
         num_predictions: int = 10,
+        detection_coder: NMSFreeCoder | None = None,
     ) -> None:
         super().__init__()
         _check_model_args(captions_per_sample, max_caption_tokens, box_input, caption_sampling)
@@ -159,6 +153,7 @@ class TOD3CapLite(nn.Module):
         self.box_input = box_input
         self.caption_sampling = caption_sampling
         self.num_predictions = int(num_predictions)
+        self.detection_coder = NMSFreeCoder() if detection_coder is None else detection_coder
 
     # ------------------------------------------------------------------ detector
     def extract_feat(self, images: torch.Tensor) -> torch.Tensor:
@@ -324,7 +319,12 @@ class TOD3CapLite(nn.Module):
         temperature: float = 1.0,
         num_boxes: int | None = None,
     ) -> list[dict[str, Any]]:
-        """Detect and caption: the top-K scoring queries of each sample, each with a caption.
+        """Detect and caption, as BEVFormer evaluates and TOD3Cap captions.
+
+        Two box sets per sample, both read from the last decoder layer's flattened
+        ``[Q, C]`` sigmoid scores: the K top (query, class) pairs, each captioned
+        (:func:`decode_detections`), and the boxes for the detection metrics, decoded by
+        :attr:`detection_coder` (BEVFormer: top 300 pairs, post-center range).
 
         Args:
             batch: a batch dict (only ``images``, ``intrinsics``, ``cam2ego`` are read).
@@ -334,8 +334,11 @@ class TOD3CapLite(nn.Module):
             num_boxes: K (default ``num_predictions``).
 
         Returns:
-            Per sample ``{"boxes": [K, 9], "scores": [K], "labels": [K], "captions": list[str]}``
-            plus ``"query_index"`` ``[K]``.
+            Per sample the captioned pairs ``{"boxes": [K, 9], "scores": [K], "labels": [K],
+            "query_index": [K], "captions": list[str]}`` and the detections ``"det_boxes"``
+            ``[N, 9]``, ``"det_scores"`` ``[N]``, ``"det_labels"`` ``[N]``, ``"det_query_index"``
+            ``[N]`` (what :class:`~mta_plugin.reference.detection_metric.ReferenceDetection`
+            scores).
         """
         _check_generation(max_new_tokens, top_p, temperature)
         was_training = self.training
@@ -343,14 +346,17 @@ class TOD3CapLite(nn.Module):
         try:
             det = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"])
             k = self.num_predictions if num_boxes is None else int(num_boxes)
-            results = decode_detections(det["all_cls_scores"][-1], det["all_bbox_preds"][-1], k)
+            cls_scores, bbox_preds = det["all_cls_scores"][-1], det["all_bbox_preds"][-1]
+            results = decode_detections(cls_scores, bbox_preds, k)
+            detections = self.detection_coder.decode(cls_scores, bbox_preds)
             texts = self._caption_detections(det["bev_embed"], results, max_new_tokens, top_p, temperature)
         finally:
             self.train(was_training)
-        for result in results:
+        for result, found in zip(results, detections):
             n = result["scores"].shape[0]
             result["captions"], texts = texts[:n], texts[n:]
             del result["box_codes"]
+            result.update({f"det_{key}": found[key] for key in ("boxes", "scores", "labels", "query_index")})
         return results
 
     def _caption_detections(
