@@ -81,6 +81,9 @@ def build_small_llama(
 def load_llama(path: str | os.PathLike):
     """Load a local Llama checkpoint folder (``config.json`` + weights) with ``from_pretrained``.
 
+    Returns:
+        The ``LlamaForCausalLM`` in train mode, like every other module of a freshly built stack.
+
     Raises:
         MTAConfigError: if ``path`` is not a folder or its model type is not ``llama``.
     """
@@ -94,7 +97,9 @@ def load_llama(path: str | os.PathLike):
             f"Expected `llm_path` {str(path)!r} to hold a llama checkpoint, got model_type "
             f"{config.model_type!r}"
         )
-    return LlamaForCausalLM.from_pretrained(path)
+    # from_pretrained returns the model in eval mode; Lightning keeps a submodule's mode as it
+    # finds it, so the LLM would stay in eval mode while the rest of the stack trains.
+    return LlamaForCausalLM.from_pretrained(path).train()
 
 
 def apply_llama_adapter(model: nn.Module, adapter_layers: int = 2, adapter_len: int = 4):
