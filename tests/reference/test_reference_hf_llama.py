@@ -9,6 +9,7 @@ the LLaMA-Adapter only with MTA on, exports, and leaves a strict-loadable ``infe
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -111,6 +112,8 @@ def llama3_run(tmp_path_factory):
 def test_llama3_vocab_stack_trains_with_mta_and_exports_as_the_bare_stack(llama3_run):
     llm, out, results = llama3_run
     assert results["mta"]["enabled"] and results["mta"]["stats"]["steps"] == 3
+    losses = results["train"]["final_losses"]
+    assert all(math.isfinite(losses[f"train/mta/{k}_epoch"]) for k in ("bla", "dca", "loss"))
     # compare_to_bare: same graph nodes, state-dict keys and shapes, outputs bit for bit
     assert results["export"]["ok"] and results["export"]["graph_identical"]
     assert results["export"]["max_abs_diff"] == 0.0
