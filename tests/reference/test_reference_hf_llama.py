@@ -154,3 +154,18 @@ def test_only_the_adapter_trains_and_inference_ckpt_loads_strictly(llama3_run):
     # ... and the adapter moved: its gates start at zero
     gates = [state[n] for n in trainable if n.endswith("adaption_gate")]
     assert gates and any(bool(g.abs().sum() > 0) for g in gates)
+
+
+def test_mta_eval_on_inference_ckpt_gives_the_training_run_metrics(llama3_run, tmp_path):
+    from mta_plugin.cli.evaluate import run_eval
+
+    _, out, results = llama3_run
+    with initialize_config_module("mta_plugin.conf", version_base="1.3"):
+        cfg = compose("eval", overrides=["data.image_size=[96,54]", "data.batch_size=1", "bev_samples=0",
+                                         f"checkpoint={out / 'checkpoints' / 'inference.ckpt'}"])
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(tmp_path / "eval")
+        cfg.data.data_root = str(out.parent / "data")  # the fixture wrote the data next to the run
+    metrics = run_eval(cfg)["metrics"]
+    for key in ("mAP", "NDS", "CIDEr@0.5"):
+        assert metrics[key] == pytest.approx(results["metrics"][key], abs=1e-9), key
