@@ -100,6 +100,8 @@ def test_coder_rejects_bad_settings_and_shapes():
                          ({"post_center_range": [5, 0, 0, 1, 1, 1]}, "det_post_center_range")]:
         with pytest.raises(MTAConfigError, match=name):
             NMSFreeCoder(**kwargs)
+    with pytest.raises(MTAConfigError, match="num_predictions"):
+        decode_detections(torch.zeros(1, 4, 10), torch.zeros(1, 4, 10), num_boxes=0)
     with pytest.raises(ShapeError, match="bbox_preds"):
         NMSFreeCoder().decode(torch.zeros(1, 4, 10), torch.zeros(1, 5, 10))
     with pytest.raises(ShapeError, match="cls_scores"):

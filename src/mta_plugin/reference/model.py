@@ -99,7 +99,14 @@ def decode_detections(
     Returns:
         Per sample ``{"boxes": [K, 9] decoded, "scores": [K], "labels": [K] int64,
         "query_index": [K] int64, "box_codes": [K, 10]}``, sorted by score.
+
+    Raises:
+        MTAConfigError: if ``num_boxes`` is not a positive int.
     """
+    if isinstance(num_boxes, bool) or int(num_boxes) != num_boxes or num_boxes < 1:
+        raise MTAConfigError(
+            f"Expected `num_boxes` (build config `num_predictions`) to be a positive int, got {num_boxes!r}"
+        )
     return NMSFreeCoder(max_num=int(num_boxes), post_center_range=None).decode(cls_scores, bbox_preds)
 
 
