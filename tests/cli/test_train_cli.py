@@ -74,6 +74,8 @@ def test_eval_and_export_commands_on_both_checkpoints(trained):
     out = Path(results["output_dir"])
     for ckpt in ("last.ckpt", "inference.ckpt"):
         cfg = _cfg(tmp / ckpt, "eval", ["data.image_size=[96,54]", f"checkpoint={out / 'checkpoints' / ckpt}"])
+        with open_dict(cfg):  # the data the run was trained and evaluated on, not a new 100-scene set
+            cfg.data.data_root = str(tmp.parent / "data")
         payload = run_eval(cfg)
         assert payload["metrics"]["NDS"] == pytest.approx(results["metrics"]["NDS"], abs=1e-9)
         assert payload["metrics"]["CIDEr@0.5"] == pytest.approx(results["metrics"]["CIDEr@0.5"], abs=1e-9)
