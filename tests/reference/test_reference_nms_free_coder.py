@@ -151,3 +151,17 @@ def test_docstring_examples(name):
 
     result = doctest.testmod(importlib.import_module(f"mta_plugin.reference.{name}"))
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_the_lightning_module_scores_the_det_boxes(tmp_path):
+    from _reference_helpers import TINY, corpus_of
+
+    from mta_plugin.reference import build_word_tokenizer
+    from mta_plugin.reference.lit import ReferenceLitModule
+
+    batch = make_batch(1, (2,), **SMALL_HW)
+    build_word_tokenizer(corpus_of(batch), save_dir=tmp_path / "tok")
+    module = ReferenceLitModule(stack={"preset": "demo", **TINY}, tokenizer=str(tmp_path / "tok"))
+    metrics = module.build_metrics()
+    assert type(metrics["detection"]) is ReferenceDetection
+    assert module.stack.detection_coder == NMSFreeCoder()  # BEVFormer's nuScenes setting by default
