@@ -79,9 +79,6 @@ RUN = [
     "+model.stack.captions_per_sample=4",
     "mta.text_encoder.kind=hashing",
     "+mta.text_encoder.dim=32",
-    # Until DCA's caption projection is sized for real vocabularies (issue 8, item 1), its default
-    # hidden width max(V, D) is a 128,256 x 128,256 layer (16.5 B parameters): keep it small here.
-    "mta.dca.hidden_dim=32",
 ]
 
 
