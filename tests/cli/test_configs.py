@@ -33,7 +33,8 @@ def test_there_are_configs():
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_every_experiment_composes_and_its_mta_block_validates(experiment):
+def test_every_experiment_composes_and_its_mta_block_validates(experiment, monkeypatch):
+    monkeypatch.setenv("MTA_CLIP_TEXT", "/models/clip")  # the tod3cap* experiments read their CLIP folder from it
     cfg = _compose([f"experiment={experiment}"])
     OmegaConf.resolve(cfg)
     mta = MTAConfig.from_dict(cfg.mta)

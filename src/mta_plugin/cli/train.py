@@ -47,6 +47,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
                                    if k.startswith("train/") and k.endswith("_epoch")}},
         "output_dir": str(out),
         "overrides": _overrides(),
+        "init_from": getattr(model, "init_from_report", None),  # model.init_from: loaded / missing / unexpected
     }
     if cfg.evaluate.after_fit and trainer.is_global_zero:
         loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()

@@ -23,6 +23,7 @@ import lightning.pytorch as pl
 import torch
 
 from mta_plugin.errors import MTAConfigError, MTAWarning
+from mta_plugin.init_from import init_from_checkpoint
 from mta_plugin.lightning import MTAMixin
 from mta_plugin.reference.factory import build_reference_stack
 
@@ -77,6 +78,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         metrics: ``iou_thresholds``, ``meteor`` (needs Java), ``mode`` (``paper`` | ``tod3cap_compat``),
             ``detection`` (compute nuScenes detection metrics at validation).
         class_frequencies: training-set object count per class (rare/common/frequent breakdown).
+        init_from: checkpoint whose weights start this run (TOD3Cap's stage 2 from stage 1); see
+            :func:`mta_plugin.init_from.init_from_checkpoint`. The report is ``self.init_from_report``.
+        init_from_modules: module paths loaded from ``init_from`` (``None``: every shared key).
     """
 
     def __init__(
@@ -89,6 +93,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         generation: Mapping[str, Any] | None = None,
         metrics: Mapping[str, Any] | None = None,
         class_frequencies: Mapping[str, int] | None = None,
+        init_from: str | None = None,
+        init_from_modules: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
         stack_cfg = dict(_plain(stack) or {})
@@ -104,9 +110,11 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
                 MTAWarning,
                 stacklevel=2,
             )
-        self.save_hyperparameters(ignore=["caption_corpus"])
+        # init_from is not a hyper-parameter: a checkpoint of this run already holds the loaded weights
+        self.save_hyperparameters(ignore=["caption_corpus", "init_from", "init_from_modules"])
         self.stack = build_reference_stack(preset_name, tokenizer=tokenizer, caption_corpus=caption_corpus,
                                            **stack_cfg)
+        self.init_from_report = init_from_checkpoint(self, init_from, _plain(init_from_modules)) if init_from else None
         self.class_frequencies = dict(_plain(class_frequencies) or {}) or None
         self._val_metrics: dict[str, Any] | None = None
 

@@ -1,0 +1,383 @@
+"""``mta-compare <sweep dir>``: per-arm mean ± std and paired differences with bootstrap intervals.
+
+Reads every run of a Hydra multirun directory (``<sweep>/<n>/results.json`` written by ``mta-train``)
+and its overrides (``results.json["overrides"]``, else ``<run>/.hydra/overrides.yaml``). Runs are
+grouped into *arms* by the overrides that differ between runs, except the pairing key (``seed``);
+runs of different arms with the same seed are *pairs*. Writes into the sweep directory (or ``--out``):
+
+* ``summary.csv`` — one row per (arm, metric): ``n``, ``mean``, ``std`` (sample std, ddof = 1), and
+  for every arm but the baseline the paired difference ``arm − baseline``: ``n_pairs``, ``diff_mean``,
+  ``ci_low``, ``ci_high``;
+* ``summary.md`` — the same as tables;
+* ``summary.png`` — per metric, the arms' means with ± std bars and each seed's value.
+
+The interval is a percentile bootstrap of the mean paired difference: ``--resamples`` (default
+10,000) resamples of the seeds with replacement, a fixed generator seed (``--bootstrap-seed``, default
+0, numpy ``default_rng``), the 2.5th and 97.5th percentiles (numpy's linear interpolation). With 3
+seeds the interval is wide and coarse (only 10 distinct resample means exist): it says how little
+3 seeds can show, which is the point.
+
+Example:
+    mta-train -m experiment=compare hydra.sweep.dir=multirun/compare
+    mta-compare multirun/compare
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mta_plugin.data._io import atomic_open
+from mta_plugin.errors import DataFormatError, MTAError
+
+METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare")
+RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+PAIR_KEY = "seed"
+
+
+@dataclass
+class Run:
+    """One run of the sweep: where it is, its overrides (``key -> value``) and its metrics."""
+
+    path: Path
+    overrides: dict[str, str]
+    metrics: dict[str, float]
+    mta_enabled: bool | None
+
+
+@dataclass
+class Arm:
+    """The runs that share every override but the pairing key, by pairing value."""
+
+    label: str
+    runs: dict[str, Run] = field(default_factory=dict)
+
+    @property
+    def is_baseline(self) -> bool:
+        """All runs of the arm trained without MTA (``results.json["mta"]["enabled"]`` false)."""
+        return bool(self.runs) and all(run.mta_enabled is False for run in self.runs.values())
+
+
+# ------------------------------------------------------------------------------------------ reading
+def _parse_overrides(items: Sequence[Any], where: Path) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items:
+        if not isinstance(item, str) or "=" not in item:
+            raise DataFormatError(f"Expected overrides of {where} to be 'key=value' strings, got {item!r}")
+        key, value = item.split("=", 1)
+        out[key.lstrip("+~")] = value
+    return out
+
+
+def _read_overrides(run_dir: Path, results: dict[str, Any]) -> dict[str, str]:
+    if isinstance(results.get("overrides"), list):
+        return _parse_overrides(results["overrides"], run_dir / "results.json")
+    hydra_file = run_dir / ".hydra" / "overrides.yaml"
+    if hydra_file.is_file():
+        from omegaconf import OmegaConf
+
+        return _parse_overrides(list(OmegaConf.load(hydra_file)), hydra_file)
+    raise DataFormatError(f"Expected {run_dir / 'results.json'} to record `overrides` (or {hydra_file}), got neither")
+
+
+def _read_run(run_dir: Path) -> Run:
+    path = run_dir / "results.json"
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise DataFormatError(f"Expected {path} to be a JSON file written by mta-train, got {err}") from None
+    if not isinstance(results, dict):
+        raise DataFormatError(f"Expected {path} to hold a JSON object, got {type(results).__name__}")
+    raw = results.get("metrics") or {}
+    metrics = {k: float(v) for k, v in raw.items() if isinstance(v, int | float) and not isinstance(v, bool)}
+    mta = results.get("mta")
+    enabled = mta.get("enabled") if isinstance(mta, dict) else None
+    return Run(run_dir, _read_overrides(run_dir, results), metrics, enabled if isinstance(enabled, bool) else None)
+
+
+def _is_run_dir(path: Path) -> bool:
+    return path.is_dir() and ((path / "results.json").is_file() or (path / ".hydra").is_dir())
+
+
+def read_sweep(sweep: Path, allow_missing: bool = False) -> tuple[list[Run], list[Path]]:
+    """Every run directory directly under ``sweep``; returns ``(runs, run dirs without results.json)``.
+
+    Raises:
+        DataFormatError: no run directory at all, or runs without ``results.json`` (unless ``allow_missing``).
+    """
+    if not sweep.is_dir():
+        raise DataFormatError(f"Expected `sweep_dir` to be a directory, got {str(sweep)!r}")
+    dirs = sorted((p for p in sweep.iterdir() if _is_run_dir(p)), key=lambda p: (len(p.name), p.name))
+    if not dirs:
+        raise DataFormatError(
+            f"Expected {sweep} to hold run directories (<n>/results.json of a Hydra multirun), found none. "
+            "HINT: pass the sweep directory (hydra.sweep.dir), e.g. multirun/compare/<date>"
+        )
+    missing = [p for p in dirs if not (p / "results.json").is_file()]
+    if missing and not allow_missing:
+        names = ", ".join(p.name for p in missing)
+        raise DataFormatError(
+            f"Expected every run of {sweep} to have a results.json, got {len(missing)} of {len(dirs)} without one: "
+            f"{names}. HINT: the run failed or is still running; rerun it, or pass --allow-missing to leave it out"
+        )
+    return [_read_run(p) for p in dirs if p not in missing], missing
+
+
+# ------------------------------------------------------------------------------------------ grouping
+def group_arms(runs: Sequence[Run], pair_key: str = PAIR_KEY) -> list[Arm]:
+    """Arms keyed by the overrides that vary between runs (the pairing key left out), in first-seen order.
+
+    Raises:
+        MTAError: a run lacks the pairing key, or one arm has two runs of the same pairing value.
+    """
+    keys = sorted({k for run in runs for k in run.overrides if k != pair_key})
+    varying = [k for k in keys if len({run.overrides.get(k) for run in runs}) > 1]
+    arms: dict[str, Arm] = {}
+    for run in runs:
+        if pair_key not in run.overrides:
+            raise MTAError(
+                f"Expected every run to set `{pair_key}` (the pairing key), got none in {run.path}. "
+                f"HINT: sweep it (`{pair_key}=0,1,2`) or pass --pair-key"
+            )
+        label = ",".join(f"{k}={run.overrides.get(k, '<unset>')}" for k in varying) or "all runs"
+        arm = arms.setdefault(label, Arm(label))
+        value = run.overrides[pair_key]
+        if value in arm.runs:
+            raise MTAError(
+                f"Expected one run per `{pair_key}` in arm `{label}`, got two with {pair_key}={value}: "
+                f"{arm.runs[value].path} and {run.path}"
+            )
+        arm.runs[value] = run
+    return list(arms.values())
+
+
+def pick_baseline(arms: Sequence[Arm], label: str | None = None) -> Arm:
+    """The arm given by ``label``, else the only arm trained without MTA.
+
+    Raises:
+        MTAError: ``label`` is not an arm, or no / several arms ran without MTA.
+    """
+    labels = [arm.label for arm in arms]
+    if label is not None:
+        for arm in arms:
+            if arm.label == label:
+                return arm
+        raise MTAError(f"Expected `--baseline` to be one of {labels}, got {label!r}")
+    candidates = [arm for arm in arms if arm.is_baseline]
+    if len(candidates) != 1:
+        raise MTAError(
+            f"Expected exactly one arm trained without MTA to serve as baseline, got {len(candidates)} among "
+            f"{labels}. HINT: pass --baseline <arm label>"
+        )
+    return candidates[0]
+
+
+# ------------------------------------------------------------------------------------------ statistics
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof = 1; NaN for fewer than two values)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else math.nan
+
+
+def bootstrap_ci(
+    diffs: Sequence[float], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``diffs`` (resampled with replacement).
+
+    Example:
+        >>> bootstrap_ci([1.0, 1.0, 1.0])
+        (1.0, 1.0)
+    """
+    d = np.asarray(diffs, dtype=np.float64)
+    if d.size == 0:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, size=(resamples, d.size))].mean(axis=1)
+    tail = 100.0 * (1.0 - level) / 2.0
+    low, high = np.percentile(means, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def paired_diffs(arm: Arm, baseline: Arm, metric: str, allow_unpaired: bool = False) -> list[float]:
+    """``arm − baseline`` of ``metric`` for every pairing value both have, in sorted order.
+
+    Raises:
+        MTAError: pairing values present in one arm only (unless ``allow_unpaired``).
+    """
+    only = sorted(set(arm.runs) ^ set(baseline.runs))
+    if only and not allow_unpaired:
+        raise MTAError(
+            f"Expected arms `{arm.label}` and `{baseline.label}` to have the same seeds, got unpaired seeds {only}. "
+            "HINT: rerun the missing runs, or pass --allow-unpaired to compare the common seeds only"
+        )
+    common = sorted(set(arm.runs) & set(baseline.runs), key=_seed_order)
+    return [arm.runs[s].metrics[metric] - baseline.runs[s].metrics[metric] for s in common
+            if metric in arm.runs[s].metrics and metric in baseline.runs[s].metrics]
+
+
+def _seed_order(value: str) -> tuple[int, float | str]:
+    try:
+        return 0, float(value)
+    except ValueError:
+        return 1, value
+
+
+def summarise(arms: Sequence[Arm], baseline: Arm, metrics: Sequence[str], resamples: int = RESAMPLES,
+              seed: int = BOOTSTRAP_SEED, allow_unpaired: bool = False) -> list[dict[str, Any]]:
+    """One row per (arm, metric) with ``n, mean, std`` and, for non-baseline arms, the paired difference."""
+    rows: list[dict[str, Any]] = []
+    for arm in arms:
+        for metric in metrics:
+            values = [run.metrics[metric] for _, run in sorted(arm.runs.items(), key=lambda kv: _seed_order(kv[0]))
+                      if metric in run.metrics]
+            mean, std = mean_std(values)
+            row: dict[str, Any] = {"arm": arm.label, "baseline": arm is baseline, "metric": metric,
+                                   "n": len(values), "mean": mean, "std": std}
+            if arm is not baseline:
+                diffs = paired_diffs(arm, baseline, metric, allow_unpaired)
+                low, high = bootstrap_ci(diffs, resamples, seed)
+                row.update(n_pairs=len(diffs), diff_mean=mean_std(diffs)[0], ci_low=low, ci_high=high)
+            rows.append(row)
+    return rows
+
+
+# ------------------------------------------------------------------------------------------ writing
+CSV_FIELDS = ("arm", "baseline", "metric", "n", "mean", "std", "n_pairs", "diff_mean", "ci_low", "ci_high")
+
+
+def _fmt(value: Any, digits: int = 4) -> str:
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """``summary.csv``: the rows of :func:`summarise`, full precision (``repr`` of the floats)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
+    with atomic_open(path) as handle:
+        handle.write(buffer.getvalue())
+    return path
+
+
+def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
+    """The per-arm table (mean ± std) and the paired-difference table (mean, 95 % bootstrap interval)."""
+    metrics = list(dict.fromkeys(row["metric"] for row in rows))
+    arms = list(dict.fromkeys(row["arm"] for row in rows))
+    cell = {(row["arm"], row["metric"]): row for row in rows}
+    lines = ["# mta-compare summary", "", "## Per arm: mean ± std over seeds (n runs)", "",
+             "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+    for arm in arms:
+        tag = " (baseline)" if cell[(arm, metrics[0])]["baseline"] else ""
+        values = [cell[(arm, m)] for m in metrics]
+        lines.append(f"| {arm}{tag} | " + " | ".join(
+            f"{_fmt(r['mean'])} ± {_fmt(r['std'])} (n={r['n']})" for r in values) + " |")
+    lines += ["", "## Paired difference arm − baseline (by seed): mean [95 % bootstrap interval] (pairs)", "",
+              "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+    for arm in arms:
+        values = [cell[(arm, m)] for m in metrics]
+        if values[0]["baseline"]:
+            continue
+        lines.append(f"| {arm} | " + " | ".join(
+            f"{_fmt(r['diff_mean'], 4)} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] ({r['n_pairs']})"
+            for r in values) + " |")
+    return "\n".join(lines + [""] + [f"- {note}" for note in notes]) + "\n"
+
+
+def plot(arms: Sequence[Arm], metrics: Sequence[str], path: Path) -> Path:
+    """``summary.png``: one panel per metric, a bar (mean ± std) per arm and a dot per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(metrics), figsize=(2.6 * len(metrics), 3.2), squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        for i, arm in enumerate(arms):
+            values = [run.metrics[metric] for run in arm.runs.values() if metric in run.metrics]
+            mean, std = mean_std(values)
+            ax.bar(i, mean, yerr=0.0 if math.isnan(std) else std, capsize=4, alpha=0.6)
+            ax.scatter([i] * len(values), values, s=12, color="black", zorder=3)
+        ax.set_xticks(range(len(arms)), [arm.label for arm in arms], rotation=30, ha="right", fontsize=7)
+        ax.set_title(metric, fontsize=9)
+    fig.tight_layout()
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRICS, pair_key: str = PAIR_KEY,
+            baseline: str | None = None, resamples: int = RESAMPLES, bootstrap_seed: int = BOOTSTRAP_SEED,
+            allow_missing: bool = False, allow_unpaired: bool = False) -> dict[str, Any]:
+    """Read ``sweep``, write ``summary.{md,csv,png}`` into ``out`` (default: ``sweep``); return rows and paths."""
+    if resamples < 1:
+        raise MTAError(f"Expected `--resamples` to be a positive int, got {resamples}")
+    runs, missing = read_sweep(sweep, allow_missing)
+    if not runs:
+        raise DataFormatError(f"Expected at least one run of {sweep} with a results.json, got none")
+    arms = group_arms(runs, pair_key)
+    base = pick_baseline(arms, baseline)
+    reported = [m for m in metrics if any(m in run.metrics for run in runs)]
+    if not reported:
+        raise DataFormatError(f"Expected the runs of {sweep} to report some of {list(metrics)}, got none")
+    rows = summarise(arms, base, reported, resamples, bootstrap_seed, allow_unpaired)
+    notes = [f"{len(runs)} runs in {len(arms)} arms, paired by `{pair_key}`; baseline: `{base.label}`.",
+             f"Interval: percentile bootstrap of the mean paired difference, {resamples} resamples, "
+             f"numpy default_rng({bootstrap_seed}).",
+             "std: sample standard deviation (ddof = 1)."]
+    if missing:
+        notes.append(f"{len(missing)} run(s) without results.json left out: {', '.join(p.name for p in missing)}.")
+    absent = [m for m in metrics if m not in reported]
+    if absent:
+        notes.append(f"Not reported by any run: {', '.join(absent)}.")
+    out = out or sweep
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_open(out / "summary.md") as handle:
+        handle.write(markdown(rows, notes))
+    paths = {"md": out / "summary.md", "csv": write_csv(rows, out / "summary.csv"),
+             "png": plot(arms, reported, out / "summary.png")}
+    return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing]}
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="mta-compare", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("sweep_dir", type=Path, help="a Hydra multirun directory (<sweep>/<n>/results.json)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: the sweep directory)")
+    parser.add_argument("--metrics", nargs="+", default=list(METRICS), help="metric keys of results.json")
+    parser.add_argument("--pair-key", default=PAIR_KEY, help="override that pairs runs across arms (default: seed)")
+    parser.add_argument("--baseline", default=None, help="arm label of the baseline (default: the arm without MTA)")
+    parser.add_argument("--resamples", type=int, default=RESAMPLES, help="bootstrap resamples (default: 10000)")
+    parser.add_argument("--bootstrap-seed", type=int, default=BOOTSTRAP_SEED, help="bootstrap generator seed")
+    parser.add_argument("--allow-missing", action="store_true", help="leave out runs without results.json")
+    parser.add_argument("--allow-unpaired", action="store_true", help="compare the seeds common to both arms")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of ``mta-compare``."""
+    args = parse_args(argv)
+    result = compare(args.sweep_dir, args.out, args.metrics, args.pair_key, args.baseline, args.resamples,
+                     args.bootstrap_seed, args.allow_missing, args.allow_unpaired)
+    print(result["paths"]["md"].read_text(encoding="utf-8"))
+    print("\n".join(f"wrote {path}" for path in result["paths"].values()))
+
+
+if __name__ == "__main__":
+    main()
