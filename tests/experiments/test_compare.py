@@ -79,8 +79,8 @@ def test_files_are_written_and_agree(tmp_path, capsys):
     assert "mta=default" in capsys.readouterr().out
     table = list(csv.DictReader((sweep / "summary.csv").open()))
     assert [(r["arm"], r["metric"]) for r in table] == [
-        ("mta=default", "mAP"), ("mta=default", "CIDEr@0.5"), ("mta=disabled", "mAP"), ("mta=disabled", "CIDEr@0.5")]
-    assert float(table[0]["diff_mean"]) == pytest.approx(1 / 30) and table[2]["diff_mean"] == ""
+        ("mta=disabled", "mAP"), ("mta=disabled", "CIDEr@0.5"), ("mta=default", "mAP"), ("mta=default", "CIDEr@0.5")]
+    assert float(table[2]["diff_mean"]) == pytest.approx(1 / 30) and table[0]["diff_mean"] == ""
     md = (sweep / "summary.md").read_text()
     assert "mta=disabled (baseline)" in md and "0.2500 ± 0.0500 (n=3)" in md
     assert "Not reported by any run: mAP/rare" in md and f"{RESAMPLES} resamples" in md

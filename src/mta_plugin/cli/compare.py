@@ -9,7 +9,8 @@ runs of different arms with the same seed are *pairs*. Writes into the sweep dir
   for every arm but the baseline the paired difference ``arm − baseline``: ``n_pairs``, ``diff_mean``,
   ``ci_low``, ``ci_high``;
 * ``summary.md`` — the same as tables;
-* ``summary.png`` — per metric, the arms' means with ± std bars and each seed's value.
+* ``summary.png`` — per metric, the arms' means with ± std bars and each seed's value, and below them
+  the paired differences with their intervals.
 
 The interval is a percentile bootstrap of the mean paired difference: ``--resamples`` (default
 10,000) resamples of the seeds with replacement, a fixed generator seed (``--bootstrap-seed``, default
@@ -299,22 +300,33 @@ def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
     return "\n".join(lines + [""] + [f"- {note}" for note in notes]) + "\n"
 
 
-def plot(arms: Sequence[Arm], metrics: Sequence[str], path: Path) -> Path:
-    """``summary.png``: one panel per metric, a bar (mean ± std) per arm and a dot per seed."""
+def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[str], path: Path) -> Path:
+    """``summary.png``: per metric, the arms (bar = mean ± std, dots = seeds) above the paired differences
+    (mean with its bootstrap interval, zero line) of every arm against the baseline."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(metrics), figsize=(2.6 * len(metrics), 3.2), squeeze=False)
-    for ax, metric in zip(axes[0], metrics):
+    fig, axes = plt.subplots(2, len(metrics), figsize=(2.6 * len(metrics), 5.6), squeeze=False)
+    cell = {(row["arm"], row["metric"]): row for row in rows}
+    others = [arm for arm in arms if "diff_mean" in cell[(arm.label, metrics[0])]]
+    for top, bottom, metric in zip(axes[0], axes[1], metrics):
         for i, arm in enumerate(arms):
             values = [run.metrics[metric] for run in arm.runs.values() if metric in run.metrics]
             mean, std = mean_std(values)
-            ax.bar(i, mean, yerr=0.0 if math.isnan(std) else std, capsize=4, alpha=0.6)
-            ax.scatter([i] * len(values), values, s=12, color="black", zorder=3)
-        ax.set_xticks(range(len(arms)), [arm.label for arm in arms], rotation=30, ha="right", fontsize=7)
-        ax.set_title(metric, fontsize=9)
+            top.bar(i, mean, yerr=0.0 if math.isnan(std) else std, capsize=4, alpha=0.6)
+            top.scatter([i] * len(values), values, s=12, color="black", zorder=3)
+        top.set_xticks(range(len(arms)), [arm.label for arm in arms], rotation=30, ha="right", fontsize=7)
+        top.set_title(metric, fontsize=9)
+        for i, arm in enumerate(others):
+            row = cell[(arm.label, metric)]
+            low, high = row["ci_low"] - row["diff_mean"], row["ci_high"] - row["diff_mean"]
+            bottom.errorbar(i, row["diff_mean"], yerr=[[-low], [high]], fmt="o", capsize=4)
+        bottom.axhline(0.0, color="grey", linewidth=0.8)
+        bottom.set_xticks(range(len(others)), [f"{arm.label} − base" for arm in others], rotation=30, ha="right",
+                          fontsize=7)
+        bottom.set_title(f"{metric}: paired diff, 95 % CI", fontsize=8)
     fig.tight_layout()
     with atomic_open(path, "wb") as handle:
         fig.savefig(handle, format="png", dpi=110)
@@ -333,6 +345,7 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
         raise DataFormatError(f"Expected at least one run of {sweep} with a results.json, got none")
     arms = group_arms(runs, pair_key)
     base = pick_baseline(arms, baseline)
+    arms = [base] + [arm for arm in arms if arm is not base]  # the baseline first in every table and plot
     reported = [m for m in metrics if any(m in run.metrics for run in runs)]
     if not reported:
         raise DataFormatError(f"Expected the runs of {sweep} to report some of {list(metrics)}, got none")
@@ -351,7 +364,7 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
     with atomic_open(out / "summary.md") as handle:
         handle.write(markdown(rows, notes))
     paths = {"md": out / "summary.md", "csv": write_csv(rows, out / "summary.csv"),
-             "png": plot(arms, reported, out / "summary.png")}
+             "png": plot(arms, rows, reported, out / "summary.png")}
     return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing]}
 
 
