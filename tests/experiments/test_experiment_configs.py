@@ -146,3 +146,20 @@ def test_compare_sweeps_baseline_and_mta_over_three_seeds():
     assert {k for k in demo if demo[k] != cfg[k]} == {"task_name"}
     arms = {c: MTAConfig.from_dict(_plain("compare", f"mta={c}")["mta"]).enabled for c in ("disabled", "default")}
     assert arms == {"disabled": False, "default": True}
+
+
+def test_the_tod3cap_text_encoder_block_builds_a_clip_text_tower(tmp_path, monkeypatch):
+    import importlib.util
+    from pathlib import Path
+
+    from mta_plugin.text import build_text_encoder
+
+    helpers = Path(__file__).resolve().parents[1] / "text" / "_text_helpers.py"
+    spec = importlib.util.spec_from_file_location("_text_helpers", helpers)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.save_tiny_clip(tmp_path / "clip", seed=0)
+    monkeypatch.setenv("MTA_CLIP_TEXT", str(tmp_path / "clip"))
+    encoder = build_text_encoder(_plain("tod3cap")["mta"]["text_encoder"])
+    assert encoder.identity.startswith("hf-clip:clip:") and encoder.dim == 24  # the tiny tower's projection_dim
+    assert tuple(encoder.encode(["the car"]).shape) == (1, 24)
