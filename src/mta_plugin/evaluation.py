@@ -134,3 +134,44 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     return value
+
+
+def log_evaluation(
+    loggers: Iterable[Any],
+    metrics: Mapping[str, Any],
+    step: int,
+    prefix: str = "val",
+    hparams: Mapping[str, Any] | None = None,
+) -> dict[str, float]:
+    """Send one evaluation to Lightning loggers: ``<prefix>/<name>`` scalars at ``step``, and hparams metrics.
+
+    The after-fit evaluation of ``mta-train`` runs outside ``trainer.validate``, so nothing would reach the
+    logger otherwise. Each logger gets ``log_metrics``; one whose ``log_hyperparams`` takes ``metrics``
+    (TensorBoard) also gets the run's ``hparams`` with these metrics, so its hparams table shows real numbers
+    instead of the ``hp_metric`` placeholder. Non-finite values and non-numbers are left out (counted in the log).
+
+    Returns:
+        The scalars that were logged.
+    """
+    import inspect
+    import logging
+
+    scalars = {f"{prefix}/{k}": float(v) for k, v in metrics.items() if _finite_number(v)}
+    left_out = len(metrics) - len(scalars)
+    if left_out:
+        logging.getLogger("mta_plugin").info("%d non-finite or non-numeric metrics not sent to the logger", left_out)
+    for logger in loggers:
+        logger.log_metrics(scalars, step=step)
+        if hparams is not None and "metrics" in inspect.signature(logger.log_hyperparams).parameters:
+            logger.log_hyperparams(dict(hparams), metrics=scalars)
+        logger.save()
+        experiment = getattr(logger, "experiment", None)
+        if callable(getattr(experiment, "flush", None)):
+            experiment.flush()
+    return scalars
+
+
+def _finite_number(value: Any) -> bool:
+    if torch.is_tensor(value):
+        return value.numel() == 1 and bool(torch.isfinite(value).all())
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(float(value))

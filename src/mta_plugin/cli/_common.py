@@ -3,16 +3,25 @@
 from __future__ import annotations
 
 import logging
+import os
+import warnings
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import lightning.pytorch as pl
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
+from typing_extensions import override
 
-from mta_plugin.errors import MTAConfigError
+from mta_plugin.cli._load import RUN_CONFIG_KEY, resolve_hparams
+from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 
 log = logging.getLogger("mta_plugin")
+
+SYNTHETIC_MANIFEST = "mta_synthetic.json"
+"""Written into a generated dataset folder: the generator settings it was written with."""
 
 
 def output_dir(cfg: DictConfig) -> Path:
@@ -21,15 +30,64 @@ def output_dir(cfg: DictConfig) -> Path:
     return path
 
 
-def build_datamodule(cfg: DictConfig, stage: str = "fit") -> Any:
-    dm = instantiate(cfg.data, _convert_="all")
+def build_datamodule(cfg: DictConfig | Mapping[str, Any], stage: str = "fit") -> Any:
+    """The datamodule of ``cfg.data`` (or of ``cfg`` itself when it is the data node), prepared and set up.
+
+    A generated synthetic dataset is checked against the generator settings it was written with
+    (:data:`SYNTHETIC_MANIFEST`): a folder written with other settings is refused, never reused silently.
+    """
+    node = cfg["data"] if "data" in cfg else cfg
+    if not isinstance(node, DictConfig):
+        node = OmegaConf.create(dict(node))
+    dm = instantiate(node, _convert_="all")
+    settings = _generator_settings(dm)
+    if settings is not None:
+        _check_manifest(Path(dm.data_root), settings, generated_before=dm.has_dataset())
     dm.prepare_data()
+    if settings is not None and not (Path(dm.data_root) / SYNTHETIC_MANIFEST).is_file():
+        from mta_plugin.evaluation import write_json_atomic
+
+        write_json_atomic(Path(dm.data_root) / SYNTHETIC_MANIFEST, settings)
     dm.setup(stage)
     return dm
 
 
+def _generator_settings(dm: Any) -> dict[str, Any] | None:
+    generate = getattr(dm, "generate_if_missing", None)
+    if not generate:
+        return None
+    return {"generate_if_missing": dict(generate), "image_size": [int(v) for v in dm.image_size],
+            "version": str(dm.version)}
+
+
+def _check_manifest(root: Path, settings: dict[str, Any], generated_before: bool) -> None:
+    """Refuse a generated dataset whose recorded settings differ from ``settings``; warn when none is recorded."""
+    import json
+
+    if not generated_before:
+        return
+    manifest = root / SYNTHETIC_MANIFEST
+    if not manifest.is_file():
+        warnings.warn(f"`{root}` holds a dataset without `{SYNTHETIC_MANIFEST}`: cannot check that it was generated "
+                      f"with `data.generate_if_missing` = {settings['generate_if_missing']}; using it as it is.",
+                      MTAWarning, stacklevel=3)
+        return
+    recorded = json.loads(manifest.read_text())
+    differ = sorted(k for k in set(recorded) | set(settings) if recorded.get(k) != settings.get(k))
+    if differ:
+        raise DataFormatError(
+            f"Expected the dataset at `{root}` to be generated with the configured settings, got one generated "
+            f"with others ({', '.join(f'{k}: {recorded.get(k)} there, {settings.get(k)} now' for k in differ)}). "
+            "HINT: point `data.data_root` at another folder (the default name follows the settings), or delete "
+            "this one to regenerate it."
+        )
+
+
 def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
-    """The tokenizer folder for the model: given, from the LLM checkpoint, or built from the training captions."""
+    """The tokenizer folder for the model: given, from the LLM checkpoint, or built from the training captions.
+
+    A built one goes to ``<run>/tokenizer``, which :func:`build_model` records relative to the run folder.
+    """
     if cfg.model.get("tokenizer"):
         return str(cfg.model.tokenizer)
     if cfg.model.stack.get("llm_path"):
@@ -42,20 +100,100 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
 
 
 def build_model(cfg: DictConfig, dm: Any, out: Path) -> Any:
+    """The configured LightningModule; a tokenizer built into the run folder is stored as a relative path.
+
+    So no checkpoint of the run names an absolute path: loaders resolve ``tokenizer`` against the run folder
+    (:func:`~mta_plugin.cli._load.resolve_hparams`), wherever it has been copied to.
+    """
     tokenizer = prepare_tokenizer(cfg, dm, out)
     frequencies = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
-    return instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="all")
+    model = instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="all")
+    hparams = getattr(model, "hparams", None)
+    if tokenizer and hparams is not None and "tokenizer" in hparams and _inside(Path(tokenizer), out):
+        hparams["tokenizer"] = os.path.relpath(Path(tokenizer).resolve(), out.resolve())
+    return model
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def run_config(cfg: DictConfig) -> dict[str, Any]:
+    """The run's config as stored in its checkpoints: resolved, plain, without ``paths`` / ``hydra`` / resume.
+
+    ``paths`` names where this run happened to be written; a copy of the run folder elsewhere must not point
+    back there, so it is left out.
+    """
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(plain, dict)
+    for key in ("paths", "hydra", "ckpt_path"):
+        plain.pop(key, None)
+    return plain
+
+
+class RunConfigCallback(pl.Callback):
+    """Stores the run's config (:func:`run_config`) in every Lightning checkpoint, under :data:`RUN_CONFIG_KEY`.
+
+    ``mta-eval`` and ``mta-export`` read their data settings from it, so a checkpoint is evaluated on the data
+    it was trained on, not on whatever the command's defaults are.
+    """
+
+    def __init__(self, config: Mapping[str, Any]) -> None:
+        self.config = dict(config)
+
+    @override
+    def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
+                           checkpoint: dict[str, Any]) -> None:
+        checkpoint[RUN_CONFIG_KEY] = self.config
+
+
+def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
+    """The callbacks of ``cfg.callbacks`` (in key order, ``null`` entries left out) plus :class:`RunConfigCallback`.
+
+    The MTA callback gets ``warm_captions`` (it cannot come from a config file: it reads the datamodule).
+    """
+    from mta_plugin.lightning import MTACallback
+
+    callbacks: list[pl.Callback] = []
+    for name, node in (cfg.get("callbacks") or {}).items():
+        if node is None:
+            continue
+        extra = {"warm_captions": warm_captions} if _is_target(node, MTACallback) else {}
+        callback = instantiate(node, _convert_="all", **extra)
+        if not isinstance(callback, pl.Callback):
+            raise MTAConfigError(f"Expected `callbacks.{name}` to build a Lightning Callback, got "
+                                 f"{type(callback).__name__}")
+        callbacks.append(callback)
+    callbacks.append(RunConfigCallback(run_config(cfg)))
+    return callbacks
+
+
+def _is_target(node: Any, cls: type) -> bool:
+    target = node.get("_target_", "") if hasattr(node, "get") else ""
+    return target in (f"{cls.__module__}.{cls.__qualname__}", f"mta_plugin.lightning.{cls.__qualname__}")
+
+
+def find_callback(callbacks: Sequence[pl.Callback], cls: type) -> Any:
+    """The first callback of type ``cls``, or None."""
+    return next((c for c in callbacks if isinstance(c, cls)), None)
 
 
 def export_example(batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return batch["images"][:1], batch["intrinsics"][:1], batch["cam2ego"][:1]
 
 
-def rebuild_bare(module: Any) -> Any:
-    """A fresh module of the same class and hyper-parameters, loaded with the inference state dict (strict)."""
+def rebuild_bare(module: Any, run_dir: Path | None = None) -> Any:
+    """A fresh module of the same class and hyper-parameters, loaded with the inference state dict (strict).
+
+    ``run_dir`` resolves a tokenizer stored relative to the run folder (as :func:`build_model` stores it).
+    """
     from mta_plugin.export import inference_state_dict
 
-    hparams = dict(module.hparams)
+    hparams = resolve_hparams(module.hparams, run_dir)
     bare = type(module)(**hparams)
     bare.load_state_dict(inference_state_dict(module), strict=True)
     return bare.to(module.device)
@@ -72,7 +210,7 @@ def save_program_atomic(program: torch.export.ExportedProgram, path: Path) -> Pa
 
 
 def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: bool = True,
-                     program: bool = True) -> dict[str, Any]:
+                     program: bool = True, run_dir: Path | None = None) -> dict[str, Any]:
     """Export the bare inference graph and prove it equals the bare model's; returns the report."""
     from mta_plugin.export import compare_to_bare, export_onnx, export_program
 
@@ -80,7 +218,7 @@ def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: 
     module = module.eval()
     args = tuple(t.to(module.device) for t in export_example(batch))
     report: dict[str, Any] = {}
-    bare = rebuild_bare(module).eval()
+    bare = rebuild_bare(module, run_dir).eval()
     if program:
         ep = export_program(module, args)
         save_program_atomic(ep, directory / "model.pt2")

@@ -8,13 +8,17 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
-from mta_plugin.cli._common import build_datamodule, log
+from mta_plugin.cli._app import run_reported
 from mta_plugin.errors import MTAConfigError
-from mta_plugin.text_targets import build_text_encoder
 
 
 def run_cache_text(cfg: DictConfig) -> dict[str, Any]:
+    from mta_plugin.cli._validate import validate_config
+
+    validate_config(cfg, "cache_text")
+    from mta_plugin.cli._common import build_datamodule, log
     from mta_plugin.text import CaptionEmbeddingCache
+    from mta_plugin.text_targets import build_text_encoder
 
     if not cfg.mta.get("text_cache_dir"):
         raise MTAConfigError("Expected `mta.text_cache_dir` to name the cache folder, got null")
@@ -35,7 +39,7 @@ def run_cache_text(cfg: DictConfig) -> dict[str, Any]:
 
 @hydra.main(config_path=CONFIG_PATH, config_name="cache_text", version_base=VERSION_BASE)
 def main(cfg: DictConfig) -> None:
-    run_cache_text(cfg)
+    run_reported(cfg, "mta-cache-text", run_cache_text)
 
 
 if __name__ == "__main__":

@@ -1,40 +1,55 @@
-"""``mta-eval``: evaluate a checkpoint on a split; writes ``results.json``, plots and BEV pictures."""
+"""``mta-eval``: evaluate a checkpoint on a split; writes ``results.json``, plots and BEV pictures.
+
+The data settings come from the checkpoint's run (:func:`~mta_plugin.cli._stored.data_config`): a checkpoint is
+evaluated on the data it was trained on; a ``data.*`` override that differs from them warns.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import hydra
 from omegaconf import DictConfig
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
-from mta_plugin.cli._common import build_datamodule, log, output_dir
-from mta_plugin.cli._load import load_reference_module
-from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
+from mta_plugin.cli._app import run_reported
 
 
-def run_eval(cfg: DictConfig) -> dict[str, Any]:
+def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[str, Any]:
+    """Everything ``mta-eval`` does; ``overrides`` are the command-line ones (None: read from Hydra)."""
+    from mta_plugin.cli._validate import validate_config
+
+    validate_config(cfg, "eval")
+    from mta_plugin.cli._common import build_datamodule, log, output_dir
+    from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
+    from mta_plugin.cli._stored import data_config, data_root_note
+    from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
+
     out = output_dir(cfg)
-    module = load_reference_module(cfg.checkpoint, cfg.allow_pickle)
+    payload = load_checkpoint_file(cfg.checkpoint, cfg.allow_pickle)
+    module = load_reference_module(cfg.checkpoint, payload=payload)
     module.metrics_cfg["meteor"] = bool(cfg.meteor)
     if cfg.mode:
         module.metrics_cfg["mode"] = str(cfg.mode)
-    dm = build_datamodule(cfg, "validate" if cfg.split == "val" else "test")
+    data = data_config(cfg, cfg.checkpoint, payload, overrides)
+    log.info("Data of %s: %s", cfg.checkpoint, data_root_note(data))
+    dm = build_datamodule(data, "validate" if cfg.split == "val" else "test")
     loader = dm.val_dataloader() if cfg.split == "val" else dm.test_dataloader()
     result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots")
     pictures = draw_samples(result.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
-    payload = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
-               "pictures": [str(p) for p in pictures] + result.plots}
-    write_json_atomic(out / "results.json", payload)
+    payload_out = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
+                   "data": data, "pictures": [str(p) for p in pictures] + result.plots}
+    write_json_atomic(out / "results.json", payload_out)
     main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5")
     log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,
              ", ".join(f"{k}={result.metrics[k]:.4f}" for k in main_keys if k in result.metrics))
-    return payload
+    return payload_out
 
 
 @hydra.main(config_path=CONFIG_PATH, config_name="eval", version_base=VERSION_BASE)
 def main(cfg: DictConfig) -> None:
-    run_eval(cfg)
+    run_reported(cfg, "mta-eval", run_eval)
 
 
 if __name__ == "__main__":

@@ -6,11 +6,17 @@ import hydra
 from omegaconf import DictConfig
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
-from mta_plugin.cli._common import build_datamodule, build_model, output_dir
-from mta_plugin.inspect_modules import format_records, inspect_modules
+from mta_plugin.cli._app import run_reported
 
 
 def run_inspect(cfg: DictConfig) -> str:
+    """Everything ``mta-inspect`` does: one training forward, then the table of module outputs."""
+    from mta_plugin.cli._validate import validate_config
+
+    validate_config(cfg, "inspect")
+    from mta_plugin.cli._common import build_datamodule, build_model, output_dir
+    from mta_plugin.inspect_modules import format_records, inspect_modules
+
     out = output_dir(cfg)
     dm = build_datamodule(cfg, "fit")
     module = build_model(cfg, dm, out)
@@ -23,13 +29,14 @@ def run_inspect(cfg: DictConfig) -> str:
     print(table)
     print("\nTap syntax: {module: <path>, select: <selector>}, e.g. "
           "{module: stack.caption_head.visual_blocks.3, select: '[:, 0]'}; paths are relative to the "
-          "LightningModule (`stack.` = the wrapped model).")
+          "LightningModule (`stack.` = the wrapped model). On the command line, quote a value with braces "
+          "for Hydra: 'mta.bla.tap.module=\"stack.caption_head.visual_blocks.{layer_index}\"'.")
     return table
 
 
 @hydra.main(config_path=CONFIG_PATH, config_name="inspect", version_base=VERSION_BASE)
 def main(cfg: DictConfig) -> None:
-    run_inspect(cfg)
+    run_reported(cfg, "mta-inspect", run_inspect)
 
 
 if __name__ == "__main__":

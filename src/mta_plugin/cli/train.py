@@ -1,4 +1,9 @@
-"""``mta-train``: train with MTA, evaluate, export, write ``results.json`` and BEV pictures."""
+"""``mta-train``: train with MTA, evaluate, export, write ``results.json`` and BEV pictures.
+
+``mta-train ckpt_path=<run>/checkpoints/last.ckpt`` resumes a run (Lightning's ``ckpt_path``): global step,
+optimizer and scheduler state, MTA heads, counters and text-cache handle come from the checkpoint; the resumed
+run writes into a new run folder.
+"""
 
 from __future__ import annotations
 
@@ -7,62 +12,120 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-import lightning.pytorch as pl
-from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, OmegaConf
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
-from mta_plugin.cli._common import build_datamodule, build_model, export_artifacts, log, mta_config, output_dir
-from mta_plugin.data._io import atomic_open
-from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
-from mta_plugin.lightning import MTACallback
+from mta_plugin.cli._app import run_reported
 
 
 def run_train(cfg: DictConfig) -> dict[str, Any]:
     """Everything ``mta-train`` does, callable from Python with a composed config."""
+    from mta_plugin.cli._validate import validate_config
+
+    validate_config(cfg, "train")  # before any file is written or any data generated
+    import lightning.pytorch as pl
+    from hydra.utils import instantiate
+
+    from mta_plugin.cli._common import build_callbacks, build_datamodule, build_model, find_callback, output_dir
+    from mta_plugin.data._io import atomic_open
+    from mta_plugin.lightning import MTACallback
+
     start = time.perf_counter()
     out = output_dir(cfg)
+    resume = _resume_checkpoint(cfg.get("ckpt_path"))
     with atomic_open(out / "config.yaml") as handle:
         handle.write(OmegaConf.to_yaml(cfg, resolve=True))
     pl.seed_everything(cfg.seed, workers=True)
     dm = build_datamodule(cfg, "fit")
     model = build_model(cfg, dm, out)
-    mta_cfg = mta_config(cfg)
-    callbacks: list[pl.Callback] = [
-        MTACallback(mta_cfg, inference_checkpoint=out / "checkpoints" / "inference.ckpt",
-                    warm_captions=_train_captions(dm) if cfg.get("warm_text_cache", True) else None),
-        ModelCheckpoint(dirpath=out / "checkpoints", save_last=cfg.checkpoint.save_last,
-                        every_n_epochs=cfg.checkpoint.every_n_epochs, save_top_k=-1),
-    ]
+    if resume is not None:
+        _check_resume_fits(model, resume, cfg)
+    callbacks = build_callbacks(cfg, _train_captions(dm) if cfg.get("warm_text_cache", True) else None)
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
     trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
-    trainer.fit(model, datamodule=dm)
-    train_time = time.perf_counter() - start
+    trainer.fit(model, datamodule=dm, ckpt_path=str(resume[0]) if resume is not None else None)
+    mta_callback = find_callback(callbacks, MTACallback)
     results: dict[str, Any] = {
-        "mta": {"enabled": bool(mta_cfg.get("enabled", True)),
-                "stats": callbacks[0].state_dict()["stats"]},
-        "train": {"wall_time_s": round(train_time, 2), "global_step": trainer.global_step,
+        "global_step": trainer.global_step,
+        "resumed_from": str(resume[0]) if resume is not None else None,
+        "mta": {"enabled": bool(cfg.mta.get("enabled", True)),
+                "stats": mta_callback.state_dict()["stats"] if mta_callback is not None else None},
+        "train": {"wall_time_s": round(time.perf_counter() - start, 2), "global_step": trainer.global_step,
                   "final_losses": {k: float(v) for k, v in trainer.callback_metrics.items()
                                    if k.startswith("train/") and k.endswith("_epoch")}},
         "output_dir": str(out),
         "overrides": _overrides(),
     }
-    if cfg.evaluate.after_fit and trainer.is_global_zero:
-        loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()
-        evaluation = evaluate_module(model, loader, keep_samples=cfg.evaluate.bev_samples, plot_dir=out / "plots")
-        results["metrics"] = evaluation.metrics
-        pictures = draw_samples(evaluation.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
-        results["pictures"] = [str(p) for p in pictures] + evaluation.plots
-        _log_images(logger, pictures)
-    if cfg.export.enabled and trainer.is_global_zero:
-        batch = next(iter(dm.val_dataloader()))
-        results["export"] = export_artifacts(model, batch, out / "export", onnx=cfg.export.onnx,
-                                             program=cfg.export.torch_export)
+    if trainer.is_global_zero:
+        _after_fit(cfg, model, dm, trainer, logger, out, results)
     results["wall_time_s"] = round(time.perf_counter() - start, 2)
+    from mta_plugin.evaluation import write_json_atomic
+
     write_json_atomic(out / "results.json", results)
     _print_summary(results, out)
     return results
+
+
+def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, out: Path,
+               results: dict[str, Any]) -> None:
+    """Evaluate (results, logger, pictures) and export, on global rank 0."""
+    from mta_plugin.cli._common import export_artifacts
+    from mta_plugin.evaluation import draw_samples, evaluate_module, log_evaluation
+
+    if cfg.evaluate.after_fit:
+        loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()
+        evaluation = evaluate_module(model, loader, keep_samples=cfg.evaluate.bev_samples, plot_dir=out / "plots")
+        results["metrics"] = evaluation.metrics
+        log_evaluation(trainer.loggers, evaluation.metrics, step=trainer.global_step, prefix=cfg.evaluate.split,
+                       hparams=_hparams_for_logger(cfg))
+        pictures = draw_samples(evaluation.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
+        results["pictures"] = [str(p) for p in pictures] + evaluation.plots
+        _log_images(logger, pictures)
+    if cfg.export.enabled:
+        batch = next(iter(dm.val_dataloader()))
+        results["export"] = export_artifacts(model, batch, out / "export", onnx=cfg.export.onnx,
+                                             program=cfg.export.torch_export, run_dir=out)
+
+
+def _resume_checkpoint(ckpt_path: Any) -> tuple[Path, dict[str, Any]] | None:
+    """The checkpoint to resume from, read once up front so that a bad file stops the run before any work."""
+    if not ckpt_path:
+        return None
+    from mta_plugin.cli._load import load_checkpoint_file
+
+    path = Path(str(ckpt_path))
+    payload = load_checkpoint_file(path)
+    from mta_plugin.errors import DataFormatError
+
+    if "optimizer_states" not in payload or "global_step" not in payload:
+        raise DataFormatError(
+            f"Expected `ckpt_path={path}` to be a full Lightning checkpoint (optimizer state, global step), got "
+            "one without them. HINT: resume from `checkpoints/last.ckpt`; `inference.ckpt` holds weights only."
+        )
+    return path, payload
+
+
+def _check_resume_fits(model: Any, resume: tuple[Path, dict[str, Any]], cfg: DictConfig) -> None:
+    """Refuse, in one summarised message, a checkpoint whose weights do not fit the configured model."""
+    from mta_plugin.cli._load import shapes, summarize_mismatch
+    from mta_plugin.errors import DataFormatError
+
+    prefix = f"{cfg.mta.get('attribute', 'mta')}."
+    problem = summarize_mismatch(shapes(model.state_dict(), prefix), shapes(resume[1]["state_dict"], prefix))
+    if problem:
+        raise DataFormatError(
+            f"Expected `ckpt_path={resume[0]}` to fit the configured model, got: {problem}. HINT: resume with the "
+            "config of the run that wrote it (its `config.yaml`, e.g. the same `experiment=` and `model=`)."
+        )
+
+
+def _hparams_for_logger(cfg: DictConfig) -> dict[str, Any]:
+    """The run's config (no paths) for the logger's hparams table, next to the final metrics."""
+    from mta_plugin.cli._common import run_config
+
+    plain = run_config(cfg)
+    return {k: plain[k] for k in ("seed", "mta", "model", "optimizer", "loss_weights", "data", "trainer")
+            if k in plain}
 
 
 def _train_captions(dm: Any) -> Any:
@@ -87,9 +150,12 @@ def _log_images(logger: Any, paths: list[Path]) -> None:
 
     for i, path in enumerate(paths):
         experiment.add_image(f"bev/{i}", np.asarray(Image.open(path).convert("RGB")), dataformats="HWC")
+    experiment.flush()
 
 
 def _print_summary(results: dict[str, Any], out: Path) -> None:
+    from mta_plugin.cli._common import log
+
     metrics = results.get("metrics", {})
     keys = ["mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5",
             "ROUGE-L@0.5", "CIDEr@0.25", "BLEU-4@0.25"]
@@ -98,6 +164,7 @@ def _print_summary(results: dict[str, Any], out: Path) -> None:
     if export:
         lines.append(f"{'export':>12}: graph_identical={export.get('graph_identical')} "
                      f"max_abs_diff={export.get('max_abs_diff')}")
+    lines.append(f"{'global step':>12}: {results['global_step']}")
     lines.append(f"{'wall time':>12}: {results['wall_time_s']:.1f} s")
     lines.append(f"{'results':>12}: {out / 'results.json'}")
     log.info("Final results\n%s", "\n".join(lines))
@@ -105,8 +172,7 @@ def _print_summary(results: dict[str, Any], out: Path) -> None:
 
 @hydra.main(config_path=CONFIG_PATH, config_name="train", version_base=VERSION_BASE)
 def main(cfg: DictConfig) -> None:
-    run_train(cfg)
-
+    run_reported(cfg, "mta-train", run_train)
 
 if __name__ == "__main__":
     main()

@@ -3,14 +3,9 @@
 defaults:
   - mta: default
   - data: synthetic
+  - paths: default
+  - hydra: default
   - _self_
 task_name: cache_text
 splits: [train, val]
 batch_size: 256
-paths:
-  output_dir: ${hydra:runtime.output_dir}
-hydra:
-  run:
-    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
-  job:
-    chdir: false

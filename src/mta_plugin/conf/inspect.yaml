@@ -4,16 +4,11 @@
 defaults:
   - model: reference_demo
   - data: synthetic
+  - paths: default
+  - hydra: default
   - _self_
 task_name: inspect
 depth: null
 filter: null            # only paths containing this string
 loss_weights: {det: 10.0, lm: 1.0}
 optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
-paths:
-  output_dir: ${hydra:runtime.output_dir}
-hydra:
-  run:
-    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
-  job:
-    chdir: false

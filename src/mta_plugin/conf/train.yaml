@@ -1,7 +1,8 @@
 # mta-train: train a BEV detection + captioning stack with MTA, then evaluate and export it.
-#   mta-train                                  # the demo: synthetic data, MTA on (BLA + DCA)
+#   mta-train                                  # the demo (= experiment=demo): synthetic data, MTA on (BLA + DCA)
 #   mta-train experiment=baseline              # the same run without MTA
 #   mta-train mta.bla.layer=1 mta.dca.weight=0.05 trainer.max_epochs=2
+#   mta-train ckpt_path=outputs/demo/<run>/checkpoints/last.ckpt    # resume a run (a new run folder)
 #   mta-train -m experiment=ablation_layer     # ℓ ∈ {1, 4, 8}, one results.json per run
 defaults:
   - mta: default
@@ -9,11 +10,16 @@ defaults:
   - data: synthetic
   - trainer: cpu
   - logger: csv
+  - callbacks: default
+  - paths: default
+  - hydra: default
   - _self_
-  - experiment: null
+  - experiment: demo
 
 task_name: train
 seed: 0
+# a Lightning checkpoint (last.ckpt) to resume from: global step, optimizer, schedulers, MTA heads and counters
+ckpt_path: null
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
 optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
 # encode the training captions into mta.text_cache_dir before fit, in sorted order: each caption once,
@@ -27,16 +33,3 @@ export:
   enabled: true
   onnx: true
   torch_export: true
-checkpoint:
-  every_n_epochs: 1
-  save_last: true
-paths:
-  output_dir: ${hydra:runtime.output_dir}
-hydra:
-  run:
-    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}   # each run's results.json records its overrides
-  job:
-    chdir: false
