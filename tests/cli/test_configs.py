@@ -57,6 +57,7 @@ def test_demo_and_baseline_differ_only_by_mta():
     base = OmegaConf.to_container(_compose(["experiment=baseline"]), resolve=True)
     assert demo["mta"]["enabled"] and not base["mta"]["enabled"]
     demo.pop("mta"), base.pop("mta")
+    demo["callbacks"]["mta"].pop("config"), base["callbacks"]["mta"].pop("config")  # = ${mta}
     demo.pop("task_name"), base.pop("task_name")
     assert demo == base
 
