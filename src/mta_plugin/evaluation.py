@@ -146,14 +146,14 @@ def log_evaluation(
     """Send one evaluation to Lightning loggers: ``<prefix>/<name>`` scalars at ``step``, and hparams metrics.
 
     The after-fit evaluation of ``mta-train`` runs outside ``trainer.validate``, so nothing would reach the
-    logger otherwise. Each logger gets ``log_metrics``; one whose ``log_hyperparams`` takes ``metrics``
-    (TensorBoard) also gets the run's ``hparams`` with these metrics, so its hparams table shows real numbers
-    instead of the ``hp_metric`` placeholder. Non-finite values and non-numbers are left out (counted in the log).
+    logger otherwise. Each logger gets ``log_metrics`` and ``log_hyperparams(hparams)``; a TensorBoard logger
+    also gets the hparams session with these metrics, so its hparams table shows real numbers instead of the
+    ``hp_metric`` placeholder (written directly: ``log_hyperparams(params, metrics)`` would log every metric a
+    second time, at step 0). Non-finite values and non-numbers are left out (counted in the log).
 
     Returns:
         The scalars that were logged.
     """
-    import inspect
     import logging
 
     scalars = {f"{prefix}/{k}": float(v) for k, v in metrics.items() if _finite_number(v)}
@@ -162,8 +162,9 @@ def log_evaluation(
         logging.getLogger("mta_plugin").info("%d non-finite or non-numeric metrics not sent to the logger", left_out)
     for logger in loggers:
         logger.log_metrics(scalars, step=step)
-        if hparams is not None and "metrics" in inspect.signature(logger.log_hyperparams).parameters:
-            logger.log_hyperparams(dict(hparams), metrics=scalars)
+        if hparams is not None:
+            logger.log_hyperparams(dict(hparams))
+            _tensorboard_hparams(logger, hparams, scalars)
         logger.save()
         experiment = getattr(logger, "experiment", None)
         if callable(getattr(experiment, "flush", None)):
@@ -175,3 +176,19 @@ def _finite_number(value: Any) -> bool:
     if torch.is_tensor(value):
         return value.numel() == 1 and bool(torch.isfinite(value).all())
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(float(value))
+
+
+def _tensorboard_hparams(logger: Any, hparams: Mapping[str, Any], scalars: Mapping[str, float]) -> None:
+    """Write TensorBoard's hparams session (params + metric names) for a ``TensorBoardLogger``; others: no-op."""
+    try:
+        from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
+        from lightning.pytorch.loggers import TensorBoardLogger
+        from torch.utils.tensorboard.summary import hparams as hparams_summary
+    except ImportError:  # pragma: no cover - tensorboard not installed
+        return
+    if not isinstance(logger, TensorBoardLogger) or not scalars:
+        return
+    params = logger._sanitize_params(_flatten_dict(_convert_params(dict(hparams))))
+    writer = logger.experiment._get_file_writer()
+    for summary in hparams_summary(params, dict(scalars)):
+        writer.add_summary(summary)

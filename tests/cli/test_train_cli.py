@@ -29,6 +29,7 @@ TINY = [
     "mta.text_encoder.kind=hashing",
     "+mta.text_encoder.dim=32",
 ]
+TINY_DATA = TINY[:3]
 
 
 def _cfg(tmp_path: Path, name: str = "train", overrides: list[str] | None = None):
@@ -73,35 +74,156 @@ def test_eval_and_export_commands_on_both_checkpoints(trained):
     tmp, results = trained
     out = Path(results["output_dir"])
     for ckpt in ("last.ckpt", "inference.ckpt"):
-        cfg = _cfg(tmp / ckpt, "eval", ["data.image_size=[96,54]", f"checkpoint={out / 'checkpoints' / ckpt}"])
-        payload = run_eval(cfg)
+        # the command's own data defaults (100 scenes, other folder) are not used: the checkpoint's data is
+        cfg = _cfg(tmp / ckpt, "eval", [f"checkpoint={out / 'checkpoints' / ckpt}"])
+        payload = run_eval(cfg, overrides=[])
+        assert payload["data"]["data_root"] == str(tmp.parent / "data")
         assert payload["metrics"]["NDS"] == pytest.approx(results["metrics"]["NDS"], abs=1e-9)
         assert payload["metrics"]["CIDEr@0.5"] == pytest.approx(results["metrics"]["CIDEr@0.5"], abs=1e-9)
-    report = run_export(_cfg(tmp, "export", ["data.image_size=[96,54]", f"checkpoint={out / 'checkpoints/last.ckpt'}"]))
+    report = run_export(_cfg(tmp, "export", [f"checkpoint={out / 'checkpoints/last.ckpt'}"]), overrides=[])
     assert report["ok"] and report["graph_identical"]
 
 
-def test_bad_checkpoint_is_a_clear_error(tmp_path):
+def test_a_data_override_that_differs_warns(trained):
+    from mta_plugin.errors import MTAWarning
+
+    tmp, results = trained
+    out = Path(results["output_dir"])
+    cfg = _cfg(tmp / "override", "eval", ["data.batch_size=1", f"checkpoint={out / 'checkpoints' / 'last.ckpt'}"])
+    with pytest.warns(MTAWarning, match=r"`data.batch_size` overridden: 1 instead of the checkpoint's 2"):
+        payload = run_eval(cfg, overrides=["data.batch_size=1"])
+    assert payload["data"]["batch_size"] == 1 and payload["data"]["data_root"] == str(tmp.parent / "data")
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, list | tuple):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_a_moved_run_folder_still_evaluates_and_exports(trained, tmp_path, monkeypatch):
+    tmp, results = trained
+    out = Path(results["output_dir"])
+    for name in ("last.ckpt", "inference.ckpt"):
+        payload = torch.load(out / "checkpoints" / name, weights_only=True)
+        found = [s for s in _strings({k: v for k, v in payload.items() if k != "state_dict"}) if str(out) in s]
+        assert not found, (name, found)  # no path into the run folder is stored
+    moved = tmp_path / "elsewhere" / "run"
+    moved.parent.mkdir()
+    out.rename(moved)
+    monkeypatch.chdir(tmp_path)
+    try:
+        for ckpt in ("last.ckpt", "inference.ckpt"):
+            cfg = _cfg(tmp_path / ckpt, "eval", [f"checkpoint={moved / 'checkpoints' / ckpt}"])
+            payload = run_eval(cfg, overrides=[])
+            assert payload["metrics"]["NDS"] == pytest.approx(results["metrics"]["NDS"], abs=1e-9)
+            report = run_export(_cfg(tmp_path / ckpt, "export", [f"checkpoint={moved / 'checkpoints' / ckpt}",
+                                                                 "onnx=false"]), overrides=[])
+            assert report["ok"] and report["graph_identical"]
+        assert not out.exists()
+    finally:
+        moved.rename(out)
+
+
+def test_the_after_fit_evaluation_reaches_the_csv_logger(trained):
+    import csv
+
+    tmp, results = trained
+    out = Path(results["output_dir"])
+    rows = list(csv.DictReader((out / "logs" / "version_0" / "metrics.csv").open()))
+    final = [r for r in rows if r.get("val/NDS")]
+    assert len(final) == 1 and int(final[0]["step"]) == results["global_step"] == 4
+    for key in ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "CIDEr@0.25"):
+        assert float(final[0][f"val/{key}"]) == pytest.approx(results["metrics"][key], abs=1e-6), key
+
+
+def test_the_after_fit_evaluation_reaches_tensorboard_and_its_hparams(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    overrides = TINY + ["logger=tensorboard", "export.enabled=false", "evaluate.bev_samples=0",
+                        f"mta.text_cache_dir={tmp_path / 'cache'}", "trainer.limit_train_batches=2"]
+    results = run_train(_cfg(tmp_path, overrides=overrides))
+    events = EventAccumulator(str(Path(results["output_dir"]) / "tensorboard" / "version_0"),
+                              size_guidance={"scalars": 0})
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    for key in ("mAP", "NDS", "CIDEr@0.5"):
+        (event,) = events.Scalars(f"val/{key}")
+        assert event.step == results["global_step"] == 2
+        assert event.value == pytest.approx(results["metrics"][key], abs=1e-6)
+    assert "hp_metric" not in tags
+    content = events.PluginTagToContent("hparams")
+    session = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"])
+    names = {m.name.tag for m in session.experiment.metric_infos}
+    assert {"val/mAP", "val/NDS", "val/CIDEr@0.5"} <= names and "hp_metric" not in names
+
+
+def test_a_checkpoint_that_does_not_fit_is_summarised(trained, tmp_path):
     from mta_plugin.cli._load import load_reference_module
     from mta_plugin.errors import DataFormatError
 
-    bad = tmp_path / "truncated.ckpt"
+    tmp, results = trained
+    payload = torch.load(Path(results["output_dir"]) / "checkpoints" / "inference.ckpt", weights_only=True)
+    payload["hyper_parameters"]["tokenizer"] = str(Path(results["output_dir"]) / "tokenizer")
+    state = payload["state_dict"]
+    keys = sorted(state)
+    for key in keys[:7]:
+        state[key] = torch.zeros(3, 1, 2)
+    del state[keys[-1]]
+    state["extra.weight"] = torch.zeros(1)
+    torch.save(payload, tmp_path / "edited.ckpt")
+    with pytest.raises(DataFormatError) as err:
+        load_reference_module(tmp_path / "edited.ckpt")
+    message = str(err.value)
+    assert f"7 of {len(keys)} tensors have another shape" in message and ", ..." in message
+    assert f"1 model keys are missing ({keys[-1]})" in message and "1 checkpoint keys are unexpected" in message
+    assert "size mismatch" not in message and len(message) < 1500
+    assert sum(key + " " in message for key in keys[:7]) == 5  # the first 5 of 7 named, not all
+
+
+def test_bad_checkpoint_is_a_clear_error(tmp_path, trained):
+    from mta_plugin.cli._load import load_reference_module
+    from mta_plugin.errors import DataFormatError
+
+    bad = tmp_path / "garbage.ckpt"
     bad.write_bytes(b"PK\x03\x04 not a checkpoint")
-    with pytest.raises(DataFormatError, match="truncated.ckpt"):
+    with pytest.raises(DataFormatError, match=r"garbage.ckpt.*truncated zip archive"):
         load_reference_module(bad)
+    foreign = tmp_path / "foreign.ckpt"
+    foreign.write_text("model: yaml, not a checkpoint\n")
+    with pytest.raises(DataFormatError, match=r"foreign.ckpt` to be a PyTorch checkpoint \(a zip archive\)"):
+        load_reference_module(foreign)
+    _, results = trained
+    full = (Path(results["output_dir"]) / "checkpoints" / "last.ckpt").read_bytes()
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(full[: len(full) // 2])
+    with pytest.raises(DataFormatError, match=r"cut.ckpt.*truncated") as err:
+        load_reference_module(cut)
+    assert "allow_pickle" not in str(err.value)
+    pickled = tmp_path / "pickled.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {}, "obj": Path("x")}, pickled)
+    with pytest.raises(DataFormatError, match=r"Python objects.*allow_pickle=true"):
+        load_reference_module(pickled)
     with pytest.raises(DataFormatError, match="found none"):
         load_reference_module(tmp_path / "missing.ckpt")
 
 
 def test_inspect_lists_tap_paths(trained, capsys):
     tmp, _ = trained
-    table = run_inspect(_cfg(tmp, "inspect", ["data.image_size=[96,54]"]))
+    table = run_inspect(_cfg(tmp, "inspect", TINY_DATA))
     assert "stack.caption_head.visual_blocks.3" in table and "CausalLMOutputWithPast" in table
 
 
 def test_cache_text_encodes_each_caption_once(trained):
     tmp, _ = trained
-    overrides = ["data.image_size=[96,54]", "mta.text_encoder.kind=hashing", "+mta.text_encoder.dim=32",
+    overrides = [*TINY_DATA, "mta.text_encoder.kind=hashing", "+mta.text_encoder.dim=32",
                  f"mta.text_cache_dir={tmp / 'cache2'}"]
     first = run_cache_text(_cfg(tmp, "cache_text", overrides))
     assert first["newly_encoded"] == first["unique"] > 0

@@ -126,13 +126,25 @@ def run_config(cfg: DictConfig) -> dict[str, Any]:
     """The run's config as stored in its checkpoints: resolved, plain, without ``paths`` / ``hydra`` / resume.
 
     ``paths`` names where this run happened to be written; a copy of the run folder elsewhere must not point
-    back there, so it is left out.
+    back there, so it is left out, and every value under the run folder (checkpoint folder, logger folder)
+    is written back as ``${paths.output_dir}/...``, relative to wherever the run folder is now.
     """
     plain = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(plain, dict)
+    out = str(cfg.paths.output_dir) if "paths" in cfg and cfg.paths.get("output_dir") else None
     for key in ("paths", "hydra", "ckpt_path"):
         plain.pop(key, None)
-    return plain
+    return _relative_to_run(plain, out) if out else plain
+
+
+def _relative_to_run(value: Any, out: str) -> Any:
+    if isinstance(value, dict):
+        return {k: _relative_to_run(v, out) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative_to_run(v, out) for v in value]
+    if isinstance(value, str) and (value == out or value.startswith(out.rstrip("/") + "/")):
+        return "${paths.output_dir}" + value[len(out.rstrip("/")):]
+    return value
 
 
 class RunConfigCallback(pl.Callback):
@@ -142,13 +154,29 @@ class RunConfigCallback(pl.Callback):
     it was trained on, not on whatever the command's defaults are.
     """
 
-    def __init__(self, config: Mapping[str, Any]) -> None:
+    def __init__(self, config: Mapping[str, Any], run_dir: str | os.PathLike | None = None) -> None:
         self.config = dict(config)
+        self.run_dir = None if run_dir is None else str(run_dir)
 
     @override
     def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
                            checkpoint: dict[str, Any]) -> None:
+        """Store the config; callback states that name files of the run (ModelCheckpoint's ``dirpath``,
+        ``best_model_path``, ...) get them relative to the run folder, so the checkpoint names no absolute path
+        into it (a resumed run writes into its own folder, so these are informative only)."""
         checkpoint[RUN_CONFIG_KEY] = self.config
+        if self.run_dir is not None and isinstance(checkpoint.get("callbacks"), dict):
+            checkpoint["callbacks"] = _relpaths(checkpoint["callbacks"], self.run_dir)
+
+
+def _relpaths(value: Any, run_dir: str) -> Any:
+    if isinstance(value, dict):
+        return {k: _relpaths(v, run_dir) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relpaths(v, run_dir) for v in value]
+    if isinstance(value, str) and os.path.isabs(value) and _inside(Path(value), Path(run_dir)):
+        return os.path.relpath(Path(value).resolve(), Path(run_dir).resolve())
+    return value
 
 
 def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
@@ -168,7 +196,7 @@ def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
             raise MTAConfigError(f"Expected `callbacks.{name}` to build a Lightning Callback, got "
                                  f"{type(callback).__name__}")
         callbacks.append(callback)
-    callbacks.append(RunConfigCallback(run_config(cfg)))
+    callbacks.append(RunConfigCallback(run_config(cfg), run_dir=cfg.paths.output_dir))
     return callbacks
 
 
