@@ -38,7 +38,10 @@ def load_checkpoint_file(path: str | os.PathLike, allow_pickle: bool = False) ->
 
     path = Path(path)
     if not path.is_file():
-        raise DataFormatError(f"Expected a checkpoint file at `{path}`, found none")
+        raise DataFormatError(
+            f"Expected a checkpoint file at `{path}`, found none. HINT: a relative path is read from the current "
+            "directory; mta-train writes `<run>/checkpoints/last.ckpt` and `inference.ckpt`."
+        )
     _check_container(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=not allow_pickle)
