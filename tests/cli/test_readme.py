@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shlex
 import subprocess
 import sys
@@ -37,13 +36,18 @@ TINY = {
 
 def readme_commands(text: str) -> list[list[str]]:
     """The ``mta-*`` commands of the fenced code blocks of ``text``, as argument lists."""
-    commands = []
-    for block in re.findall(r"```(?:bash|sh|console)?\n(.*?)```", text, flags=re.S):
-        for line in block.splitlines():
-            for part in line.split("&&"):
-                words = shlex.split(part, comments=True)
-                if words and words[0] in MODULES:
-                    commands.append([w.strip("[]") for w in words if w not in ("[", "]")])
+    commands: list[list[str]] = []
+    inside = False
+    for line in text.splitlines():
+        if line.lstrip().startswith("```"):
+            inside = not inside
+            continue
+        for part in line.split("&&") if inside else ():
+            if part.split(maxsplit=1)[:1] not in ([c] for c in MODULES):
+                continue
+            words = [w.strip("[]") for w in shlex.split(part, comments=True) if w not in ("[", "]")]
+            if words not in commands:  # the same line twice (e.g. plain `mta-train`) runs once
+                commands.append(words)
     return commands
 
 

@@ -46,3 +46,9 @@ def test_bad_values_name_their_key(name, override, pattern):
 
 def test_null_switches_a_callback_off():
     validate_config(_cfg("train", ["callbacks.model_checkpoint=null"]), "train")
+
+
+@pytest.mark.parametrize("name", ["eval", "export"])
+def test_a_missing_checkpoint_is_named(name):
+    with pytest.raises(MTAConfigError, match=r"`checkpoint` to name a checkpoint file, got none. HINT: checkpoint="):
+        validate_config(_cfg(name, []), name)

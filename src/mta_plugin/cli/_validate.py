@@ -61,6 +61,11 @@ def validate_config(cfg: DictConfig, name: str) -> dict[str, Any]:
         MTAConfigError: naming the first unknown key or wrongly typed value, with a HINT.
     """
     plain = _resolved(cfg)
+    if plain.get("checkpoint") == "???":
+        raise MTAConfigError(
+            "Expected `checkpoint` to name a checkpoint file, got none. "
+            "HINT: checkpoint=outputs/demo/<run>/checkpoints/last.ckpt (or inference.ckpt)"
+        )
     _check_known(plain.keys(), KNOWN_TOP_LEVEL[name], "")
     for block in CLOSED_BLOCKS.get(name, ()):
         known = {k.split(".", 1)[1] for k in SCALARS[name] if k.startswith(block + ".")}
