@@ -82,6 +82,19 @@ def test_eval_and_export_commands_on_both_checkpoints(trained):
         assert payload["metrics"]["CIDEr@0.5"] == pytest.approx(results["metrics"]["CIDEr@0.5"], abs=1e-9)
     report = run_export(_cfg(tmp, "export", [f"checkpoint={out / 'checkpoints/last.ckpt'}"]), overrides=[])
     assert report["ok"] and report["graph_identical"]
+    assert not (tmp / "data").exists()  # the commands' own data_root: nothing was generated there
+
+
+def test_a_dataset_generated_with_other_settings_is_refused(trained):
+    from mta_plugin.cli._common import build_datamodule
+    from mta_plugin.errors import DataFormatError
+
+    tmp, _ = trained
+    cfg = _cfg(tmp / "other", "train", ["data.generate_if_missing.num_scenes=6", "data.image_size=[96,54]"])
+    with pytest.raises(DataFormatError, match=r"generated with others \(generate_if_missing: \{'num_scenes': 5"):
+        build_datamodule(cfg)
+    manifest = json.loads((tmp.parent / "data" / "mta_synthetic.json").read_text())
+    assert manifest["generate_if_missing"]["num_scenes"] == 5 and manifest["image_size"] == [96, 54]
 
 
 def test_a_data_override_that_differs_warns(trained):
