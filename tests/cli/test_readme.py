@@ -1,9 +1,11 @@
 """Every ``mta-*`` command line in the README's code blocks runs, at tiny size, so the README cannot drift.
 
 Each line is taken as written (comments dropped, ``[optional]`` parts kept, ``<run>`` replaced by the run the
-first plain ``mta-train`` line wrote) and run as a subprocess with the tiny overrides of its command appended
-(Hydra applies the last value of a key, so these shrink the data and the training without hiding any key the
-README uses: an unknown or mistyped key still fails).
+first plain ``mta-train`` line wrote) and run through the command's real entry point (``main()`` with that
+``sys.argv``, Hydra parsing included) with the tiny overrides of its command appended (Hydra applies the last
+value of a key, so these shrink the data and the training without hiding any key the README uses: an unknown or
+mistyped key still fails). All lines run one after the other in one subprocess, so torch and Lightning are
+imported once, not once per line.
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ DATA = ["data.generate_if_missing.num_scenes=3", "data.generate_if_missing.sampl
 TEXT = ["mta.text_encoder.kind=hashing", "+mta.text_encoder.dim=32"]
 TINY = {
     "mta-train": [*DATA, *TEXT, "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
-                  "evaluate.bev_samples=0", "export.onnx=false", "trainer.enable_progress_bar=false"],
+                  "evaluate.bev_samples=0", "export.enabled=false", "trainer.enable_progress_bar=false"],
     "mta-eval": ["bev_samples=0"],
-    "mta-export": ["onnx=false"],
+    "mta-export": ["onnx=false"],  # torch.export and its parity check still run
     "mta-inspect": [*DATA],
     "mta-cache-text": [*DATA, *TEXT, "mta.text_cache_dir={tmp}/cache_text"],
 }
@@ -60,10 +62,42 @@ def test_the_readme_has_the_commands_the_issue_names():
     assert any('mta.bla.tap.module="stack.caption_head.visual_blocks.{layer_index}"' in c for c in commands)
 
 
+# Runs README lines one after the other in one process, each through its command's `main()` under its own argv.
+RUNNER = """
+import importlib, json, sys
+from hydra.core.global_hydra import GlobalHydra
+for module, argv in json.loads(sys.argv[1]):
+    sys.argv = argv
+    code = 0
+    try:
+        importlib.import_module(module).main()
+    except SystemExit as exit:
+        code = exit.code or 0
+    finally:
+        GlobalHydra.instance().clear()
+    if code != 0:
+        print("LINE FAILED", argv, "exit", code, file=sys.stderr)
+        sys.exit(3)
+    print("LINE OK", json.dumps(argv), flush=True)
+"""
+
+
 def _first_run(tmp: Path) -> Path:
     runs = sorted(p.parent for p in (tmp / "outputs" / "demo").glob("*/results.json"))
     assert runs, "no demo run yet: the README must train before it evaluates"
     return runs[0]  # the first demo run (a later resume line writes a run of its own)
+
+
+def _lines(tmp: Path, commands: list[list[str]]) -> list[tuple[str, list[str]]]:
+    lines, sweeps = [], 0
+    for words in commands:
+        command, args = words[0], words[1:]
+        extra = [a.format(tmp=tmp) for a in TINY[command]]
+        if "-m" in args:
+            sweeps += 1
+            extra += ["trainer.limit_train_batches=1", f"hydra.sweep.dir={tmp / 'multirun' / str(sweeps)}"]
+        lines.append((MODULES[command], [command, *args, *extra]))
+    return lines
 
 
 @pytest.mark.slow
@@ -71,22 +105,23 @@ def test_every_readme_command_runs(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("MTA_DATA_ROOT", None)
     env.pop("MTA_TEXT_CACHE", None)
-    sweeps = 0
-    for words in readme_commands(README.read_text()):
-        command, args = words[0], words[1:]
-        if any("<run>" in a for a in args):
-            run = _first_run(tmp_path)
-            args = [a.replace("outputs/demo/<run>", str(run)) for a in args]
-        multirun = "-m" in args
-        extra = [a.format(tmp=tmp_path) for a in TINY[command]]
-        if multirun:
-            sweeps += 1
-            extra.append(f"hydra.sweep.dir={tmp_path / 'multirun' / str(sweeps)}")
-        out = subprocess.run([sys.executable, "-m", MODULES[command], *args, *extra], capture_output=True,
-                             text=True, timeout=900, cwd=tmp_path, env=env)
-        assert out.returncode == 0, (words, out.stderr[-3000:])
-        if multirun:
-            runs = sorted((tmp_path / "multirun" / str(sweeps)).glob("*/results.json"))
-            expected = {"experiment=ablation_layer": 3, "experiment=ablation_heads": 4}.get(args[-1])
-            assert expected is None or len(runs) == expected, (words, runs)
-            assert all(json.loads(r.read_text())["global_step"] == 2 for r in runs)
+    commands = readme_commands(README.read_text())
+    # the lines that need a trained run go after the first train line has run
+    first, later = [c for c in commands if not any("<run>" in a for a in c)], [
+        c for c in commands if any("<run>" in a for a in c)]
+
+    def run(lines: list[tuple[str, list[str]]]) -> None:
+        out = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(lines)], capture_output=True,
+                             text=True, timeout=1500, cwd=tmp_path, env=env)
+        assert out.returncode == 0, out.stderr[-4000:]
+        assert out.stdout.count("LINE OK") == len(lines), out.stdout[-2000:]
+
+    run(_lines(tmp_path, first))
+    demo = _first_run(tmp_path)
+    run(_lines(tmp_path, [[a.replace("outputs/demo/<run>", str(demo)) for a in c] for c in later]))
+    for sweep, expected in ((1, 3), (2, 4)):  # ablation_layer: ℓ ∈ {1, 4, 8}; ablation_heads: 4 variants
+        results = sorted((tmp_path / "multirun" / str(sweep)).glob("*/results.json"))
+        assert len(results) == expected, results
+        assert all(json.loads(r.read_text())["global_step"] == 1 for r in results)
+    resumed = [json.loads(p.read_text()) for p in (tmp_path / "outputs" / "demo").glob("*/results.json")]
+    assert any(r.get("resumed_from") == str(demo / "checkpoints" / "last.ckpt") for r in resumed)
