@@ -90,7 +90,7 @@ def test_a_dataset_generated_with_other_settings_is_refused(trained):
     from mta_plugin.errors import DataFormatError
 
     tmp, _ = trained
-    cfg = _cfg(tmp / "other", "train", ["data.generate_if_missing.num_scenes=6", "data.image_size=[96,54]"])
+    cfg = _cfg(tmp, "train", ["data.generate_if_missing.num_scenes=6", "data.image_size=[96,54]"])  # same root
     with pytest.raises(DataFormatError, match=r"generated with others \(generate_if_missing: \{'num_scenes': 5"):
         build_datamodule(cfg)
     manifest = json.loads((tmp.parent / "data" / "mta_synthetic.json").read_text())
