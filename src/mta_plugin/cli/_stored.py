@@ -117,4 +117,8 @@ def data_root_note(data: Mapping[str, Any]) -> str:
     """Where the data is, and whether it will be generated (for the log)."""
     root = Path(str(data.get("data_root")))
     exists = (root / str(data.get("version", "v1.0-trainval")) / "sample.json").is_file()
-    return f"{root} ({'present' if exists else 'absent: generated with the checkpoint`s settings'})"
+    if exists:
+        return f"{root} (present)"
+    if data.get("generate_if_missing"):
+        return f"{root} (absent: generated with the checkpoint's generator settings)"
+    return f"{root} (absent)"
