@@ -139,8 +139,8 @@ def test_a_real_tiny_compare_multirun(tmp_path):
     cmd = [sys.executable, "-m", "mta_plugin.cli.train", "-m", "experiment=compare", "seed=0,1",
            f"hydra.sweep.dir={sweep}", f"data.data_root={tmp_path / 'data'}", f"mta.text_cache_dir={tmp_path / 'c'}",
            "data.generate_if_missing.num_scenes=4", "data.generate_if_missing.samples_per_scene=2",
-           "data.image_size=[96,54]", "trainer.max_epochs=1", "+trainer.limit_train_batches=2",
-           "+trainer.limit_val_batches=1", "evaluate.bev_samples=0", "export.enabled=false",
+           "data.image_size=[96,54]", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+           "trainer.limit_val_batches=1", "evaluate.bev_samples=0", "export.enabled=false",
            "mta.text_encoder.kind=hashing", "+mta.text_encoder.dim=32"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]

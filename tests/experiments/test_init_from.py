@@ -120,8 +120,8 @@ def test_two_stage_recipe_through_mta_train(tmp_path):
     from mta_plugin.cli.train import run_train
 
     tiny = ["data.generate_if_missing.num_scenes=4", "data.generate_if_missing.samples_per_scene=2",
-            "data.image_size=[96,54]", "trainer.max_epochs=1", "+trainer.limit_train_batches=2",
-            "+trainer.limit_val_batches=1", "evaluate.bev_samples=0", "export.enabled=false",
+            "data.image_size=[96,54]", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+            "trainer.limit_val_batches=1", "evaluate.bev_samples=0", "export.enabled=false",
             "mta.text_encoder.kind=hashing", "+mta.text_encoder.dim=32", f"mta.text_cache_dir={tmp_path / 'c'}"]
 
     def run(name: str, overrides: list[str]) -> dict:
