@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,11 +32,14 @@ def evaluate_module(
     keep_samples: int = 4,
     progress: bool = True,
     plot_dir: str | os.PathLike | None = None,
+    on_prediction: Callable[[str, Mapping[str, Any]], None] | None = None,
 ) -> EvaluationResult:
     """Run ``module.predict_batch`` over ``loader`` and compute ``module.build_metrics()``.
 
     ``module`` is a :class:`~mta_plugin.reference.lit.ReferenceLitModule` or anything with
-    ``predict_batch(batch)``, ``build_metrics()`` and ``device``.
+    ``predict_batch(batch)``, ``build_metrics()`` and ``device``. ``on_prediction(sample_token,
+    pred)`` sees every sample's CPU predictions, the ones the metrics see (e.g.
+    :meth:`mta_plugin.data.submission.NuScenesSubmission.add`).
     """
     from mta_plugin.reference.lit import batch_targets
 
@@ -61,6 +64,8 @@ def evaluate_module(
                 for metric in metrics.values():
                     metric.update(preds, targets)
                 for pred, target, token in zip(preds, targets, batch["sample_tokens"]):
+                    if on_prediction is not None:
+                        on_prediction(token, pred)
                     if len(samples) < keep_samples:
                         samples.append({"pred": pred, "target": target, "sample_token": token})
     finally:

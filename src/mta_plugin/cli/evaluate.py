@@ -10,6 +10,7 @@ from omegaconf import DictConfig
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._common import build_datamodule, log, output_dir
 from mta_plugin.cli._load import load_reference_module
+from mta_plugin.data.submission import SUBMISSION_FILE, NuScenesSubmission
 from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
 
 
@@ -21,10 +22,13 @@ def run_eval(cfg: DictConfig) -> dict[str, Any]:
         module.metrics_cfg["mode"] = str(cfg.mode)
     dm = build_datamodule(cfg, "validate" if cfg.split == "val" else "test")
     loader = dm.val_dataloader() if cfg.split == "val" else dm.test_dataloader()
-    result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots")
+    submission = NuScenesSubmission.from_records(loader.dataset.samples)
+    result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots",
+                             on_prediction=submission.add)
     pictures = draw_samples(result.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
     payload = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
-               "pictures": [str(p) for p in pictures] + result.plots}
+               "pictures": [str(p) for p in pictures] + result.plots,
+               "nuscenes_results": str(submission.write(out / SUBMISSION_FILE))}
     write_json_atomic(out / "results.json", payload)
     main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5")
     log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,

@@ -91,7 +91,9 @@ class SampleRecord:
     """One key-frame sample with its cameras and its detection-class objects.
 
     Box arrays are float64 and follow :mod:`mta_plugin.boxes`:
-    ``(x, y, z, w, l, h, yaw, vx, vy)`` in the ego frame of the reference sensor.
+    ``(x, y, z, w, l, h, yaw, vx, vy)`` in the ego frame of the reference sensor, whose
+    ``global_from_ego`` ``[4, 4]`` pose is kept (``None`` only in records built by hand), so
+    writers of global-frame files (the nuScenes submission format) can invert the reading.
     """
 
     token: str
@@ -107,6 +109,7 @@ class SampleRecord:
     num_lidar_pts: np.ndarray
     num_radar_pts: np.ndarray
     ann_tokens: tuple[str, ...]
+    global_from_ego: np.ndarray | None = None
 
     @property
     def weather(self) -> str:
@@ -280,6 +283,7 @@ class NuScenesReader:
             num_lidar_pts=np.array([a["num_lidar_pts"] for a in kept], dtype=np.int64),
             num_radar_pts=np.array([a["num_radar_pts"] for a in kept], dtype=np.int64),
             ann_tokens=tuple(a["token"] for a in kept),
+            global_from_ego=global_from_ego,
         )
 
     def _check_finite_boxes(

@@ -5,14 +5,28 @@ Layout written under ``root`` (the same as a real nuScenes download plus TOD3Cap
     root/
       <version>/scene.json sample.json sample_data.json sample_annotation.json instance.json
                 category.json attribute.json visibility.json sensor.json
-                calibrated_sensor.json ego_pose.json log.json
+                calibrated_sensor.json ego_pose.json log.json map.json
       samples/CAM_FRONT/<log>__CAM_FRONT__<timestamp>.jpg   (and the 5 other cameras)
+      maps/<map token>.png                                  (one semantic prior per location)
       final_caption_bbox_token.json
       splits.json
 
+It is a complete nuScenes v1.0 database: nuscenes-devkit's ``NuScenes(version, root)`` opens
+it, and its ``DetectionEval`` scores a submission file on it. To make that work:
+
+* scenes are named after the official split the devkit knows (see
+  :mod:`~mta_plugin.data.synthetic.official_scenes`): the k-th synthetic ``val`` scene is the
+  k-th official ``val`` scene name (``mini_val`` for a ``*mini`` version), likewise for
+  ``train``, so the devkit's ``eval_set="val"`` is exactly the synthetic ``val`` split;
+* the map masks are coarse (:data:`~mta_plugin.data.synthetic.maps.MAP_RESOLUTION` m per
+  pixel; open with ``map_resolution=`` that value for map lookups);
+* no ``static_object.bicycle_rack`` annotation is drawn, so the devkit's bike-rack filter
+  (which this package's metric does not apply) removes nothing.
+
 Each sample also has a ``LIDAR_TOP`` sample_data record (the reference sensor whose ego pose
 defines the sample's ego frame) whose ``.pcd.bin`` file is *not* written: nothing in this
-package reads point clouds. ``map.json`` and the map masks are not written either.
+package or in the devkit's detection evaluation reads point clouds. ``lidarseg`` and
+``panoptic`` tables are not written (the devkit treats them as optional).
 
 The whole dataset is built in a temporary folder next to ``root`` and renamed onto ``root``
 at the end, so a failed or interrupted run leaves no half-written dataset.
@@ -20,6 +34,7 @@ at the end, so a failed or interrupted run leaves no half-written dataset.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import shutil
@@ -45,6 +60,8 @@ from mta_plugin.data.captions import DEFAULT_CAPTIONS_FILE, FINAL_CAPTION_FIELD
 from mta_plugin.data.geometry import yaw_quaternion
 from mta_plugin.data.splits import DEFAULT_SPLITS_FILE
 from mta_plugin.data.synthetic.captions import object_captions
+from mta_plugin.data.synthetic.maps import map_table
+from mta_plugin.data.synthetic.official_scenes import devkit_splits_of, official_scene_names
 from mta_plugin.data.synthetic.render import CLASS_COLOURS, render_camera
 from mta_plugin.data.synthetic.scenes import ALL_CATEGORIES, Scene, sample_scene
 from mta_plugin.errors import MTAConfigError
@@ -147,26 +164,46 @@ def _conditions(
     ]
 
 
-def _split(
-    rng: np.random.Generator,
-    names: list[str],
-    conditions: list[tuple[str, str]],
-    val_fraction: float,
-) -> dict[str, list[str]]:
-    """Train/val split stratified by (weather, time of day), so val has night and rain scenes."""
+def _val_indices(
+    rng: np.random.Generator, conditions: list[tuple[str, str]], val_fraction: float
+) -> set[int]:
+    """Scenes of the val split, stratified by (weather, time of day): val has night and rain."""
+    count = len(conditions)
     val: set[int] = set()
     for group in sorted(set(conditions)):
         members = [i for i, c in enumerate(conditions) if c == group]
         chosen = rng.permutation(members)[: round(val_fraction * len(members))]
         val.update(int(i) for i in chosen)
-    if val_fraction > 0 and not val and len(names) >= 2:
-        val.add(len(names) - 1)
-    if len(val) == len(names) and len(names) >= 2:
+    if val_fraction > 0 and not val and count >= 2:
+        val.add(count - 1)
+    if len(val) == count and count >= 2:
         val.discard(min(val))
-    return {
-        "train": [n for i, n in enumerate(names) if i not in val],
-        "val": [n for i, n in enumerate(names) if i in val],
-    }
+    return val
+
+
+def _scene_names(version: str, num_scenes: int, val: set[int]) -> list[str]:
+    """Official scene names: the k-th train (val) scene gets the k-th official train (val) name.
+
+    Raises:
+        MTAConfigError: If a split has more scenes than the official split of ``version``.
+    """
+    pools = {}
+    for ours, theirs in zip(("train", "val"), devkit_splits_of(version), strict=True):
+        pools[ours] = official_scene_names(theirs)
+        wanted = sum((i in val) == (ours == "val") for i in range(num_scenes))
+        if wanted > len(pools[ours]):
+            raise MTAConfigError(
+                f"Expected at most {len(pools[ours])} {ours} scenes for version {version!r} (the "
+                f"official {theirs!r} split the scenes are named after), got {wanted}. HINT: use "
+                f"fewer scenes, another `val_fraction`, or version 'v1.0-trainval' (700 train, "
+                f"150 val scenes)"
+            )
+    names, used = [], {"train": 0, "val": 0}
+    for i in range(num_scenes):
+        split = "val" if i in val else "train"
+        names.append(pools[split][used[split]])
+        used[split] += 1
+    return names
 
 
 class _Tokens:
@@ -228,6 +265,7 @@ class _DatasetWriter:
         }
         self.tables.update(_static_tables(tok))
         self.captions: dict[str, dict[str, str]] = {}
+        self.trajectories: dict[str, list[list[tuple[float, float]]]] = {}
         self.annotations: dict[str, SyntheticAnnotation] = {}
         self.num_images = 0
         for cam in CAMERA_RIG:
@@ -248,6 +286,9 @@ class _DatasetWriter:
             }
         )
         calib = self._calibrations(scene)
+        self.trajectories.setdefault(scene.location, []).append(
+            [scene.ego_pose(k)[:2] for k in range(scene.num_samples)]
+        )
         sample_tokens = [tok("sample", scene.index, k) for k in range(scene.num_samples)]
         self.tables["scene"].append(
             {
@@ -426,6 +467,7 @@ class _DatasetWriter:
                 )
 
     def write_tables(self, version: str) -> None:
+        self.tables["map"] = map_table(self.folder, self.tables["log"], self.trajectories, self.tok)
         for name, records in self.tables.items():
             write_json_atomic(self.folder / version / f"{name}.json", records, indent=1)
 
@@ -474,7 +516,9 @@ def generate_synthetic_dataset(
         objects_per_scene: ``(low, high)`` objects per scene (inclusive; fewer if crowded).
         rain_fraction: Share of rainy scenes (exact, rounded).
         night_fraction: Share of night scenes (exact, rounded).
-        val_fraction: Share of scenes in the ``val`` split, stratified by condition.
+        val_fraction: Share of scenes in the ``val`` split, stratified by condition. Scenes
+            are named after the official split of ``version`` (at most 700 train and 150 val
+            scenes; 8 and 2 for a version ending in ``mini``).
         missing_caption_fraction: Share of annotations whose caption record is dropped or
             lacks ``final_caption`` (half each), like gaps in the released TOD3Cap file.
         image_format: ``"jpg"`` (like nuScenes) or ``"png"`` (lossless).
@@ -487,7 +531,8 @@ def generate_synthetic_dataset(
         What was written, including the generator's own ego-frame ground truth.
 
     Raises:
-        MTAConfigError: For a bad argument or a non-empty ``root`` without ``overwrite``.
+        MTAConfigError: For a bad argument, more scenes than the official split has names
+            for, or a non-empty ``root`` without ``overwrite``.
 
     Example:
         >>> import tempfile, pathlib
@@ -568,7 +613,8 @@ def _write(
         np.random.default_rng([seed, 1]), num_scenes, rain_fraction, night_fraction
     )
     caption_rng = np.random.default_rng([seed, 2])
-    names = []
+    val = _val_indices(np.random.default_rng([seed, 3]), conditions, val_fraction)
+    names = _scene_names(version, num_scenes, val)
     for index in range(num_scenes):
         rng = np.random.default_rng([seed, 1000 + index])
         count = int(rng.integers(objects_per_scene[0], objects_per_scene[1] + 1))
@@ -580,10 +626,12 @@ def _write(
             *conditions[index],
             class_frequencies=class_frequencies,
         )
-        writer.add_scene(scene, caption_rng, missing)
-        names.append(scene.name)
+        writer.add_scene(dataclasses.replace(scene, name=names[index]), caption_rng, missing)
     writer.write_tables(version)
-    splits = _split(np.random.default_rng([seed, 3]), names, conditions, val_fraction)
+    splits = {
+        "train": [n for i, n in enumerate(names) if i not in val],
+        "val": [n for i, n in enumerate(names) if i in val],
+    }
     write_json_atomic(folder / captions_file, writer.captions, indent=1)
     write_json_atomic(folder / splits_file, splits, indent=2)
     return {
