@@ -90,8 +90,19 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: move(v) for k, v in batch.items()}
 
 
-def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, extent: float = 51.2) -> list[Path]:
-    """One BEV PNG per kept sample: GT (solid) and predicted (dashed) boxes, predicted captions."""
+def draw_samples(
+    samples: list[dict[str, Any]],
+    directory: str | os.PathLike,
+    extent: float = 51.2,
+    top_k: int | None = 10,
+    score_threshold: float | None = None,
+    radius: float | None = None,
+) -> list[Path]:
+    """One BEV PNG per kept sample: GT (solid) and the top-k predictions (dashed), tagged captions.
+
+    The legend states ``top_k`` and ``score_threshold`` (no hidden threshold); ``radius``
+    crops to a disc around the ego car (see :func:`mta_plugin.data.draw_bev`).
+    """
     from mta_plugin.data import draw_bev
 
     directory = Path(directory)
@@ -99,13 +110,12 @@ def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, ex
     paths = []
     for i, s in enumerate(samples):
         pred, target = s["pred"], s["target"]
-        keep = pred["scores"] >= 0.3 if len(pred["scores"]) else pred["scores"].bool()
         path = directory / f"bev_{i:02d}.png"
         draw_bev(
-            target["boxes"], target["labels"], pred["boxes"][keep], pred["labels"][keep],
-            pred_captions=[c for c, k in zip(pred["captions"], keep.tolist()) if k] or None,
-            captions=list(target["captions"]) or None,
-            path=path, extent=extent, title=f"sample {s['sample_token'][:8]}: GT solid, predicted dashed",
+            target["boxes"], target["labels"], pred["boxes"], pred["labels"],
+            captions=list(target["captions"]) or None, pred_captions=list(pred["captions"]) or None,
+            pred_scores=pred["scores"], top_k=top_k, score_threshold=score_threshold, radius=radius,
+            path=path, extent=extent, title=f"sample {s['sample_token'][:8]}",
         )
         paths.append(path)
     return paths

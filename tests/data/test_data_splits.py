@@ -67,6 +67,8 @@ def test_official_splits_from_devkit(fake_devkit, tmp_path: Path) -> None:
 
 
 def test_official_splits_without_devkit(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "nuscenes", None)  # makes `import nuscenes...` fail
+    # None makes `import` fail, also when an earlier test has imported the real devkit
+    for name in ("nuscenes", "nuscenes.utils", "nuscenes.utils.splits"):
+        monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(ModuleNotFoundError, match="pip install nuscenes-devkit"):
         official_splits("v1.0-trainval")
