@@ -211,3 +211,28 @@ def test_submission_refuses_bad_input_naming_it() -> None:
         sub.write(Path("/nonexistent/never-written.json"))
     with pytest.raises(DataFormatError, match="`meta`"):
         NuScenesSubmission({}, meta={"use_camera": "yes"})
+
+
+def test_on_the_same_float64_boxes_devkit_and_package_agree_to_round_off(eval_dataset, nusc, tmp_path) -> None:
+    """The ego -> global move is exact: fed the tables' float64 boxes, the two agree to 1e-12."""
+    from mta_plugin.metrics.functional import nuscenes_detection
+
+    dm = NuScenesCaptionDataModule(eval_dataset.root, image_size=(64, 36))
+    records = dm.dataset("val").samples
+    detector = _NoisyDetector(1)
+    preds, targets = [], []
+    for record in records:
+        pred = detector._predict(record.boxes, record.labels)
+        preds.append({**pred, "boxes": pred["boxes"].double()})
+        targets.append({"boxes": record.boxes, "labels": record.labels, "attributes": record.attributes,
+                        "num_pts": record.num_lidar_pts + record.num_radar_pts})
+    submission = NuScenesSubmission.from_records(records)
+    for record, pred in zip(records, preds, strict=True):
+        submission.add(record.token, pred)
+    path = submission.write(tmp_path / SUBMISSION_FILE)
+    metrics, _ = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(path), "val",
+                               str(tmp_path / "devkit"), verbose=False).evaluate()
+    ours = nuscenes_detection(preds, targets)
+    assert ours["mAP"] == pytest.approx(metrics.mean_ap, abs=1e-12)
+    assert ours["NDS"] == pytest.approx(metrics.nd_score, abs=1e-12)
+    assert ours["mATE"] == pytest.approx(metrics.tp_errors["trans_err"], abs=1e-12)
