@@ -9,10 +9,12 @@ follow exactly that convention; their drivable surface is a band :data:`ROAD_HAL
 wide on each side of every scene's ego trajectory, so ``MapMask.is_on_mask`` is true at
 every ego pose.
 
-A 0.1 m mask of a 1.5 km synthetic town is 15,000 pixels square. The masks are therefore
-written as 2-bit grayscale PNGs (Pillow expands the value 3 to 255 when it opens them, as the
-devkit needs) row by row, so no full-size image is ever held in memory; empty rows cost one
-shared buffer.
+A 0.1 m mask of a 1.5 km synthetic town is 15,000 pixels square, almost all empty. The masks
+are therefore written as 2-bit grayscale PNGs (Pillow expands the value 3 to 255 when it opens
+them, as the devkit needs) row by row, so no full-size image is ever held in memory, and runs
+of empty rows are spliced into the zlib stream as one pre-compressed block of
+:data:`_EMPTY_BLOCK_ROWS` rows (deflate blocks after a full flush are independent), so writing a
+mask costs time in proportion to its drivable rows, not to its area.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ ROAD_HALF_WIDTH = 10.0
 """Metres of drivable surface on each side of an ego trajectory."""
 _MARGIN = 50.0
 """Metres of mask beyond the farthest ego position."""
+_EMPTY_BLOCK_ROWS = 256
+"""Empty scanlines per pre-compressed deflate block."""
+_ADLER_MOD = 65521
 
 Trajectory = Sequence[tuple[float, float]]
 
@@ -75,20 +80,19 @@ def _pack_2bit(row: np.ndarray) -> bytes:
     return b"\x00" + packed.tobytes()
 
 
-def _scanlines(width: int, height: int, patches: list[tuple[int, int, np.ndarray]]) -> Iterator[bytes]:
-    """The image's filtered scanlines, runs of empty rows as one block."""
+def _scanlines(width: int, height: int, patches: list[tuple[int, int, np.ndarray]]) -> Iterator[bytes | int]:
+    """The image's filtered scanlines top to bottom; a run of empty rows as its length (an int)."""
     by_row: dict[int, list[tuple[int, np.ndarray]]] = {}
     for row0, col0, patch in patches:
         for i, line in enumerate(patch):
             by_row.setdefault(row0 + i, []).append((col0, line))
-    empty = b"\x00" * (1 + -(-width // 4))
     run = 0
     for r in range(height):
         if r not in by_row:
             run += 1
             continue
         if run:
-            yield empty * run
+            yield run
             run = 0
         row = np.zeros(width, dtype=bool)
         for col0, line in by_row[r]:
@@ -96,7 +100,59 @@ def _scanlines(width: int, height: int, patches: list[tuple[int, int, np.ndarray
             row[col0:stop] |= line[: stop - col0]
         yield _pack_2bit(row)
     if run:
-        yield empty * run
+        yield run
+
+
+class _ZlibRows:
+    """A zlib stream of scanlines in which runs of empty (all-zero) rows are spliced in compressed.
+
+    Args:
+        row_bytes: Bytes per filtered scanline (filter byte included).
+    """
+
+    def __init__(self, row_bytes: int) -> None:
+        self.row_bytes = row_bytes
+        self.parts = [b"\x78\x01"]  # zlib header: deflate, 32 KiB window, fastest
+        self.adler = 1
+        self.compressor = zlib.compressobj(1, zlib.DEFLATED, -15)
+        self._empty_block: bytes | None = None
+
+    def rows(self, data: bytes) -> None:
+        """Append scanlines given as bytes."""
+        self.parts.append(self.compressor.compress(data))
+        self.adler = zlib.adler32(data, self.adler)
+
+    def empty_rows(self, count: int) -> None:
+        """Append ``count`` all-zero scanlines."""
+        blocks, rest = divmod(count, _EMPTY_BLOCK_ROWS)
+        if blocks:
+            # A full flush ends the stream so far on a byte boundary and resets the history, so
+            # independent deflate blocks may follow.
+            self.parts.append(self.compressor.flush(zlib.Z_FULL_FLUSH))
+            self.parts.append(self.empty_block() * blocks)
+            self.adler = _adler32_of_zeros(self.adler, blocks * _EMPTY_BLOCK_ROWS * self.row_bytes)
+        if rest:
+            self.rows(bytes(rest * self.row_bytes))
+
+    def empty_block(self) -> bytes:
+        """Raw deflate blocks of :data:`_EMPTY_BLOCK_ROWS` zero rows, ending byte-aligned."""
+        if self._empty_block is None:
+            compressor = zlib.compressobj(1, zlib.DEFLATED, -15)
+            zeros = bytes(_EMPTY_BLOCK_ROWS * self.row_bytes)
+            self._empty_block = compressor.compress(zeros) + compressor.flush(zlib.Z_FULL_FLUSH)
+        return self._empty_block
+
+    def finish(self) -> bytes:
+        """The whole zlib stream (final block and Adler-32 trailer)."""
+        self.parts.append(self.compressor.flush())
+        self.parts.append(struct.pack(">I", self.adler))
+        return b"".join(self.parts)
+
+
+def _adler32_of_zeros(adler: int, count: int) -> int:
+    """``zlib.adler32(bytes(count), adler)`` in O(1): zeros leave ``a`` and add ``count * a`` to ``b``."""
+    a, b = adler & 0xFFFF, adler >> 16
+    return (((b + count * a) % _ADLER_MOD) << 16) | a
 
 
 def _chunk(handle: BinaryIO, kind: bytes, data: bytes) -> None:
@@ -127,10 +183,13 @@ def write_semantic_prior(handle: BinaryIO, trajectories: Sequence[Trajectory]) -
     height = math.ceil((max((y for _, y in points), default=0.0) + _MARGIN) / MAP_RESOLUTION)
     handle.write(b"\x89PNG\r\n\x1a\n")
     _chunk(handle, b"IHDR", struct.pack(">IIBBBBB", width, height, 2, 0, 0, 0, 0))
-    compressor = zlib.compressobj(1)
-    parts = [compressor.compress(line) for line in _scanlines(width, height, _road_patches(trajectories, height))]
-    parts.append(compressor.flush())
-    _chunk(handle, b"IDAT", b"".join(parts))
+    stream = _ZlibRows(1 + -(-width // 4))
+    for line in _scanlines(width, height, _road_patches(trajectories, height)):
+        if isinstance(line, int):
+            stream.empty_rows(line)
+        else:
+            stream.rows(line)
+    _chunk(handle, b"IDAT", stream.finish())
     _chunk(handle, b"IEND", b"")
     return width, height
 
