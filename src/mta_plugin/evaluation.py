@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,11 +32,14 @@ def evaluate_module(
     keep_samples: int = 4,
     progress: bool = True,
     plot_dir: str | os.PathLike | None = None,
+    on_prediction: Callable[[str, Mapping[str, Any]], None] | None = None,
 ) -> EvaluationResult:
     """Run ``module.predict_batch`` over ``loader`` and compute ``module.build_metrics()``.
 
     ``module`` is a :class:`~mta_plugin.reference.lit.ReferenceLitModule` or anything with
-    ``predict_batch(batch)``, ``build_metrics()`` and ``device``.
+    ``predict_batch(batch)``, ``build_metrics()`` and ``device``. ``on_prediction(sample_token,
+    pred)`` sees every sample's CPU predictions, the ones the metrics see (e.g.
+    :meth:`mta_plugin.data.submission.NuScenesSubmission.add`).
     """
     from mta_plugin.reference.lit import batch_targets
 
@@ -61,6 +64,8 @@ def evaluate_module(
                 for metric in metrics.values():
                     metric.update(preds, targets)
                 for pred, target, token in zip(preds, targets, batch["sample_tokens"]):
+                    if on_prediction is not None:
+                        on_prediction(token, pred)
                     if len(samples) < keep_samples:
                         samples.append({"pred": pred, "target": target, "sample_token": token})
     finally:
@@ -85,8 +90,19 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: move(v) for k, v in batch.items()}
 
 
-def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, extent: float = 51.2) -> list[Path]:
-    """One BEV PNG per kept sample: GT (solid) and predicted (dashed) boxes, predicted captions."""
+def draw_samples(
+    samples: list[dict[str, Any]],
+    directory: str | os.PathLike,
+    extent: float = 51.2,
+    top_k: int | None = 10,
+    score_threshold: float | None = None,
+    radius: float | None = None,
+) -> list[Path]:
+    """One BEV PNG per kept sample: GT (solid) and the top-k predictions (dashed), tagged captions.
+
+    The legend states ``top_k`` and ``score_threshold`` (no hidden threshold); ``radius``
+    crops to a disc around the ego car (see :func:`mta_plugin.data.draw_bev`).
+    """
     from mta_plugin.data import draw_bev
 
     directory = Path(directory)
@@ -94,13 +110,12 @@ def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, ex
     paths = []
     for i, s in enumerate(samples):
         pred, target = s["pred"], s["target"]
-        keep = pred["scores"] >= 0.3 if len(pred["scores"]) else pred["scores"].bool()
         path = directory / f"bev_{i:02d}.png"
         draw_bev(
-            target["boxes"], target["labels"], pred["boxes"][keep], pred["labels"][keep],
-            pred_captions=[c for c, k in zip(pred["captions"], keep.tolist()) if k] or None,
-            captions=list(target["captions"]) or None,
-            path=path, extent=extent, title=f"sample {s['sample_token'][:8]}: GT solid, predicted dashed",
+            target["boxes"], target["labels"], pred["boxes"], pred["labels"],
+            captions=list(target["captions"]) or None, pred_captions=list(pred["captions"]) or None,
+            pred_scores=pred["scores"], top_k=top_k, score_threshold=score_threshold, radius=radius,
+            path=path, extent=extent, title=f"sample {s['sample_token'][:8]}",
         )
         paths.append(path)
     return paths

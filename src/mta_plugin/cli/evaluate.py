@@ -24,6 +24,7 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
     from mta_plugin.cli._common import build_datamodule, log, output_dir
     from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
     from mta_plugin.cli._stored import data_config, data_root_note
+    from mta_plugin.data.submission import SUBMISSION_FILE, NuScenesSubmission
     from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
 
     out = output_dir(cfg)
@@ -36,10 +37,13 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
     log.info("Data of %s: %s", cfg.checkpoint, data_root_note(data))
     dm = build_datamodule(data, "validate" if cfg.split == "val" else "test")
     loader = dm.val_dataloader() if cfg.split == "val" else dm.test_dataloader()
-    result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots")
+    submission = NuScenesSubmission.from_records(loader.dataset.samples)
+    result = evaluate_module(module, loader, keep_samples=cfg.bev_samples, plot_dir=out / "plots",
+                             on_prediction=submission.add)
     pictures = draw_samples(result.samples, out / "bev", extent=float(dm.point_cloud_range[3]))
     payload_out = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
-                   "data": data, "pictures": [str(p) for p in pictures] + result.plots}
+                   "data": data, "pictures": [str(p) for p in pictures] + result.plots,
+                   "nuscenes_results": str(submission.write(out / SUBMISSION_FILE))}
     write_json_atomic(out / "results.json", payload_out)
     main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5")
     log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,
