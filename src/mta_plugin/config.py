@@ -15,6 +15,9 @@ from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.losses import check_objective
 from mta_plugin.taps import TapSpec
 
+# TOD3Cap's caption for an object without one (its loader's fallback; the released JSON has such records)
+TOD3CAP_FALLBACK_CAPTIONS = ("The object is ignored",)
+
 
 @dataclass
 class BLAConfig:
@@ -103,6 +106,9 @@ class MTAConfig:
     lr: float | None = None
     weight_decay: float | None = None
     log_prefix: str = "train/mta"
+    # captions that are no description (TOD3Cap's fallback for objects without one): rows whose GT caption is one
+    # of these are left out of BLA and DCA, counted and logged; compared after strip, casefold and a final "."
+    exclude_captions: list[str] = field(default_factory=lambda: list(TOD3CAP_FALLBACK_CAPTIONS))
     attribute: str = "mta"
 
     @classmethod
@@ -128,6 +134,12 @@ class MTAConfig:
         return cfg
 
     def validate(self) -> None:
+        if not isinstance(self.exclude_captions, list | tuple) or not all(
+            isinstance(c, str) for c in self.exclude_captions
+        ):
+            raise MTAConfigError(
+                f"Expected `mta.exclude_captions` to be a list of strings, got {self.exclude_captions!r}"
+            )
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         check_objective(self.bla.objective, "mta.bla.objective")

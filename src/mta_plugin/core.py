@@ -72,6 +72,7 @@ class AlignmentOutput:
     metrics: dict[str, torch.Tensor] = field(default_factory=dict)
     dca_empty_rows: int = 0
     dca_skipped: bool = False
+    excluded_captions: int = 0
 
 
 def _is_compiled(model: nn.Module) -> bool:
@@ -111,7 +112,7 @@ class MTA:
         self.stats = {"steps": 0, "skipped_nonfinite": 0, "empty_steps": 0}
         # What the step inputs made MTA leave out (issue 9): captioned rows with an empty caption_mask, and steps
         # whose rows were all empty (DCA skipped). Kept apart from `stats`, whose keys checkpoints already hold.
-        self.input_stats = {"dca_empty_rows": 0, "dca_skipped_steps": 0}
+        self.input_stats = {"dca_empty_rows": 0, "dca_skipped_steps": 0, "excluded_captions": 0}
         self._warned_no_grad: set[str] = set()
         self._warned_empty_captions = False
         self._text_arg: Any = None
@@ -381,6 +382,7 @@ class MTA:
         parts: dict[str, torch.Tensor] = {}
         rows = self._rows(captions, text_embeddings, query_index, caption_mask)
         keep = self._keep_mask(valid, rows)
+        keep, excluded = self._exclude_captions(keep, captions)
         if cfg.bla.enabled:
             tokens = self._tapped("bla")
             _expect_rows(tokens, rows, "bla", self.taps["bla"].spec)
@@ -408,8 +410,18 @@ class MTA:
             self.stats["empty_steps"] += 1
         total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
         result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics, empty_rows,
-                                 dca_skipped)
+                                 dca_skipped, excluded)
         return self._check_finite(result)
+
+    def _exclude_captions(self, keep: torch.Tensor, captions: Sequence[str] | None) -> tuple[torch.Tensor, int]:
+        """Leave out the rows whose caption is one of ``mta.exclude_captions`` (not a description); count them."""
+        if not self.config.exclude_captions or captions is None:
+            return keep, 0
+        excluded = {_caption_key(c) for c in self.config.exclude_captions}
+        flags = torch.tensor([_caption_key(c) in excluded for c in captions], dtype=torch.bool, device=keep.device)
+        count = int((keep & flags).sum())
+        self.input_stats["excluded_captions"] += count
+        return keep & ~flags, count
 
     def _dca_rows(self, keep: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, int, bool]:
         """Leave rows whose caption mask is empty out of DCA (their feature would be a zero vector); count them.
@@ -531,7 +543,8 @@ class MTA:
             )
         self.stats["skipped_nonfinite"] += 1
         zero = sum(p.sum() for p in self.heads.parameters()) * 0.0
-        return AlignmentOutput(zero, None, None, result.num_objects, True, {})
+        excluded = result.excluded_captions
+        return AlignmentOutput(zero, None, None, result.num_objects, True, {}, excluded_captions=excluded)
 
     def state_dict(self) -> dict[str, int]:
         """The controller's counters: ``stats`` (steps, empty, non-finite) and ``input_stats`` (empty caption rows)."""
@@ -649,6 +662,11 @@ def _same_encoder(a: Any, b: Any) -> bool:
         return True
     ident_a, ident_b = getattr(a, "identity", None), getattr(b, "identity", None)
     return ident_a is not None and ident_a == ident_b and getattr(a, "dim", None) == getattr(b, "dim", None)
+
+
+def _caption_key(caption: str) -> str:
+    """How ``mta.exclude_captions`` compares captions: stripped, casefolded, without a final period."""
+    return caption.strip().casefold().removesuffix(".").rstrip()
 
 
 def _item(x: torch.Tensor | None) -> str:

@@ -349,3 +349,30 @@ def test_plain_loop_recipe_builds_the_optimizer_after_attach_and_trains_the_head
         warnings.simplefilter("error", MTAWarning)
         runpy.run_path(str(recipe), run_name="__main__")
     assert "heads trained: 416 parameters" in capsys.readouterr().out
+
+
+def test_fallback_captions_are_left_out_of_bla_and_dca_and_counted():
+    """TOD3Cap's "The object is ignored" is no caption: by default its rows are excluded like `valid=False` rows."""
+    from mta_plugin.config import MTAConfig
+
+    assert MTAConfig().exclude_captions == ["The object is ignored"]
+    captions = ["a red car parked", "The object is ignored", "a bus turning left", " the object is ignored. "]
+    losses = {}
+    for how in ("default", "valid"):
+        torch.manual_seed(0)
+        model = DictStack()
+        mta = MTA.attach(model, mta_config(DictStack), text_encoder=HashingTextEncoder(dim=12))
+        x, qi, tokens, mask, _ = make_step_inputs(m=4)
+        valid = None if how == "default" else torch.tensor([True, False, True, False])
+        if how == "valid":
+            mta.config.exclude_captions = []
+        with mta.step():
+            model.forward_train(x, qi, tokens)
+            out = mta.compute(captions=captions, query_index=qi, caption_mask=mask, valid=valid)
+        losses[how] = (out.bla.item(), out.dca.item(), out.num_objects, out.excluded_captions)
+        if how == "default":
+            assert mta.input_stats["excluded_captions"] == 2
+    assert losses["default"][:3] == pytest.approx(losses["valid"][:3], rel=1e-6)
+    assert losses["default"][3] == 2 and losses["valid"][3] == 0
+    with pytest.raises(MTAConfigError, match="exclude_captions"):
+        MTAConfig.from_dict({**mta_config(DictStack), "exclude_captions": "The object is ignored"})

@@ -25,7 +25,12 @@ def _compose(experiment: str, *overrides: str, hydra_cfg: bool = False):
 
 
 def _plain(experiment: str, *overrides: str) -> dict:
-    return OmegaConf.to_container(_compose(experiment, *overrides), resolve=True)
+    """The resolved config, without `callbacks.mta.config` (an interpolation of `mta`, compared there)."""
+    cfg = OmegaConf.to_container(_compose(experiment, *overrides), resolve=True)
+    mta_callback = cfg.get("callbacks", {}).get("mta", {})
+    assert mta_callback.get("config") == cfg["mta"]
+    mta_callback.pop("config", None)
+    return cfg
 
 
 def _flat(tree, prefix: str = "") -> dict:

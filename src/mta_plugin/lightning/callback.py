@@ -18,7 +18,8 @@ from mta_plugin.core import MTA, get_mta
 from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 
-_INPUT_COUNTERS = ("dca_empty_rows", "dca_skipped_steps")  # MTA.input_stats, saved apart from `stats`
+# MTA.input_stats, saved apart from `stats`
+_INPUT_COUNTERS = ("dca_empty_rows", "dca_skipped_steps", "excluded_captions")
 
 
 class MTACallback(pl.Callback):

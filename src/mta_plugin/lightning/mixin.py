@@ -64,6 +64,8 @@ class MTAMixin:
             values[key] = value
         values["num_objects"] = float(out.num_objects)
         values["skipped_nonfinite"] = float(mta.stats["skipped_nonfinite"])
+        if mta.config.exclude_captions:
+            values["excluded_captions"] = float(out.excluded_captions)
         if mta.config.dca.enabled:
             values["dca_empty_rows"] = float(out.dca_empty_rows)
             values["dca_skipped_steps"] = float(mta.input_stats["dca_skipped_steps"])

@@ -25,7 +25,7 @@ mta:
   # the CLIP loss sees at most 7 negatives; gathered, 8 x world_size - 1. Measured on synthetic pairs
   # (benchmarks/bench_dca_negatives.py, README "Experiments"): held-out retrieval improves with the negatives.
   dca: {weight: 0.01, gather_distributed: true}
-  # TODO(lead): exclude_captions: ["The object is ignored"] once mta.exclude_captions is on main
-  #   (it then comes from conf/mta/default.yaml; TOD3Cap's fallback caption is not a caption).
+  # TOD3Cap's fallback caption ("The object is ignored") is left out of BLA and DCA by conf/mta/default.yaml's
+  # exclude_captions (counted, logged as train/mta/excluded_captions).
 trainer:
   max_epochs: 10

@@ -7,6 +7,9 @@ on_nonfinite: raise       # raise | skip (skipped steps are counted and logged)
 lr: null                  # own learning rate for the heads (null: the model's)
 weight_decay: null
 log_prefix: train/mta
+# GT captions that describe nothing (TOD3Cap's fallback for objects without a caption): such objects are left
+# out of BLA and DCA, counted and logged as train/mta/excluded_captions; [] aligns every object
+exclude_captions: ["The object is ignored"]
 text_cache_dir: ${oc.env:MTA_TEXT_CACHE,.cache/mta_text}
 text_encoder:
   kind: minilm            # the embedded all-MiniLM-L6-v2 (offline); hf_clip | precomputed also available
