@@ -46,7 +46,7 @@ def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
             if chunk.stop > chunk.start:  # rank 1 of "all-on-rank-0" never calls update
                 det.update(det_p[chunk], det_t[chunk])
                 cap.update(cap_p[chunk], cap_t[chunk])
-            result = {"det": det.compute(), "cap": cap.compute()}
+            result = {name: {k: float(v) for k, v in m.compute().items()} for name, m in (("det", det), ("cap", cap))}
             with open(os.path.join(out_dir, f"{split}-rank{rank}.json"), "w") as handle:
                 json.dump(result, handle)
     finally:

@@ -8,7 +8,7 @@ states are given their real dtype and trailing shape first.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import torch
@@ -31,6 +31,15 @@ class TypedListStateMetric(Metric):
             if isinstance(value, list) and not value:
                 setattr(self, name, [torch.zeros((0, *tail), dtype=dtype, device=self.device)])
         super()._sync_dist(dist_sync_fn, process_group)
+
+    def _as_tensors(self, values: Mapping[str, float]) -> dict[str, torch.Tensor]:
+        """Plain numbers as 0-d float64 tensors on the metric's device (torchmetrics' convention).
+
+        ``compute()`` returning tensors is what lets ``MetricCollection`` and
+        ``LightningModule.log_dict`` take the result as is (issue 10); float64 keeps the
+        values equal to the references to 1e-9. ``float(v)`` gives the plain number back.
+        """
+        return {k: torch.tensor(float(v), dtype=torch.float64, device=self.device) for k, v in values.items()}
 
     def _state_tensor(self, name: str) -> torch.Tensor:
         """A list state (before sync) or a concatenated one (after sync) as one CPU tensor."""

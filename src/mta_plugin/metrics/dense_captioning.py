@@ -44,8 +44,8 @@ class DenseCaptioning(TypedListStateMetric):
         >>> metric = DenseCaptioning(scorers=("bleu", "rouge"))
         >>> metric.update([{"boxes": box, "captions": ["a red car"]}],
         ...               [{"boxes": box, "captions": [["a red car", "a car"]]}])
-        >>> round(metric.compute()["ROUGE-L@0.5"], 4)
-        1.0
+        >>> metric.compute()["ROUGE-L@0.5"]
+        tensor(1., dtype=torch.float64)
     """
 
     is_differentiable = False
@@ -95,12 +95,19 @@ class DenseCaptioning(TypedListStateMetric):
             pos += count
         return CaptionItems(iou, candidates, references)
 
-    def compute(self) -> dict[str, float]:
-        """m@IoU=k for every threshold and scorer, e.g. ``{"CIDEr@0.5": ..., "BLEU-4@0.25": ...}``."""
-        meteor = shared_meteor_scorer() if self.use_meteor else None
-        return score_dense_captions(self.items(), self.iou_thresholds, self.scorers, self.mode, meteor)
+    def compute(self) -> dict[str, torch.Tensor]:
+        """m@IoU=k for every threshold and scorer, e.g. ``{"CIDEr@0.5": ..., "BLEU-4@0.25": ...}``.
 
-    def plot(self, val: Mapping[str, float] | None = None, ax: Any = None) -> tuple[Any, Any]:
+        Returns:
+            0-d float64 tensors (torchmetrics' convention, so ``MetricCollection`` and
+            ``LightningModule.log_dict`` take them); the functional
+            :func:`~mta_plugin.metrics.functional.dense_captioning` returns the same as floats.
+        """
+        meteor = shared_meteor_scorer() if self.use_meteor else None
+        values = score_dense_captions(self.items(), self.iou_thresholds, self.scorers, self.mode, meteor)
+        return self._as_tensors(values)
+
+    def plot(self, val: Mapping[str, float | torch.Tensor] | None = None, ax: Any = None) -> tuple[Any, Any]:
         """Bar chart of the computed values (torchmetrics' ``plot`` convention).
 
         Args:

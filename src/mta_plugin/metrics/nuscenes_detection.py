@@ -43,8 +43,8 @@ class NuScenesDetection(TypedListStateMetric):
         >>> metric = NuScenesDetection()
         >>> metric.update([{"boxes": box, "scores": torch.tensor([0.9]), "labels": torch.tensor([0])}],
         ...               [{"boxes": box, "labels": torch.tensor([0])}])
-        >>> round(metric.compute()["AP/car"], 3)
-        1.0
+        >>> metric.compute()["AP/car"].round(decimals=3)
+        tensor(1., dtype=torch.float64)
     """
 
     is_differentiable = False
@@ -105,13 +105,19 @@ class NuScenesDetection(TypedListStateMetric):
         return DetectionBoxes(boxes, scores, self._state_tensor(f"{prefix}_labels").numpy(),
                               self._state_tensor(f"{prefix}_attributes").numpy(), sample)
 
-    def compute(self) -> dict[str, float]:
-        """The flat metric dict (see the class docstring); the curves go to :attr:`evaluation`."""
+    def compute(self) -> dict[str, torch.Tensor]:
+        """The flat metric dict (see the class docstring); the curves go to :attr:`evaluation`.
+
+        Returns:
+            0-d float64 tensors (torchmetrics' convention; NaN where the devkit gives NaN).
+            The functional :func:`~mta_plugin.metrics.functional.nuscenes_detection` and
+            :attr:`evaluation` ``.metrics`` hold the same values as floats.
+        """
         self.evaluation = evaluate_detection(
             self._boxes("pred"), self._boxes("gt"), self.config, self.class_frequencies,
             self._state_tensor("sample_weather").numpy(), self._state_tensor("sample_time_of_day").numpy(),
         )
-        return dict(self.evaluation.metrics)
+        return self._as_tensors(self.evaluation.metrics)
 
     def _evaluation(self) -> DetectionEvaluation:
         if self.evaluation is None:
@@ -119,7 +125,7 @@ class NuScenesDetection(TypedListStateMetric):
         assert self.evaluation is not None
         return self.evaluation
 
-    def plot(self, val: Mapping[str, float] | None = None, ax: Any = None) -> tuple[Any, Any]:
+    def plot(self, val: Mapping[str, float | torch.Tensor] | None = None, ax: Any = None) -> tuple[Any, Any]:
         """Per-class AP and TP errors as grouped bars (torchmetrics' ``plot`` convention).
 
         Args:

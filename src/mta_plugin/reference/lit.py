@@ -173,7 +173,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             return
         values: dict[str, float] = {}
         for metric in self._val_metrics.values():
-            values.update(metric.compute())
+            values.update({k: float(v) for k, v in metric.compute().items()})  # 0-d tensors
         keep = {k: v for k, v in values.items() if isinstance(v, float | int) and math.isfinite(float(v))}
         main = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5", "CIDEr@0.25")
         shown = {f"val/{k}": float(v) for k, v in keep.items() if k in main}
