@@ -137,7 +137,8 @@ def _paired_iou(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) ->
         shapes.append((len(p), len(g)))
         if len(p) and len(g):
             r = torch.hypot(p[:, 3], p[:, 4])[:, None] / 2 + torch.hypot(g[:, 3], g[:, 4])[None, :] / 2
-            near = (torch.cdist(p[:, :2], g[:, :2]) <= r + 1e-6).nonzero()
+            gap = torch.cdist(p[:, :2], g[:, :2], compute_mode="donot_use_mm_for_euclid_dist")
+            near = (gap <= r + 1e-6).nonzero()
             rows.append(near[:, 0] + p_off)
             cols.append(near[:, 1] + g_off)
             owner.append(torch.full((len(near),), s))

@@ -2,10 +2,17 @@
 
 Boxes are decoded ``(x, y, z, w, l, h, yaw, ...)`` with ``(x, y, z)`` the centre, ``l``
 along the heading and ``w`` across it (see :mod:`mta_plugin.boxes`). The rotated IoU is
-``area(BEV_a ∩ BEV_b) * overlap_z / (vol_a + vol_b - that)``; the BEV intersection of two
-rectangles is the convex polygon spanned by the corners of each inside the other and
-the crossings of their edges, ordered by angle around its centroid and measured with
-the shoelace formula, all batched in torch (float64 inside).
+``area(BEV_a ∩ BEV_b) * overlap_z / (vol_a + vol_b - that)``.
+
+Each pair is computed in the frame of its first box (issue 11): the centre offset
+``centre_b - centre_a`` is taken first (exact for nearby boxes, whatever their distance
+from the origin), box ``b`` is rotated into ``a``'s axes, and its four corners are clipped
+(Sutherland-Hodgman) against the axis-aligned rectangle ``a``. Clipping against an
+axis-aligned edge puts the new vertex exactly on it, and no point-in-polygon tolerance
+is involved, so the result does not depend on where the boxes are or how big they are:
+it agrees with exact rational arithmetic on the same float64 inputs to within
+``max(1e-12, 1e-9 * IoU)`` (tested on random, near-touching and yaw-near-±π pairs) and
+always lies in [0, 1]. All of it is batched in torch, float64 inside.
 """
 
 from __future__ import annotations
@@ -13,8 +20,6 @@ from __future__ import annotations
 import torch
 
 from mta_plugin.errors import ShapeError
-
-_EPS = 1e-9
 
 
 def _check_boxes(name: str, boxes: torch.Tensor) -> None:
@@ -43,52 +48,76 @@ def bev_corners(boxes: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
-def _cross(o: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+def _corners_in_frame_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """CCW corners ``[K, 4, 2]`` of boxes ``b`` in the frame of boxes ``a`` (centre, heading)."""
+    cos_a, sin_a = torch.cos(a[:, 6]), torch.sin(a[:, 6])
+    cos_b, sin_b = torch.cos(b[:, 6]), torch.sin(b[:, 6])
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]  # exact for boxes near each other (Sterbenz)
+    cx, cy = cos_a * dx + sin_a * dy, cos_a * dy - sin_a * dx
+    cos_r, sin_r = cos_a * cos_b + sin_a * sin_b, cos_a * sin_b - sin_a * cos_b  # R_a^T R_b
+    half_l, half_w = b[:, 4] / 2, b[:, 3] / 2
+    u = torch.stack([half_l, half_l, -half_l, -half_l], dim=1)
+    v = torch.stack([-half_w, half_w, half_w, -half_w], dim=1)
+    x = cx[:, None] + u * cos_r[:, None] - v * sin_r[:, None]
+    y = cy[:, None] + u * sin_r[:, None] + v * cos_r[:, None]
+    return torch.stack([x, y], dim=-1)
 
 
-def _inside(points: torch.Tensor, poly: torch.Tensor, tol: torch.Tensor) -> torch.Tensor:
-    """Which of ``points [K, P, 2]`` lie in the CCW quadrilaterals ``poly [K, 4, 2]``."""
-    start = poly[:, None, :, :]
-    end = poly.roll(-1, dims=1)[:, None, :, :]
-    side = _cross(start, end, points[:, :, None, :])
-    return (side >= -tol[:, None, None]).all(dim=-1)
+def _clip_half_plane(poly: torch.Tensor, valid: torch.Tensor, axis: int, sign: float,
+                     limit: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One Sutherland-Hodgman step: keep the part of each polygon with ``sign * p[axis] <= limit``.
+
+    Args:
+        poly: ``[K, n, 2]`` convex polygons, valid vertices first and in order.
+        valid: ``[K, n]`` which vertices exist.
+        axis: 0 (x) or 1 (y).
+        sign: +1 or -1.
+        limit: ``[K]`` the half-plane offset (a half side of the clipping rectangle).
+
+    Returns:
+        ``(poly [K, n + 1, 2], valid [K, n + 1])``: a convex polygon loses at most as many
+        vertices as it gains, plus one.
+    """
+    k, n = valid.shape
+    count = valid.sum(dim=1, keepdim=True)
+    index = torch.arange(n, device=poly.device).expand(k, n)
+    nxt_index = torch.where(index + 1 < count, index + 1, torch.zeros_like(index))
+    nxt = poly.gather(1, nxt_index[..., None].expand(k, n, 2))
+    depth = limit[:, None] - sign * poly[..., axis]  # >= 0: inside
+    depth_nxt = limit[:, None] - sign * nxt[..., axis]
+    inside, inside_nxt = depth >= 0, depth_nxt >= 0
+    crossing = valid & (inside != inside_nxt)
+    t = depth / torch.where(crossing, depth - depth_nxt, torch.ones_like(depth))  # no cancellation: signs differ
+    point = poly + t[..., None] * (nxt - poly)
+    point[..., axis] = sign * limit[:, None]  # exactly on the clipping edge
+    candidates = torch.stack([poly, point], dim=2).reshape(k, 2 * n, 2)
+    keep = torch.stack([valid & inside, crossing], dim=2).reshape(k, 2 * n)
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, : n + 1]
+    return candidates.gather(1, order[..., None].expand(k, n + 1, 2)), keep.gather(1, order)
 
 
-def _edge_crossings(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Crossing points ``[K, 16, 2]`` of the 4x4 edge pairs and their validity."""
-    p, r = a[:, :, None, :], (a.roll(-1, dims=1) - a)[:, :, None, :]
-    q, s = b[:, None, :, :], (b.roll(-1, dims=1) - b)[:, None, :, :]
-    denom = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
-    qp = q - p
-    t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / torch.where(denom == 0, 1.0, denom)
-    u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / torch.where(denom == 0, 1.0, denom)
-    valid = (denom.abs() > _EPS) & (t >= -_EPS) & (t <= 1 + _EPS) & (u >= -_EPS) & (u <= 1 + _EPS)
-    points = p + t[..., None] * r
-    return points.reshape(len(a), 16, 2), valid.reshape(len(a), 16)
+def _polygon_area(poly: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Shoelace area of ``[K, n, 2]`` polygons, relative to their first vertex (small terms)."""
+    rel = torch.where(valid[..., None], poly - poly[:, :1, :], torch.zeros_like(poly))
+    nxt = rel.roll(-1, dims=1)  # invalid slots sit at the first vertex: they add nothing
+    return 0.5 * (rel[..., 0] * nxt[..., 1] - rel[..., 1] * nxt[..., 0]).sum(dim=1).abs()
 
 
-def bev_intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Intersection area of paired BEV rectangles given as CCW corners ``[K, 4, 2]``."""
+def bev_overlap_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """BEV intersection area of paired decoded boxes ``a[k]``, ``b[k]`` (float64, ``[K, >=7]``).
+
+    Box ``b`` is clipped in the frame of box ``a`` against its four sides, so every new
+    vertex lies exactly on a side of ``a`` (see the module docstring).
+    """
     if len(a) == 0:
         return a.new_zeros(0)
-    scale = torch.maximum(a.abs().amax(dim=(1, 2)), b.abs().amax(dim=(1, 2))).clamp_min(1.0)
-    tol = _EPS * scale * scale
-    crossings, crossing_ok = _edge_crossings(a, b)
-    points = torch.cat([a, b, crossings], dim=1)
-    valid = torch.cat([_inside(a, b, tol), _inside(b, a, tol), crossing_ok], dim=1)
-    count = valid.sum(dim=1, keepdim=True)
-    centre = (points * valid[..., None]).sum(dim=1) / count.clamp_min(1)
-    angle = torch.atan2(points[..., 1] - centre[:, None, 1], points[..., 0] - centre[:, None, 0])
-    angle = torch.where(valid, angle, torch.full_like(angle, 10.0))  # invalid points sort last
-    order = angle.argsort(dim=1)
-    points = points.gather(1, order[..., None].expand(-1, -1, 2))
-    valid = valid.gather(1, order)
-    # invalid slots repeat the first vertex, so the closing edge is counted once and the rest are 0
-    points = torch.where(valid[..., None], points, points[:, :1, :])
-    nxt = points.roll(-1, dims=1)
-    area = 0.5 * (points[..., 0] * nxt[..., 1] - points[..., 1] * nxt[..., 0]).sum(dim=1)
-    return torch.where(count.squeeze(1) >= 3, area.abs(), torch.zeros_like(area))
+    poly = _corners_in_frame_of(a, b)
+    valid = torch.ones(poly.shape[:2], dtype=torch.bool, device=poly.device)
+    half_l, half_w = a[:, 4] / 2, a[:, 3] / 2
+    for axis, sign, limit in ((0, 1.0, half_l), (0, -1.0, half_l), (1, 1.0, half_w), (1, -1.0, half_w)):
+        poly, valid = _clip_half_plane(poly, valid, axis, sign, limit)
+    area = _polygon_area(poly, valid)
+    return torch.where(valid.sum(dim=1) >= 3, area, torch.zeros_like(area))
 
 
 def box_iou_3d_pairwise(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Tensor:
@@ -110,12 +139,14 @@ def box_iou_3d_pairwise(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Ten
         raise ShapeError(f"Expected `boxes1` and `boxes2` to pair up, got {len(boxes1)} and {len(boxes2)} boxes")
     out_dtype = boxes1.dtype if boxes1.is_floating_point() else torch.float64
     a, b = boxes1[:, :7].to(torch.float64), boxes2[:, :7].to(torch.float64)
-    area = bev_intersection_area(bev_corners(a), bev_corners(b))
-    top = torch.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
-    bottom = torch.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2)
+    area = bev_overlap_area(a, b)
+    dz = b[:, 2] - a[:, 2]  # heights in a's frame too
+    top = torch.minimum(a[:, 5] / 2, dz + b[:, 5] / 2)
+    bottom = torch.maximum(-a[:, 5] / 2, dz - b[:, 5] / 2)
     inter = area * (top - bottom).clamp_min(0)
     union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
-    return torch.where(union > 0, inter / union.clamp_min(1e-300), torch.zeros_like(inter)).to(out_dtype)
+    iou = torch.where(union > 0, inter / union.clamp_min(1e-300), torch.zeros_like(inter))
+    return iou.clamp(0.0, 1.0).to(out_dtype)  # exact IoU lies in [0, 1]; rounding may not
 
 
 def box_iou_3d(boxes1: torch.Tensor, boxes2: torch.Tensor, chunk_size: int = 65536) -> torch.Tensor:
@@ -149,7 +180,7 @@ def box_iou_3d(boxes1: torch.Tensor, boxes2: torch.Tensor, chunk_size: int = 655
         return out.to(out_dtype)
     radius_a = torch.hypot(a[:, 3], a[:, 4]) / 2
     radius_b = torch.hypot(b[:, 3], b[:, 4]) / 2
-    centre_gap = torch.cdist(a[:, :2], b[:, :2])
+    centre_gap = torch.cdist(a[:, :2], b[:, :2], compute_mode="donot_use_mm_for_euclid_dist")
     near = centre_gap <= radius_a[:, None] + radius_b[None, :] + 1e-6
     rows, cols = near.nonzero(as_tuple=True)
     for start in range(0, len(rows), chunk_size):
