@@ -8,17 +8,27 @@ captioner writes (words, decimals, thousands separators, ordinals, contractions,
 hyphenated and slashed compounds, brackets, quotes, units and symbols); the test suite
 compares it with the jar on such captions.
 
-Known differences with the jar (none occurs in TOD3Cap-style captions):
+The abbreviation rules are the jar's (``approx.`` loses its period, ``no.`` keeps it only
+before a digit, single-letter initials keep it unless a sentence-initial word follows,
+``etc.`` / ``inc.`` / ``mt.`` and the lexer's other lists keep it, in the case forms the
+jar accepts), read off the jar and tested against it on a generated abbreviation-heavy
+corpus. Known differences with the jar (none occurs in TOD3Cap-style captions):
 
-* abbreviations: only letter-dot sequences (``e.g.``, ``u.s.``) and a short list of
-  titles (``mr.``, ``dr.``, ``st.``, ...) keep their period; the jar knows many more;
-* a period that ends an abbreviation at the very end of a caption stays attached
-  (the jar adds a separate ``.`` that is then dropped anyway);
+* the jar reads all captions as one text, so a caption that *ends* in a single letter or
+  ``no.``-like word and a period is tokenized according to the start of the next line of
+  its input file; :func:`ptb_tokenize` treats every caption as its own text (as the jar
+  does for its last line);
+* a number glued to a period and more text (``no.12.5``, ``car.5``) is split differently;
 * non-ASCII punctuation is split off as a single-character token and not normalised
   (the jar maps e.g. curly quotes to `````/``''`` and then drops them);
 * URLs, e-mail addresses, emoticons (``:]``), ``@name``, ``#12`` and SGML tags are split at
   punctuation, and a number's trailing period before other punctuation (``131.:``) is
   split off; the jar keeps these together.
+
+:func:`tokenize_all` tokenizes each distinct caption once, and each distinct whitespace
+chunk once (a PTB token never spans whitespace), which is what makes it several times
+faster than the jar; captions whose result depends on the text after a chunk take the
+full path.
 
 :func:`tod3cap_tokenize` is what TOD3Cap's released evaluation does instead: split on
 whitespace and drop the standalone tokens ``","`` and ``"."`` (no lower-casing).
@@ -40,29 +50,71 @@ does not remove: brackets stay in pycocoevalcap's tokens, and in :func:`ptb_toke
 """
 
 _BRACKETS = {"(": "-lrb-", ")": "-rrb-", "[": "-lsb-", "]": "-rsb-", "{": "-lcb-", "}": "-rcb-"}
-_ABBREVIATIONS = frozenset(
-    ["mr.", "mrs.", "ms.", "dr.", "st.", "jr.", "sr.", "prof.", "mt.", "ft.", "vs.", "etc.",
-     "inc.", "ltd.", "co.", "corp.", "no.", "ave.", "rd.", "blvd.", "approx."]
+
+# The jar's abbreviation rules (CoreNLP 3.4.1 PTBLexer), read off the jar itself word by
+# word and context by context (see tests/metrics/test_metrics_tokenize.py). A word followed
+# by "." keeps the period as part of its token when:
+#   * it is one of _KEEP_PERIOD (any context: "etc.", "mt.", "inc.", "jan.", ...), in any case
+#     except that _KEEP_PERIOD_CAPITALISED ("Mass.", "Pa.") need an upper-case first letter
+#     and _KEEP_PERIOD_NOT_UPPER ("mfg.", "Pty.") must not be all upper case;
+#   * it is a single ASCII letter, unless whitespace and a sentence-initial word from
+#     _SENTENCE_STARTS follow ("J. Smith" keeps "j.", "a. The car" gives "a" ".");
+#   * it is one of _KEEP_PERIOD_BEFORE_DIGIT and a digit follows, after at most one space
+#     ("no. 5", "fig.3"; "no. The" and "no. cars" give "no" ".");
+#   * the period is directly followed by "," ";" or ":" ("car., x" gives "car." ",").
+# Everything else loses its period, which pycocoevalcap then drops ("approx." -> "approx").
+_KEEP_PERIOD = frozenset("""
+    jan feb mar apr jun jul aug sep sept oct nov dec mon tue tues wed thu thurs fri
+    calif conn fla mich va ariz tenn md wis neb ky ala mo colo okla minn nev kan ind ga wyo mont vt
+    inc co cos corp pty ptys pte ltd plc bancorp dept bhd assn univ intl sys invt elec natl mfg mtg
+    tel est ext sq jr sr bros blvd rd esq etc al seq mr mrs ms dr drs prof profs sen sens rep reps
+    atty attys lt col gen messrs gov govs adm rev maj sgt cpl pvt mt capt st ste ave pres lieut hon
+    brig cmdr comdr pfc spc supt supts det mme mlle alex cie cf ft vs bldg ct
+""".split())
+# the part of _KEEP_PERIOD (and all of _KEEP_PERIOD_CAPITALISED) that the lexer's ABBREV1 holds
+# (months, days, states, companies, ...): glued to a single letter ("inc.a") they stay apart,
+# where titles join it ("govs.a", like "car.a")
+_SPLIT_FROM_LETTER = frozenset("""
+    jan feb mar apr jun jul aug sep sept oct nov dec mon tue tues wed thu thurs fri
+    calif conn fla mich va ariz tenn md wis neb ky ala mo colo okla minn nev kan ind ga wyo mont vt
+    inc co cos corp pty ptys pte ltd plc bancorp bhd assn univ intl sys
+    tel est ext sq jr sr bros blvd rd esq etc al seq ct bldg
+""".split())
+_KEEP_PERIOD_CAPITALISED = frozenset("ark del ill la mass miss ore pa tex wash".split())
+_KEEP_PERIOD_NOT_UPPER = frozenset("mfg mtg pte pty ptys".split())
+_KEEP_PERIOD_BEFORE_DIGIT = frozenset("no nos fig figs pp ca art prop op".split())
+_SENTENCE_STARTS = (
+    "A An After As At But He Her Here However If In It Last Many Mr. Now Once One Other Our She Since "
+    "So Some Such That The Their Then There These They This We What When While Yet You"
+).split()
+# first letter upper case, the rest in any case ("THE" counts, "the" does not), then a space or the end
+_AFTER_INITIAL_SPLITS = re.compile(
+    r"\s+(?:" + "|".join(w[0] + (f"(?i:{re.escape(w[1:])})" if len(w) > 1 else "") for w in _SENTENCE_STARTS)
+    + r")(?=\s|$)"
 )
+_DIGIT_AHEAD = re.compile(r"\s?\d")
+_ASCII_LETTERS = frozenset("abcdefghijklmnopqrstuvwxyz")
 # Words the PTB lexer splits into two tokens.
 _SPLIT_WORDS = {"cannot": ("can", "not"), "gonna": ("gon", "na"), "gotta": ("got", "ta"),
                 "wanna": ("wan", "na"), "lemme": ("lem", "me"), "gimme": ("gim", "me")}
 
 _TOKEN = re.compile(
     r"""
-    (?P<abbr>(?:[a-z]\.){2,})                          # e.g. u.s.
+    (?P<abbr>(?:(?:[a-z]\.){2,}|(?:ph|ed)\.d\.)(?![^\W_]))  # e.g. u.s. ph.d. (i.e.a is dotted)
+  | (?P<dotted>[^\W\d_][^\W_]*(?:\.[^\W\d_][^\W_]*)+(?:-[^\W_]+)*)  # car.x  mr.smith (one token)
   | (?P<number>(?:(?<![^\W_])[+-])?\d+(?:[.,:]\d+)+)      # 10.5  1,000  12:30
   | (?P<decimal>(?<![^\W_])\.\d+)                          # .25
   | (?P<signed>(?<![^\W_])[+-]\d+(?![^\W_]))             # +12
   | (?P<hashtag>\#[^\W_]+)
   | (?P<em>(?<![^\W_])'em(?![^\W_]))
+  | (?P<clitic>(?<![^\W_])'(?:s|re|ve|ll|d|m)(?![^\W_]))  # a standalone 's
   | (?P<word>[^\W_]+(?:[-/'&][^\W_]+)*)              # car  left-front  m/s  3rd
   | (?P<ellipsis>\.\.\.+)
   | (?P<dashes>--+)
   | (?P<quote2>``|''|")
   | (?P<other>\S)
     """,
-    re.VERBOSE,
+    re.VERBOSE | re.IGNORECASE,
 )
 _CONTRACTION = re.compile(r"^(.+?)(n't|'s|'re|'ve|'ll|'d|'m)$")
 
@@ -85,12 +137,64 @@ def _split_word(word: str) -> list[str]:
     return [*_split_word(stem), suffix]  # can't -> ca n't, it's -> it 's
 
 
-def _ptb_tokens(text: str) -> list[str]:
+def _depends_on_next_word(word: str) -> bool:
+    """Whether ``word.`` keeps its period depending on what follows the period."""
+    return (len(word) == 1 and word in _ASCII_LETTERS) or word in _KEEP_PERIOD_BEFORE_DIGIT
+
+
+def _keeps_period_anywhere(original: str) -> bool:
+    """Whether ``original.`` is one of the jar's abbreviations that keep their period in any context."""
+    word = original.lower()
+    if word in _KEEP_PERIOD:
+        return not (word in _KEEP_PERIOD_NOT_UPPER and original.isupper())
+    return word in _KEEP_PERIOD_CAPITALISED and original[:1].isupper()
+
+
+def _is_abbreviation_and_letter(dotted: str) -> bool:
+    head, _, tail = dotted.rpartition(".")
+    if len(tail) == 1 and head.lower() in ("ph.d", "ed.d"):
+        return True
+    if len(tail) != 1 or "." in head or not _keeps_period_anywhere(head):
+        return False
+    return head.lower() in _SPLIT_FROM_LETTER or head.lower() in _KEEP_PERIOD_CAPITALISED
+
+
+def _keeps_period(original: str, text: str, after: int) -> bool:
+    """The jar's rule for the word ``original`` directly followed by a period ending at ``text[after]``."""
+    if text[after:after + 1] in (",", ";", ":"):
+        return True
+    if _keeps_period_anywhere(original):
+        return True
+    word = original.lower()
+    if len(word) == 1 and word in _ASCII_LETTERS:
+        return _AFTER_INITIAL_SPLITS.match(text, after) is None
+    if word in _KEEP_PERIOD_BEFORE_DIGIT:
+        return _DIGIT_AHEAD.match(text, after) is not None
+    return False
+
+
+def _ptb_tokens(text: str) -> tuple[list[str], bool]:
+    """PTB tokens of ``text`` and whether its last period's fate depends on text after ``text``."""
     tokens: list[str] = []
-    for match in _TOKEN.finditer(text.lower()):
-        kind, value = match.lastgroup, match.group()
+    last_word, last_end, tail_dependent = None, -1, False
+    for match in _TOKEN.finditer(text):
+        kind, value = match.lastgroup, match.group().lower()
+        tail_dependent = False
+        if kind == "other" and value == "." and last_word is not None and last_end == match.start():
+            tail_dependent = match.end() == len(text) and _depends_on_next_word(last_word.lower())
+            if _keeps_period(last_word, text, match.end()):
+                tokens[-1] += "."
+                last_word = None
+                continue
+        last_word = None
+        if kind == "dotted" and _is_abbreviation_and_letter(match.group()):
+            tokens.extend([value[:-1], value[-1]])  # "inc.a": "inc." and "a", where "car.a" is one token
+            continue
         if kind == "word":
-            tokens.extend(_split_word(value))
+            parts = _split_word(value)
+            tokens.extend(parts)
+            if len(parts) == 1 and not any(c in value for c in "/'&"):
+                last_word, last_end = match.group(), match.end()
         elif kind == "other" and value in _BRACKETS:
             tokens.append(_BRACKETS[value])
         elif kind == "dashes":
@@ -101,17 +205,11 @@ def _ptb_tokens(text: str) -> list[str]:
             tokens.append("''")  # the jar writes `` or '', both dropped afterwards
         else:
             tokens.append(value)
-    return _attach_abbreviation_periods(tokens)
+    return tokens, tail_dependent
 
 
-def _attach_abbreviation_periods(tokens: list[str]) -> list[str]:
-    out: list[str] = []
-    for token in tokens:
-        if token == "." and out and f"{out[-1]}." in _ABBREVIATIONS:
-            out[-1] = f"{out[-1]}."
-        else:
-            out.append(token)
-    return out
+def _drop_punctuation(tokens: list[str]) -> str:
+    return " ".join(t for t in tokens if t not in PTB_PUNCTUATIONS)
 
 
 def ptb_tokenize(text: str) -> str:
@@ -127,8 +225,42 @@ def ptb_tokenize(text: str) -> str:
         >>> ptb_tokenize("The car (a sedan) isn't moving, it's 10.5 m away.")
         "the car -lrb- a sedan -rrb- is n't moving it 's 10.5 m away"
     """
-    tokens = _ptb_tokens(text.replace("\n", " "))
-    return " ".join(t for t in tokens if t not in PTB_PUNCTUATIONS)
+    return _drop_punctuation(_ptb_tokens(text.replace("\n", " "))[0])
+
+
+class _ChunkCache(dict):
+    """Whitespace chunk -> its tokens after punctuation removal, computed on first use.
+
+    A PTB token never spans whitespace, and the lexer's look-ahead across whitespace only
+    matters for a chunk that ends in a single letter or ``no.``-like word and a period:
+    such chunks map to :data:`_NEEDS_CONTEXT` and their caption takes the full path.
+    """
+
+    def __missing__(self, chunk: str) -> str:
+        tokens, dependent = _ptb_tokens(chunk)
+        value = self[chunk] = _NEEDS_CONTEXT if dependent else _drop_punctuation(tokens)
+        return value
+
+
+_NEEDS_CONTEXT = "\x00"  # a caption containing it (rare) simply takes the full path
+_CHUNK_CACHE_LIMIT = 1 << 20  # distinct chunks kept before the cache starts over (bounded memory)
+
+
+def _ptb_tokenize_many(texts: list[str]) -> list[str]:
+    """:func:`ptb_tokenize` of many distinct captions through a per-chunk cache (same result)."""
+    cache = _ChunkCache()
+    lookup = cache.__getitem__
+    out = []
+    for text in texts:
+        joined = " ".join(map(lookup, text.split()))
+        if _NEEDS_CONTEXT in joined:
+            joined = ptb_tokenize(text)
+        elif "  " in joined or joined[:1] == " " or joined[-1:] == " ":
+            joined = " ".join(joined.split())  # chunks that were all punctuation
+        out.append(joined)
+        if len(cache) > _CHUNK_CACHE_LIMIT:
+            cache.clear()
+    return out
 
 
 def tod3cap_tokenize(text: str) -> str:
@@ -171,14 +303,9 @@ def tokenize_all(texts: Iterable[str], tokenizer: str = "ptb") -> list[str]:
     texts = list(texts)
     if fn is None:
         return texts
-    cache: dict[str, str] = {}
-    out = []
-    for text in texts:
-        tok = cache.get(text)
-        if tok is None:
-            tok = cache[text] = fn(text)
-        out.append(tok)
-    return out
+    distinct = list(dict.fromkeys(texts))
+    tokenized = _ptb_tokenize_many(distinct) if tokenizer == "ptb" else list(map(fn, distinct))
+    return list(map(dict(zip(distinct, tokenized)).__getitem__, texts))
 
 
 _TOKENIZERS = {"ptb": ptb_tokenize, "tod3cap": tod3cap_tokenize}
