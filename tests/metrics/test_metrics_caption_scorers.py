@@ -91,6 +91,30 @@ def test_ptb_tokenized_captions_and_the_combined_call():
     assert float(out["ROUGE-L"]) == pytest.approx(ref["rouge"][0], abs=1e-9)
 
 
+def test_two_workers_give_the_same_values_as_one(monkeypatch):
+    """``workers=2`` (ROUGE-L and half the tokenization in forked processes) changes no value."""
+    rng = random.Random(5)
+    preds = [caption(rng) for _ in range(150)]
+    targets = [[caption(rng) for _ in range(rng.randint(1, 3))] for _ in range(150)]
+    one = caption_scores(preds, targets, workers=1)
+    two = caption_scores(preds, targets, workers=2)
+    assert {k: float(v) for k, v in one.items()} == {k: float(v) for k, v in two.items()}
+    from mta_plugin.metrics.functional import _parallel
+
+    monkeypatch.setattr(_parallel, "PARALLEL_MIN_ITEMS", 10)
+    monkeypatch.setattr(_parallel, "available_cores", lambda: 2)
+    assert _parallel.resolve_workers(None, 150) == 2 and _parallel.resolve_workers(None, 5) == 1
+    with pytest.raises(MTAConfigError, match="`workers`"):
+        caption_scores(preds, targets, workers=0)
+
+
+def test_a_failing_forked_scorer_raises_in_the_caller():
+    from mta_plugin.metrics.functional._parallel import Deferred
+
+    with pytest.raises(ZeroDivisionError):
+        Deferred(lambda: 1 / 0, parallel=True).result()
+
+
 def test_cider_document_frequency_comes_from_the_whole_corpus():
     preds, targets = _corpus(5, 40, min_len=2)
     whole = sentence_cider_d(preds, targets, tokenizer="none").numpy()

@@ -11,10 +11,12 @@ Python dict per caption.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 
 from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts, sorted_unique
+from mta_plugin.metrics.functional._parallel import paused_gc
 
 _ORDER_SHIFT = 58  # large vocabularies: the n-gram order lives in the top bits of the key
 
@@ -76,10 +78,23 @@ class CorpusNgrams:
         """Number of distinct n-grams (at least 1, so it can scale keys)."""
         return max(len(self.ngram_order), 1)
 
+    def order_of(self, ngram_ids: np.ndarray) -> np.ndarray:
+        """Order (1..max_n) of n-gram ids, without a gather: ids are sorted by order.
+
+        Keys of order ``k`` sort before those of order ``k + 1`` (both key layouts), so the
+        ids of one order form one range and a few comparisons give the order.
+        """
+        if "order_starts" not in self._cache:
+            self._cache["order_starts"] = np.searchsorted(self.ngram_order, np.arange(2, self.max_n + 1))
+        order = np.ones(len(ngram_ids), dtype=np.int64)
+        for start in self._cache["order_starts"].tolist():
+            order += ngram_ids >= start
+        return order
+
     @property
     def entry_order(self) -> np.ndarray:
         """``[E]`` n-gram order of each entry."""
-        return self.ngram_order[self.entry_ngram] if len(self.entry_ngram) else np.zeros(0, np.int64)
+        return self.order_of(self.entry_ngram)
 
     def expand(self, sentences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Entries of a list of (possibly repeated) sentences.
@@ -158,7 +173,7 @@ class CorpusNgrams:
         for item, entry, pos, found in self.hyp_matches():
             item, entry, pos = item[found], entry[found], pos[found]
             gid = self.entry_ngram[entry]
-            order = self.ngram_order[gid]
+            order = self.order_of(gid)
             count = self.entry_count[entry]
             clipped += np.bincount(item * n + order - 1, weights=np.minimum(count, table.max_count[pos]),
                                    minlength=len(clipped))
@@ -314,17 +329,21 @@ def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int
     Returns:
         The sparse counts as a :class:`CorpusNgrams`.
     """
-    index: dict[str, int] = {}
-    hyp_sentence = np.fromiter((index.setdefault(h, len(index)) for h in hypotheses),
-                               dtype=np.int64, count=len(hypotheses))
-    refsets: dict[tuple[str, ...], int] = {}
-    item_refset = np.fromiter((refsets.setdefault(tuple(r), len(refsets)) for r in references),
-                              dtype=np.int64, count=len(references))
+    with paused_gc():
+        return _corpus_ngrams(hypotheses, references, max_n)
+
+
+def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int) -> CorpusNgrams:
+    keys = list(map(tuple, references))
+    refsets = {r: i for i, r in enumerate(dict.fromkeys(keys))}
+    item_refset = np.fromiter(map(refsets.__getitem__, keys), dtype=np.int64, count=len(keys))
     set_sizes = np.fromiter(map(len, refsets), dtype=np.int64, count=len(refsets))
     refset_offsets = np.zeros(len(refsets) + 1, dtype=np.int64)
     np.cumsum(set_sizes, out=refset_offsets[1:])
-    refset_sentences = np.fromiter((index.setdefault(s, len(index)) for r in refsets for s in r),
-                                   dtype=np.int64, count=int(set_sizes.sum()))
+    index = {s: i for i, s in enumerate(dict.fromkeys(chain(hypotheses, chain.from_iterable(refsets))))}
+    hyp_sentence = np.fromiter(map(index.__getitem__, hypotheses), dtype=np.int64, count=len(hypotheses))
+    refset_sentences = np.fromiter(map(index.__getitem__, chain.from_iterable(refsets)), dtype=np.int64,
+                                   count=int(set_sizes.sum()))
     tokens, lengths, vocab = _token_ids(list(index))
     sentence, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab)
     offsets = np.zeros(len(index) + 1, dtype=np.int64)

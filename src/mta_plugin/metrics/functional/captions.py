@@ -9,6 +9,7 @@ import torch
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._inputs import caption_inputs
 from mta_plugin.metrics.functional._ngrams import corpus_ngrams
+from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array
 from mta_plugin.metrics.functional.cider import sentence_cider_array
 from mta_plugin.metrics.functional.meteor import MeteorScorer, shared_meteor_scorer
@@ -23,6 +24,7 @@ def caption_scores(
     scorers: Sequence[str] = ("bleu", "cider", "rouge"),
     tokenizer: str = "ptb",
     meteor: MeteorScorer | None = None,
+    workers: int | None = None,
 ) -> dict[str, torch.Tensor]:
     """Corpus BLEU-1..4, CIDEr-D, ROUGE-L and METEOR as pycocoevalcap's ``COCOEvalCap`` reports them.
 
@@ -32,12 +34,16 @@ def caption_scores(
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         tokenizer: ``"ptb"``, ``"tod3cap"`` or ``"none"``.
         meteor: the METEOR process (default: a shared one, started on first use).
+        workers: processes to score with: ``1`` runs everything here; ``2`` computes ROUGE-L
+            in a forked process beside BLEU / CIDEr-D, and PTB-tokenizes half of the distinct
+            captions in one; ``None`` (default) uses 2 for corpora
+            of at least 20,000 items when 2 cores are free and ``fork`` exists. Same values.
 
     Returns:
         ``{"BLEU-1": ..., "BLEU-4": ..., "CIDEr": ..., "ROUGE-L": ..., "METEOR": ...}`` scalars.
 
     Raises:
-        MTAConfigError: for an unknown scorer.
+        MTAConfigError: for an unknown scorer or a bad ``workers``.
 
     Example:
         >>> out = caption_scores(["a red car", "a man walks"], [["a red car"], ["a man is walking"]])
@@ -46,7 +52,9 @@ def caption_scores(
     """
     if isinstance(scorers, str) or not scorers or any(s not in CAPTION_SCORERS for s in scorers):
         raise MTAConfigError(f"Expected `scorers` to be a non-empty list from {CAPTION_SCORERS}, got {scorers!r}")
-    hyps, refs = caption_inputs(preds, target, tokenizer)
+    hyps, refs = caption_inputs(preds, target, tokenizer, workers)
+    parallel = resolve_workers(workers, len(hyps)) > 1
+    rouge = Deferred(sentence_rouge_array, hyps, refs, parallel=parallel) if "rouge" in scorers else None
     out: dict[str, torch.Tensor] = {}
     if "bleu" in scorers or "cider" in scorers:
         corpus = corpus_ngrams(hyps, refs, 4)
@@ -56,8 +64,8 @@ def caption_scores(
         if "cider" in scorers:
             values = sentence_cider_array(corpus)
             out["CIDEr"] = torch.tensor(values.mean() if len(values) else 0.0, dtype=torch.float64)
-    if "rouge" in scorers:
-        values = sentence_rouge_array(hyps, refs)
+    if rouge is not None:
+        values = rouge.result()
         out["ROUGE-L"] = torch.tensor(values.mean() if len(values) else 0.0, dtype=torch.float64)
     if "meteor" in scorers:
         out["METEOR"] = torch.tensor((meteor or shared_meteor_scorer()).score(hyps, refs)[0],

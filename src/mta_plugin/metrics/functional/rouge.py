@@ -17,6 +17,7 @@ import torch
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 from mta_plugin.metrics.functional._inputs import caption_inputs
+from mta_plugin.metrics.functional._parallel import paused_gc
 
 
 def _match_masks(tokens: list[str]) -> dict[str, int]:
@@ -100,6 +101,11 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
 
 def sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float = 1.2) -> np.ndarray:
     """Per-sample ROUGE-L on tokenized captions, ``[N]``."""
+    with paused_gc():
+        return _sentence_rouge_array(hyps, refs, beta)
+
+
+def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float) -> np.ndarray:
     index: dict[str, int] = {}
     hyp_id = np.fromiter((index.setdefault(h, len(index)) for h in hyps), dtype=np.int64, count=len(hyps))
     counts = np.fromiter(map(len, refs), dtype=np.int64, count=len(refs))

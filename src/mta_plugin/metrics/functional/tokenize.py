@@ -279,13 +279,15 @@ def tod3cap_tokenize(text: str) -> str:
     return " ".join(t for t in text.split() if t not in (",", "."))
 
 
-def tokenize_all(texts: Iterable[str], tokenizer: str = "ptb") -> list[str]:
+def tokenize_all(texts: Iterable[str], tokenizer: str = "ptb", workers: int | None = 1) -> list[str]:
     """Tokenize many captions, computing each distinct caption once.
 
     Args:
         texts: raw captions.
         tokenizer: ``"ptb"`` (:func:`ptb_tokenize`), ``"tod3cap"`` (:func:`tod3cap_tokenize`)
             or ``"none"`` (returned unchanged).
+        workers: ``2`` tokenizes half of the distinct PTB captions in a forked process;
+            ``None`` decides by corpus size and free cores (see ``resolve_workers``).
 
     Returns:
         The tokenized captions, in input order.
@@ -303,9 +305,20 @@ def tokenize_all(texts: Iterable[str], tokenizer: str = "ptb") -> list[str]:
     texts = list(texts)
     if fn is None:
         return texts
-    distinct = list(dict.fromkeys(texts))
-    tokenized = _ptb_tokenize_many(distinct) if tokenizer == "ptb" else list(map(fn, distinct))
-    return list(map(dict(zip(distinct, tokenized)).__getitem__, texts))
+    from mta_plugin.metrics.functional._parallel import Deferred, paused_gc, resolve_workers
+
+    with paused_gc():
+        distinct = list(dict.fromkeys(texts))
+        if tokenizer == "ptb":
+            half = len(distinct) // 2
+            parallel = resolve_workers(workers, len(distinct)) > 1
+            second = Deferred(_ptb_tokenize_many, distinct[half:], parallel=parallel) if parallel else None
+            tokenized = _ptb_tokenize_many(distinct[:half] if parallel else distinct)
+            if second is not None:
+                tokenized += second.result()
+        else:
+            tokenized = list(map(fn, distinct))
+        return list(map(dict(zip(distinct, tokenized)).__getitem__, texts))
 
 
 _TOKENIZERS = {"ptb": ptb_tokenize, "tod3cap": tod3cap_tokenize}

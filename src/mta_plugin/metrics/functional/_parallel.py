@@ -1,0 +1,106 @@
+"""Run one scorer in a forked process while the caller computes the others (both cores).
+
+The caption scorers are independent given the tokenized corpus: ROUGE-L (its own LCS
+pass) can run beside the shared BLEU / CIDEr-D n-gram statistics. A forked child sees
+the corpus without copying or pickling it and sends back one numpy array. Where fork
+is unavailable (Windows, macOS default), inside a daemonic process (a DataLoader worker)
+or for a small corpus, the work runs inline: the values are the same either way.
+"""
+
+from __future__ import annotations
+
+import gc
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from mta_plugin.errors import MTAConfigError
+
+PARALLEL_MIN_ITEMS = 20_000
+"""Below this many items a fork costs more than it saves (``workers=None`` stays inline)."""
+
+
+@contextmanager
+def paused_gc() -> Iterator[None]:
+    """Suspend the cyclic garbage collector while millions of short strings and lists are built.
+
+    Those phases create no reference cycles, but every allocation burst triggers a
+    generation scan over all live objects: on a TOD3Cap-val corpus that is most of the
+    time spent validating the inputs. The previous state is restored afterwards.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _can_fork() -> bool:
+    return "fork" in mp.get_all_start_methods() and not mp.current_process().daemon
+
+
+def resolve_workers(workers: int | None, num_items: int) -> int:
+    """How many processes to use: ``workers``, or for ``None`` 2 on a large corpus with >= 2 cores.
+
+    Raises:
+        MTAConfigError: if ``workers`` is not ``None`` or a positive int.
+    """
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise MTAConfigError(f"Expected `workers` to be None or a positive int, got {workers!r}")
+    if workers is None:
+        workers = 2 if num_items >= PARALLEL_MIN_ITEMS and available_cores() >= 2 else 1
+    return workers if workers == 1 or _can_fork() else 1
+
+
+def _child(send: Any, fn: Callable[..., Any], args: tuple) -> None:
+    try:
+        send.send((True, fn(*args)))
+    except BaseException as exc:  # noqa: BLE001 - handed to the parent, which raises it
+        send.send((False, exc))
+    finally:
+        send.close()
+
+
+class Deferred:
+    """``fn(*args)`` computed in a forked child (``parallel=True``) or inline, read by :meth:`result`."""
+
+    def __init__(self, fn: Callable[..., Any], *args: Any, parallel: bool) -> None:
+        self._value: Any = None
+        self._process = None
+        if not parallel:
+            self._value = fn(*args)
+            return
+        ctx = mp.get_context("fork")
+        self._recv, send = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(target=_child, args=(send, fn, args), daemon=True)
+        self._process.start()
+        send.close()
+
+    def result(self) -> Any:
+        """The value (waits for the child); re-raises the child's exception."""
+        if self._process is None:
+            return self._value
+        try:
+            ok, value = self._recv.recv()
+        except EOFError as exc:
+            raise RuntimeError(f"the scorer process exited with code {self._process.exitcode}") from exc
+        finally:
+            self._recv.close()
+            self._process.join()
+            self._process = None
+        if not ok:
+            raise value
+        self._value = value
+        return value
