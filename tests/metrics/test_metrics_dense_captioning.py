@@ -13,7 +13,8 @@ from scipy.optimize import linear_sum_assignment
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 from mta_plugin.metrics import DenseCaptioning
-from mta_plugin.metrics.functional import dense_captioning, ptb_tokenize
+from mta_plugin.metrics.functional import box_iou_3d_pairwise, dense_captioning, ptb_tokenize
+from mta_plugin.metrics.functional.dense_captioning import match_dense_captions
 from mta_plugin.metrics.functional.meteor import MeteorUnavailableError
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
@@ -173,3 +174,29 @@ def test_bad_options_and_inputs_are_named():
         dense_captioning([{"boxes": box, "captions": []}], [{"boxes": box, "captions": ["a"]}], scorers=("bleu",))
     with pytest.raises(DataFormatError, match=r"targets\[0\]"):
         dense_captioning([{"boxes": box, "captions": ["a"]}], [{"boxes": box}], scorers=("bleu",))
+
+
+def test_paper_mode_pairs_one_to_one_maximising_summed_iou_worked_example():
+    """The module docstring's example: GT A loses its best prediction p to GT B."""
+    def box(x: float) -> list[float]:
+        return [x, 0.0, 0.0, 1.0, 2.0, 1.0, 0.0, 0.0, 0.0]  # 2 m along the heading, 1 m wide and high
+
+    preds = [{"boxes": torch.tensor([box(0.2), box(-0.4)], dtype=torch.float64),
+              "captions": ["caption of p", "caption of q"]}]
+    targets = [{"boxes": torch.tensor([box(0.0), box(1.2)], dtype=torch.float64),
+                "captions": ["reference of a", "reference of b"]}]
+    items = match_dense_captions(preds, targets, "paper")
+    np.testing.assert_allclose(items.iou, [2 / 3, 1 / 3], atol=1e-12)  # (2 - d) / (2 + d), d = 0.4 and 1.0
+    assert items.candidates == ["caption of q", "caption of p"]  # A gets q although p is its best
+    # p would be A's best prediction: 9/11 against q's 2/3
+    iou_p_a = float(box_iou_3d_pairwise(preds[0]["boxes"][:1], targets[0]["boxes"][:1]))
+    assert iou_p_a == pytest.approx(9 / 11, abs=1e-12)
+    # B counts at 0.25 with p's caption and not at 0.5
+    out = dense_captioning(
+        [{"boxes": preds[0]["boxes"], "captions": ["a red car", "a blue van"]}],
+        [{"boxes": targets[0]["boxes"], "captions": ["a red car", "a grey truck"]}],
+        iou_thresholds=(0.25, 0.5), scorers=("rouge",))
+    # A is scored with q's "a blue van" against "a red car" (LCS 1 of 3 words: ROUGE-L 1/3), not with
+    # p's identical caption (1.0); B with p's "a red car" against "a grey truck" (1/3), only at 0.25
+    assert out["ROUGE-L@0.25"] == pytest.approx((1 / 3 + 1 / 3) / 2, abs=1e-12)
+    assert out["ROUGE-L@0.5"] == pytest.approx((1 / 3) / 2, abs=1e-12)

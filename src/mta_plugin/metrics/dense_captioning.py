@@ -9,6 +9,7 @@ import torch
 
 from mta_plugin.metrics._sync import TypedListStateMetric
 from mta_plugin.metrics._text_state import decode_texts, encode_texts
+from mta_plugin.metrics.functional._parallel import resolve_workers
 from mta_plugin.metrics.functional.dense_captioning import (
     SCORERS,
     CaptionItems,
@@ -34,6 +35,8 @@ class DenseCaptioning(TypedListStateMetric):
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` (rotated IoU, one-to-one, mean over GT) or ``"tod3cap_compat"``.
         on_missing_meteor: without Java, ``"warn"`` (METEOR keys left out) or ``"raise"``.
+        workers: processes for ``compute``'s scorers: ``1``, ``2`` (ROUGE-L forked beside
+            BLEU / CIDEr-D) or ``None`` (2 on a large set with 2 free cores). Same values.
         kwargs: passed to :class:`torchmetrics.Metric` (``sync_on_compute``, ``process_group``...).
 
     Raises:
@@ -59,12 +62,15 @@ class DenseCaptioning(TypedListStateMetric):
     }
 
     def __init__(self, iou_thresholds: Sequence[float] = (0.25, 0.5), scorers: Sequence[str] = SCORERS,
-                 mode: str = "paper", on_missing_meteor: str = "warn", **kwargs: Any) -> None:
+                 mode: str = "paper", on_missing_meteor: str = "warn", workers: int | None = None,
+                 **kwargs: Any) -> None:
         super().__init__(**kwargs)
         check_dense_options(iou_thresholds, scorers, mode)
         self.iou_thresholds = tuple(float(k) for k in iou_thresholds)
         self.scorers = tuple(scorers)
         self.mode = mode
+        resolve_workers(workers, 0)  # validate now, not at the end of the epoch
+        self.workers = workers
         self.use_meteor = "meteor" in self.scorers and meteor_available(on_missing_meteor)
         self._add_list_states()
 
@@ -104,7 +110,8 @@ class DenseCaptioning(TypedListStateMetric):
             :func:`~mta_plugin.metrics.functional.dense_captioning` returns the same as floats.
         """
         meteor = shared_meteor_scorer() if self.use_meteor else None
-        values = score_dense_captions(self.items(), self.iou_thresholds, self.scorers, self.mode, meteor)
+        values = score_dense_captions(self.items(), self.iou_thresholds, self.scorers, self.mode, meteor,
+                                      self.workers)
         return self._as_tensors(values)
 
     def plot(self, val: Mapping[str, float | torch.Tensor] | None = None, ax: Any = None) -> tuple[Any, Any]:

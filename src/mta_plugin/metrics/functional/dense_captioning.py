@@ -14,6 +14,25 @@ normalisation           mean over the N ground-truth objects        x (items abo
 tokenizer               PTB (as pycocoevalcap)                      whitespace, drop "," and "." tokens
 ======================  ==========================================  ==========================================
 
+**How GT and predictions are paired in paper mode.** Per sample, one Hungarian
+assignment on the rotated-IoU matrix (``scipy.optimize.linear_sum_assignment``,
+maximising) pairs every ground-truth object with at most one prediction and every
+prediction with at most one GT, so that the *summed* IoU is largest. A GT can therefore
+lose its own best prediction to a neighbour. Worked example (boxes 2 m long, 1 m wide
+and high, heading 0, on one line; IoU of two such boxes ``d`` apart is ``(2 - d) / (2 + d)``):
+
+==========  =========  ===================  ===================
+            centre x   IoU with GT A (x=0)  IoU with GT B (x=1.2)
+==========  =========  ===================  ===================
+pred p      0.2        9/11 = 0.818         1/3 = 0.333
+pred q      -0.4       2/3 = 0.667          1/9 = 0.111
+==========  =========  ===================  ===================
+
+p is A's best prediction, but p->A, q->B sums to 0.929 and p->B, q->A to 1.0: A is
+scored with q's caption (IoU 0.667) and B with p's (IoU 0.333, so B counts at k = 0.25
+and scores 0 at k = 0.5). "Each GT takes its best-IoU prediction" would give A and B the
+same prediction p; it is not offered. A pair with IoU 0 is never a match.
+
 In paper mode CIDEr-D's document frequencies come from the references of all N ground
 truth objects of the evaluated set (unmatched ones included), whatever ``k``. Values are
 fractions as pycocoevalcap returns them (CIDEr 1.087 is the "108.7" of a paper table).
@@ -25,12 +44,14 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import torch
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 from mta_plugin.metrics.functional._ngrams import corpus_ngrams
+from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array, sentence_bleu_array
 from mta_plugin.metrics.functional.cider import sentence_cider_array
 from mta_plugin.metrics.functional.iou3d import box_iou_3d_pairwise, scale_iou
@@ -117,48 +138,68 @@ def _boxes(value, name: str) -> torch.Tensor:
     return boxes
 
 
+def _all_str(values) -> bool:
+    return all(issubclass(t, str) for t in set(map(type, values)))
+
+
 def _captions(value, n: int, name: str, nested: bool) -> list:
     if isinstance(value, str) or len(value) != n:
         raise DataFormatError(f"Expected `{name}` to be a list of {n} captions (one per box), got {value!r:.80}")
-    out = []
-    for i, c in enumerate(value):
+    if not nested:
+        if _all_str(value):
+            return list(value)
+    else:
+        refs = [[c] if isinstance(c, str) else list(c) for c in value]
+        if 0 not in map(len, refs) and _all_str(chain.from_iterable(refs)):
+            return refs
+    for i, c in enumerate(value):  # name the first bad entry
         refs = [c] if isinstance(c, str) else list(c)
         if not refs or not all(isinstance(r, str) for r in refs) or (not nested and not isinstance(c, str)):
             raise DataFormatError(f"Expected `{name}[{i}]` to be a caption string, got {c!r:.80}")
-        out.append(refs if nested else c)
-    return out
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _near_pairs(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """Global (pred row, GT row) of every same-sample pair whose BEV circumcircles touch.
+
+    One vectorised pass over all samples' pred x GT pairs: no per-sample torch calls.
+    Centre gaps are taken coordinate-wise (no ``|a|^2 + |b|^2 - 2ab`` cancellation).
+    """
+    n_pred = np.array([len(p) for p in pred_boxes], dtype=np.int64)
+    n_gt = np.array([len(g) for g in gt_boxes], dtype=np.int64)
+    p_start, g_start = np.cumsum(n_pred) - n_pred, np.cumsum(n_gt) - n_gt
+    pairs = n_pred * n_gt
+    sample = np.repeat(np.arange(len(n_pred)), pairs)
+    k = np.arange(int(pairs.sum()), dtype=np.int64) - np.repeat(np.cumsum(pairs) - pairs, pairs)
+    rows = p_start[sample] + k // np.maximum(n_gt[sample], 1)
+    cols = g_start[sample] + k % np.maximum(n_gt[sample], 1)
+    if len(rows) == 0:
+        return rows, cols
+    p = torch.cat(pred_boxes).numpy()
+    g = torch.cat(gt_boxes).numpy()
+    reach = np.hypot(p[rows, 3], p[rows, 4]) / 2 + np.hypot(g[cols, 3], g[cols, 4]) / 2 + 1e-6
+    near = np.hypot(p[rows, 0] - g[cols, 0], p[rows, 1] - g[cols, 1]) <= reach
+    return rows[near], cols[near]
 
 
 def _paired_iou(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) -> list[np.ndarray]:
     """Rotated IoU matrices of all samples at once (pairs that cannot overlap are skipped)."""
-    rows, cols, owner, shapes = [], [], [], []
-    p_off = g_off = 0
-    for s, (p, g) in enumerate(zip(pred_boxes, gt_boxes)):
-        shapes.append((len(p), len(g)))
-        if len(p) and len(g):
-            r = torch.hypot(p[:, 3], p[:, 4])[:, None] / 2 + torch.hypot(g[:, 3], g[:, 4])[None, :] / 2
-            gap = torch.cdist(p[:, :2], g[:, :2], compute_mode="donot_use_mm_for_euclid_dist")
-            near = (gap <= r + 1e-6).nonzero()
-            rows.append(near[:, 0] + p_off)
-            cols.append(near[:, 1] + g_off)
-            owner.append(torch.full((len(near),), s))
-        p_off += len(p)
-        g_off += len(g)
+    shapes = [(len(p), len(g)) for p, g in zip(pred_boxes, gt_boxes)]
     out = [np.zeros(shape) for shape in shapes]
-    if not rows:
+    rows, cols = _near_pairs(pred_boxes, gt_boxes)
+    if len(rows) == 0:
         return out
     all_p, all_g = torch.cat(pred_boxes), torch.cat(gt_boxes)
-    rows_t, cols_t, owner_t = torch.cat(rows), torch.cat(cols), torch.cat(owner)
-    if len(rows_t) == 0:  # boxes exist but no pair is close enough to overlap
-        return out
+    rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
     ious = torch.cat([box_iou_3d_pairwise(all_p[rows_t[i:i + 65536]], all_g[cols_t[i:i + 65536]])
                       for i in range(0, len(rows_t), 65536)]).numpy()
     p_start = np.cumsum([0] + [s[0] for s in shapes])
     g_start = np.cumsum([0] + [s[1] for s in shapes])
-    owner_np, rows_np, cols_np = owner_t.numpy(), rows_t.numpy(), cols_t.numpy()
-    for s in np.unique(owner_np):
-        sel = owner_np == s
-        out[s][rows_np[sel] - p_start[s], cols_np[sel] - g_start[s]] = ious[sel]
+    owner = np.searchsorted(p_start, rows, side="right") - 1
+    bounds = np.searchsorted(owner, np.arange(len(shapes) + 1))
+    for s in np.flatnonzero(np.diff(bounds)).tolist():
+        lo, hi = bounds[s], bounds[s + 1]
+        out[s][rows[lo:hi] - p_start[s], cols[lo:hi] - g_start[s]] = ious[lo:hi]
     return out
 
 
@@ -230,7 +271,10 @@ def match_dense_captions(preds: Sequence[Mapping], targets: Sequence[Mapping],
 
 
 def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.ndarray | None,
-                     meteor: MeteorScorer | None) -> dict[str, np.ndarray]:
+                     meteor: MeteorScorer | None, workers: int | None) -> dict[str, np.ndarray]:
+    parallel = resolve_workers(workers, len(items.iou)) > 1
+    rouge = (Deferred(sentence_rouge_array, items.candidates, items.references, parallel=parallel)
+             if "rouge" in scorers else None)
     out: dict[str, np.ndarray] = {}
     if "bleu" in scorers or "cider" in scorers:
         corpus = corpus_ngrams(items.candidates, items.references, 4)
@@ -239,8 +283,8 @@ def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.
             out.update({f"BLEU-{k + 1}": bleu[:, k] for k in range(4)})
         if "cider" in scorers:
             out["CIDEr"] = sentence_cider_array(corpus)
-    if "rouge" in scorers:
-        out["ROUGE-L"] = sentence_rouge_array(items.candidates, items.references)
+    if rouge is not None:
+        out["ROUGE-L"] = rouge.result()
     if meteor is not None:
         values = np.zeros(len(items.iou))
         chosen = np.nonzero(meteor_on)[0]
@@ -251,7 +295,9 @@ def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.
 
 
 def _corpus_scores(cands: list[str], refs: list[list[str]], scorers: Sequence[str],
-                   meteor: MeteorScorer | None) -> dict[str, float]:
+                   meteor: MeteorScorer | None, workers: int | None) -> dict[str, float]:
+    parallel = resolve_workers(workers, len(cands)) > 1
+    rouge = Deferred(sentence_rouge_array, cands, refs, parallel=parallel) if "rouge" in scorers else None
     out: dict[str, float] = {}
     if "bleu" in scorers or "cider" in scorers:
         corpus = corpus_ngrams(cands, refs, 4)
@@ -259,8 +305,8 @@ def _corpus_scores(cands: list[str], refs: list[list[str]], scorers: Sequence[st
             out.update({f"BLEU-{k + 1}": float(v) for k, v in enumerate(corpus_bleu_array(corpus, 4))})
         if "cider" in scorers:
             out["CIDEr"] = float(np.mean(sentence_cider_array(corpus)))
-    if "rouge" in scorers:
-        out["ROUGE-L"] = float(np.mean(sentence_rouge_array(cands, refs)))
+    if rouge is not None:
+        out["ROUGE-L"] = float(np.mean(rouge.result()))
     if meteor is not None:
         out["METEOR"] = meteor.score(cands, refs)[0]
     return out
@@ -280,7 +326,7 @@ def _names(scorers: Sequence[str], with_meteor: bool) -> list[str]:
 
 def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = (0.25, 0.5),
                          scorers: Sequence[str] = SCORERS, mode: str = "paper",
-                         meteor: MeteorScorer | None = None) -> dict[str, float]:
+                         meteor: MeteorScorer | None = None, workers: int | None = None) -> dict[str, float]:
     """m@IoU=k of matched caption items (see the module table for the two modes).
 
     Args:
@@ -289,6 +335,8 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` or ``"tod3cap_compat"``.
         meteor: the METEOR process; ``None`` leaves METEOR out even if listed.
+        workers: ``1``, ``2`` (ROUGE-L in a forked process) or ``None`` (2 on a large set
+            with 2 free cores); the values do not depend on it.
 
     Returns:
         ``{"BLEU-1@0.25": ..., "CIDEr@0.5": ..., ...}`` floats.
@@ -300,7 +348,7 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
     out: dict[str, float] = {}
     if mode == "paper":
         on = items.iou >= min(iou_thresholds)
-        per = _sentence_scores(items, scorers, on, meteor) if total else {}
+        per = _sentence_scores(items, scorers, on, meteor, workers) if total else {}
         for k in iou_thresholds:
             mask = items.iou >= k
             for name in names:
@@ -312,7 +360,7 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
             out.update({f"{name}@{k:g}": 0.0 for name in names})
             continue
         scores = _corpus_scores([items.candidates[i] for i in chosen],
-                                [items.references[i] for i in chosen], scorers, meteor)
+                                [items.references[i] for i in chosen], scorers, meteor, workers)
         out.update({f"{name}@{k:g}": scores[name] * len(chosen) / total for name in names})
     return out
 
@@ -324,6 +372,7 @@ def dense_captioning(
     scorers: Sequence[str] = SCORERS,
     mode: str = "paper",
     on_missing_meteor: str = "warn",
+    workers: int | None = None,
 ) -> dict[str, float]:
     """Dense-captioning m@IoU=k of a whole evaluation set.
 
@@ -334,9 +383,11 @@ def dense_captioning(
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` or ``"tod3cap_compat"``.
         on_missing_meteor: ``"warn"`` (skip METEOR without Java) or ``"raise"``.
+        workers: processes for the scorers (see :func:`score_dense_captions`).
 
     Returns:
-        A flat dict of floats, e.g. ``"CIDEr@0.5"``.
+        A flat dict of floats, e.g. ``"CIDEr@0.5"`` (the ``DenseCaptioning`` class gives the
+        same values as 0-d tensors).
 
     Example:
         >>> box = torch.tensor([[5.0, 0, 0, 2, 4, 1.5, 0, 0, 0]])
@@ -349,7 +400,7 @@ def dense_captioning(
     use_meteor = "meteor" in scorers and meteor_available(on_missing_meteor)
     items = match_dense_captions(preds, targets, mode)
     return score_dense_captions(items, iou_thresholds, scorers, mode,
-                                shared_meteor_scorer() if use_meteor else None)
+                                shared_meteor_scorer() if use_meteor else None, workers)
 
 
 __all__ = ["CaptionItems", "dense_captioning", "match_dense_captions", "score_dense_captions",

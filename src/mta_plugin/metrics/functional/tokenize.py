@@ -246,9 +246,14 @@ _NEEDS_CONTEXT = "\x00"  # a caption containing it (rare) simply takes the full 
 _CHUNK_CACHE_LIMIT = 1 << 20  # distinct chunks kept before the cache starts over (bounded memory)
 
 
+_CHUNKS = _ChunkCache()
+"""Shared across calls: ``DenseCaptioning.update`` tokenizes one batch at a time, and the
+chunks of driving captions ("meters", "left-front", "12.5") repeat from batch to batch."""
+
+
 def _ptb_tokenize_many(texts: list[str]) -> list[str]:
-    """:func:`ptb_tokenize` of many distinct captions through a per-chunk cache (same result)."""
-    cache = _ChunkCache()
+    """:func:`ptb_tokenize` of many distinct captions through the chunk cache (same result)."""
+    cache = _CHUNKS
     lookup = cache.__getitem__
     out = []
     for text in texts:
