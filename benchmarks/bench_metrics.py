@@ -5,21 +5,28 @@ Run ``python benchmarks/bench_metrics.py`` (defaults: TOD3Cap-val scale, 6,000 s
 package and the reference on identical inputs, prints both times, their ratio and the
 largest difference of the values:
 
-* caption scorers (BLEU-1..4 + CIDEr-D + ROUGE-L) on PTB-tokenized captions;
-* tokenization: the pure-Python PTB step against pycocoevalcap's ``PTBTokenizer`` (Java);
+* captions end to end: ``caption_scores(raw captions, tokenizer="ptb")`` against the jar's
+  ``PTBTokenizer`` followed by pycocoevalcap's BLEU-1..4, CIDEr-D and ROUGE-L;
+* tokenization alone: the pure-Python PTB step against the jar (and how many captions get
+  identical tokens);
+* scorers alone, both sides on the jar's tokens;
+* every step of this package on 1 core (``workers=1``) and on all cores (``workers=2``);
 * METEOR on ``--meteor-items`` captions (same jar on both sides, reported separately);
 * nuScenes detection: ``NuScenesDetection.update + compute`` from tensors against the
   devkit's ``filter_eval_boxes + DetectionEval.evaluate`` on prebuilt ``EvalBoxes``
   (building the devkit boxes is timed apart and not counted against the devkit);
 * ``DenseCaptioning`` end to end (rotated IoU, matching, scoring) for information.
 
-Use ``--quick`` for a small smoke run. Needs pycocoevalcap, nuscenes-devkit 1.2.0 (see
+A markdown table of all rows closes the output, with the load average at start and end.
+Use ``--scale 0.25`` (a quarter of the samples) on a loaded machine, ``--quick`` for a
+small smoke run. Needs pycocoevalcap, nuscenes-devkit 1.2.0 (see
 ``mta_plugin.metrics.reference``) and Java for the PTB / METEOR sections.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import random
 import shutil
 import time
@@ -30,6 +37,7 @@ import torch
 from mta_plugin.boxes import DETECTION_CLASSES
 from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
 from mta_plugin.metrics.functional import caption_scores
+from mta_plugin.metrics.functional._parallel import available_cores
 from mta_plugin.metrics.functional.meteor import MeteorScorer
 from mta_plugin.metrics.functional.tokenize import tokenize_all
 
@@ -59,10 +67,44 @@ def _timed(fn, *args, **kwargs):
     return out, time.perf_counter() - start
 
 
-def _report(name: str, ours: float, ref: float, diff: float | None = None) -> None:
-    ratio = ref / ours if ours > 0 else float("inf")
-    tail = f"   max |diff| {diff:.2e}" if diff is not None else ""
-    print(f"{name:<44} ours {ours:9.2f} s   reference {ref:9.2f} s   ratio {ratio:7.1f}x{tail}", flush=True)
+ROWS: list[tuple[str, float, float | None, float | None, float | None]] = []
+"""(step, this package on 1 core, on all cores, reference, max |diff|) for the final table."""
+
+
+def _report(name: str, ours: float, ref: float | None, diff: float | None = None,
+            ours_all: float | None = None) -> None:
+    ROWS.append((name, ours, ours_all, ref, diff))
+    parts = [f"{name:<46} 1 core {ours:8.2f} s"]
+    if ours_all is not None:
+        parts.append(f"all cores {ours_all:8.2f} s")
+    if ref is not None:
+        parts.append(f"reference {ref:8.2f} s   ratio {ref / ours:6.1f}x")
+        if ours_all is not None:
+            parts.append(f"all-core ratio {ref / ours_all:6.1f}x")
+    if diff is not None:
+        parts.append(f"max |diff| {diff:.1e}")
+    print("   ".join(parts), flush=True)
+
+
+def _print_table() -> None:
+    print("\n| Step | This package, 1 core | This package, all cores | Reference | Speed-up (1 core / all) | "
+          "max abs diff |")
+    print("|---|---|---|---|---|---|")
+    for name, ours, ours_all, ref, diff in ROWS:
+        all_s = f"{ours_all:.2f} s" if ours_all is not None else ""
+        ref_s = f"{ref:.1f} s" if ref is not None else ""
+        ratio = f"{ref / ours:.1f}x" if ref is not None else ""
+        if ref is not None and ours_all is not None:
+            ratio += f" / {ref / ours_all:.1f}x"
+        diff_s = f"{diff:.1e}" if diff is not None else ""
+        print(f"| {name} | {ours:.2f} s | {all_s} | {ref_s} | {ratio} | {diff_s} |")
+
+
+def _fresh_tokenizer() -> None:
+    """Forget the tokenizer's chunk cache, so every timed run starts cold."""
+    from mta_plugin.metrics.functional import tokenize
+
+    tokenize._CHUNKS.clear()
 
 
 def caption_corpus(samples: int, per_sample: int, seed: int = 0):
@@ -77,42 +119,69 @@ def caption_corpus(samples: int, per_sample: int, seed: int = 0):
     return hyps, refs
 
 
-def bench_captions(hyps: list[str], refs: list[list[str]]) -> None:
+def _coco_scores(gts: dict, res: dict) -> tuple[dict[str, float], dict[str, float]]:
+    """pycocoevalcap's BLEU, CIDEr-D and ROUGE-L on tokenized captions: (values, seconds per scorer)."""
     from pycocoevalcap.bleu.bleu import Bleu
     from pycocoevalcap.cider.cider import Cider
     from pycocoevalcap.rouge.rouge import Rouge
 
+    (bleu, _), t_bleu = _timed(Bleu(4).compute_score, gts, res, verbose=0)
+    (cider, _), t_cider = _timed(Cider().compute_score, gts, res)
+    (rouge, _), t_rouge = _timed(Rouge().compute_score, gts, res)
+    values = {f"BLEU-{k + 1}": bleu[k] for k in range(4)} | {"CIDEr": cider, "ROUGE-L": rouge}
+    return values, {"BLEU": t_bleu, "CIDEr-D": t_cider, "ROUGE-L": t_rouge}
+
+
+def _max_diff(ours: dict, ref: dict) -> float:
+    return max(abs(float(ours[k]) - v) for k, v in ref.items())
+
+
+def bench_captions(hyps: list[str], refs: list[list[str]]) -> None:
+    """End to end (tokenize + score), tokenization alone and scorers alone, against the jar + pycocoevalcap."""
     flat = [r for rs in refs for r in rs]
-    tok_flat, t_tok = _timed(tokenize_all, hyps + flat, "ptb")
+    print(f"caption items: {len(hyps)} predictions, {len(flat)} references "
+          f"({len(set(hyps + flat))} distinct captions)", flush=True)
+    timings = {}
+    for workers in (1, 2):
+        _fresh_tokenizer()
+        tok_flat, timings[("tok", workers)] = _timed(tokenize_all, hyps + flat, "ptb", workers)
+        _fresh_tokenizer()
+        ours_e2e, timings[("e2e", workers)] = _timed(caption_scores, hyps, refs, ("bleu", "cider", "rouge"), "ptb",
+                                                     workers=workers)
     tok_h, rest = tok_flat[: len(hyps)], tok_flat[len(hyps):]
     tok_r, pos = [], 0
     for rs in refs:
         tok_r.append(rest[pos:pos + len(rs)])
         pos += len(rs)
-    print(f"caption items: {len(hyps)} predictions, {len(flat)} references", flush=True)
-    ours, t_ours = _timed(caption_scores, tok_h, tok_r, ("bleu", "cider", "rouge"), "none")
-    gts = {i: r for i, r in enumerate(tok_r)}
-    res = {i: [h] for i, h in enumerate(tok_h)}
-    start = time.perf_counter()
-    bleu = Bleu(4).compute_score(gts, res, verbose=0)[0]
-    t_bleu = time.perf_counter() - start
-    cider = Cider().compute_score(gts, res)[0]
-    t_cider = time.perf_counter() - start - t_bleu
-    rouge = Rouge().compute_score(gts, res)[0]
-    t_ref = time.perf_counter() - start
-    ref = {f"BLEU-{k + 1}": bleu[k] for k in range(4)} | {"CIDEr": cider, "ROUGE-L": rouge}
-    diff = max(abs(float(ours[k]) - v) for k, v in ref.items())
-    print(f"  pycocoevalcap: BLEU {t_bleu:.1f} s, CIDEr-D {t_cider:.1f} s, ROUGE-L {t_ref - t_bleu - t_cider:.1f} s;"
-          f" values {', '.join(f'{k} {v:.6f}' for k, v in ref.items())}")
-    _report("caption scorers (BLEU + CIDEr-D + ROUGE-L)", t_ours, t_ref, diff)
-    if shutil.which("java"):
+    if not shutil.which("java"):
+        print("  no Java: the jar tokenizer (and so the end-to-end reference) is skipped")
+        jar_h, jar_r, t_jar = tok_h, tok_r, None
+    else:
         from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
         data = {i: [{"caption": c}] for i, c in enumerate(hyps + flat)}
         jar, t_jar = _timed(PTBTokenizer().tokenize, data)
-        same = sum(jar[i][0] == tok_flat[i] for i in range(len(tok_flat)))
-        print(f"  PTB tokens identical for {same} / {len(tok_flat)} captions")
-        _report("PTB tokenization (pure Python vs Java jar)", t_tok, t_jar)
+        jar_flat = [jar[i][0] for i in range(len(tok_flat))]
+        same = sum(a == b for a, b in zip(jar_flat, tok_flat))
+        print(f"  PTB tokens identical for {same} / {len(tok_flat)} captions", flush=True)
+        jar_h, jar_rest = jar_flat[: len(hyps)], jar_flat[len(hyps):]
+        jar_r, pos = [], 0
+        for rs in refs:
+            jar_r.append(jar_rest[pos:pos + len(rs)])
+            pos += len(rs)
+        _report("PTB tokenization (vs the Java jar)", timings[("tok", 1)], t_jar, None, timings[("tok", 2)])
+    scored = {}
+    for workers in (1, 2):
+        scored[workers], timings[("score", workers)] = _timed(caption_scores, jar_h, jar_r,
+                                                              ("bleu", "cider", "rouge"), "none", workers=workers)
+    ref, t_scorers = _coco_scores({i: r for i, r in enumerate(jar_r)}, {i: [h] for i, h in enumerate(jar_h)})
+    t_ref = sum(t_scorers.values())
+    print(f"  pycocoevalcap: {', '.join(f'{k} {v:.1f} s' for k, v in t_scorers.items())}; "
+          f"values {', '.join(f'{k} {v:.6f}' for k, v in ref.items())}", flush=True)
+    _report("caption scorers (BLEU + CIDEr-D + ROUGE-L)", timings[("score", 1)], t_ref,
+            max(_max_diff(scored[1], ref), _max_diff(scored[2], ref)), timings[("score", 2)])
+    _report("captions end to end (tokenize + score)", timings[("e2e", 1)],
+            None if t_jar is None else t_jar + t_ref, _max_diff(ours_e2e, ref), timings[("e2e", 2)])
 
 
 def bench_meteor(hyps: list[str], refs: list[list[str]]) -> None:
@@ -196,7 +265,7 @@ def bench_detection(preds, targets) -> None:
     t_ref = time.perf_counter() - start
     ref = {"mAP": metrics.mean_ap, "NDS": metrics.nd_score}
     ref.update({f"AP/{c}": float(v) for c, v in metrics.mean_dist_aps.items()})
-    diff = max(abs(ours[k] - v) for k, v in ref.items())
+    diff = max(abs(float(ours[k]) - v) for k, v in ref.items())
     print(f"  devkit EvalBoxes construction {t_build:.1f} s (not counted); mAP {ref['mAP']:.6f} NDS {ref['NDS']:.6f}")
     _report("nuScenes detection (mAP, NDS, TP errors)", t_ours, t_ref, diff)
 
@@ -216,16 +285,23 @@ def bench_dense(samples: int, per_sample: int) -> None:
         pb[:, 6] += rng.normal(0, 0.2, per_sample)
         preds.append({"boxes": torch.from_numpy(pb), "captions": [_caption(text_rng) for _ in range(per_sample)]})
         targets.append({"boxes": torch.from_numpy(gt), "captions": [[_caption(text_rng)] for _ in range(m)]})
+    print(f"dense captioning: {samples} samples, {samples * per_sample} predicted captions", flush=True)
     for mode in ("paper", "tod3cap_compat"):
-        metric = DenseCaptioning(scorers=("bleu", "cider", "rouge"), mode=mode)
-        start = time.perf_counter()
-        for s in range(0, samples, 8):
-            metric.update(preds[s:s + 8], targets[s:s + 8])
-        t_update = time.perf_counter() - start
-        out = metric.compute()
-        t_all = time.perf_counter() - start
-        print(f"DenseCaptioning {mode:<15} update {t_update:6.2f} s, total {t_all:6.2f} s; "
-              f"CIDEr@0.5 {out['CIDEr@0.5']:.4f} BLEU-4@0.5 {out['BLEU-4@0.5']:.4f}", flush=True)
+        totals, values = {}, {}
+        for workers in (1, 2):
+            _fresh_tokenizer()
+            metric = DenseCaptioning(scorers=("bleu", "cider", "rouge"), mode=mode, workers=workers)
+            start = time.perf_counter()
+            for s in range(0, samples, 8):
+                metric.update(preds[s:s + 8], targets[s:s + 8])
+            t_update = time.perf_counter() - start
+            values[workers] = {k: float(v) for k, v in metric.compute().items()}
+            totals[workers] = time.perf_counter() - start
+            print(f"  DenseCaptioning {mode:<15} workers={workers}: update {t_update:6.2f} s, total "
+                  f"{totals[workers]:6.2f} s; CIDEr@0.5 {values[workers]['CIDEr@0.5']:.4f} "
+                  f"BLEU-4@0.5 {values[workers]['BLEU-4@0.5']:.4f}", flush=True)
+        diff = max(abs(values[1][k] - values[2][k]) for k in values[1])
+        _report(f"DenseCaptioning end to end, {mode}", totals[1], None, diff, totals[2])
 
 
 def main() -> None:
@@ -237,12 +313,17 @@ def main() -> None:
     parser.add_argument("--meteor-items", type=int, default=20000)
     parser.add_argument("--sections", default="captions,meteor,detection,dense")
     parser.add_argument("--quick", action="store_true", help="100 samples, for a smoke run")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="fraction of the TOD3Cap-val sample count (e.g. 0.25 on a loaded machine)")
     args = parser.parse_args()
     if args.quick:
         args.samples, args.meteor_items = 100, 500
+    args.samples = max(1, round(args.samples * args.scale))
     torch.set_num_threads(1)
     sections = set(args.sections.split(","))
-    print(f"mta_plugin.metrics benchmark: {args.samples} samples", flush=True)
+    load = os.getloadavg()
+    print(f"mta_plugin.metrics benchmark: {args.samples} samples; {available_cores()} cores; load average "
+          f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start", flush=True)
     if "captions" in sections or "meteor" in sections:
         hyps, refs = caption_corpus(args.samples, args.captions_per_sample)
         if "captions" in sections:
@@ -254,6 +335,9 @@ def main() -> None:
         bench_detection(*detection_scenes(args.samples, args.boxes_per_sample, args.max_gt_per_sample))
     if "dense" in sections:
         bench_dense(args.samples, args.captions_per_sample)
+    load = os.getloadavg()
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the end")
+    _print_table()
 
 
 if __name__ == "__main__":
