@@ -11,7 +11,7 @@ largest difference of the values:
   identical tokens);
 * scorers alone, both sides on the jar's tokens;
 * every step of this package on 1 core (``workers=1``) and on all cores (``workers=2``);
-* METEOR on ``--meteor-items`` captions (same jar on both sides, reported separately);
+* METEOR on ``--meteor-items`` captions (same jar on both sides; only with ``--sections ...,meteor``);
 * nuScenes detection: ``NuScenesDetection.update + compute`` from tensors against the
   devkit's ``filter_eval_boxes + DetectionEval.evaluate`` on prebuilt ``EvalBoxes``
   (building the devkit boxes is timed apart and not counted against the devkit);
@@ -311,7 +311,8 @@ def main() -> None:
     parser.add_argument("--boxes-per-sample", type=int, default=300)
     parser.add_argument("--max-gt-per-sample", type=int, default=80)
     parser.add_argument("--meteor-items", type=int, default=20000)
-    parser.add_argument("--sections", default="captions,meteor,detection,dense")
+    parser.add_argument("--sections", default="captions,detection,dense",
+                        help="comma-separated; add 'meteor' for METEOR (the same jar on both sides)")
     parser.add_argument("--quick", action="store_true", help="100 samples, for a smoke run")
     parser.add_argument("--scale", type=float, default=1.0,
                         help="fraction of the TOD3Cap-val sample count (e.g. 0.25 on a loaded machine)")

@@ -103,7 +103,10 @@ def test_two_workers_give_the_same_values_as_one(monkeypatch):
 
     monkeypatch.setattr(_parallel, "PARALLEL_MIN_ITEMS", 10)
     monkeypatch.setattr(_parallel, "available_cores", lambda: 2)
+    monkeypatch.setattr(_parallel.os, "getloadavg", lambda: (0.5, 0.5, 0.5))
     assert _parallel.resolve_workers(None, 150) == 2 and _parallel.resolve_workers(None, 5) == 1
+    monkeypatch.setattr(_parallel.os, "getloadavg", lambda: (1.8, 1.0, 1.0))  # no idle core: stay inline
+    assert _parallel.resolve_workers(None, 150) == 1 and _parallel.resolve_workers(2, 150) == 2
     with pytest.raises(MTAConfigError, match="`workers`"):
         caption_scores(preds, targets, workers=0)
 

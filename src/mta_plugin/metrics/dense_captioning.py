@@ -36,7 +36,7 @@ class DenseCaptioning(TypedListStateMetric):
         mode: ``"paper"`` (rotated IoU, one-to-one, mean over GT) or ``"tod3cap_compat"``.
         on_missing_meteor: without Java, ``"warn"`` (METEOR keys left out) or ``"raise"``.
         workers: processes for ``compute``'s scorers: ``1``, ``2`` (ROUGE-L forked beside
-            BLEU / CIDEr-D) or ``None`` (2 on a large set with 2 free cores). Same values.
+            BLEU / CIDEr-D) or ``None`` (2 on a large set when a core is idle). Same values.
         kwargs: passed to :class:`torchmetrics.Metric` (``sync_on_compute``, ``process_group``...).
 
     Raises:

@@ -51,8 +51,16 @@ def _can_fork() -> bool:
     return "fork" in mp.get_all_start_methods() and not mp.current_process().daemon
 
 
+def _a_core_is_free() -> bool:
+    """Whether the 1-minute load average leaves a core idle (a busy core makes a fork cost, not pay)."""
+    try:
+        return os.getloadavg()[0] <= available_cores() - 1
+    except OSError:  # pragma: no cover - no load average on this platform
+        return True
+
+
 def resolve_workers(workers: int | None, num_items: int) -> int:
-    """How many processes to use: ``workers``, or for ``None`` 2 on a large corpus with >= 2 cores.
+    """How many processes to use: ``workers``, or for ``None`` 2 on a large corpus with a free core.
 
     Raises:
         MTAConfigError: if ``workers`` is not ``None`` or a positive int.
@@ -60,7 +68,8 @@ def resolve_workers(workers: int | None, num_items: int) -> int:
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
         raise MTAConfigError(f"Expected `workers` to be None or a positive int, got {workers!r}")
     if workers is None:
-        workers = 2 if num_items >= PARALLEL_MIN_ITEMS and available_cores() >= 2 else 1
+        big = num_items >= PARALLEL_MIN_ITEMS
+        workers = 2 if big and available_cores() >= 2 and _a_core_is_free() else 1
     return workers if workers == 1 or _can_fork() else 1
 
 

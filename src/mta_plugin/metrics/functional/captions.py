@@ -37,7 +37,8 @@ def caption_scores(
         workers: processes to score with: ``1`` runs everything here; ``2`` computes ROUGE-L
             in a forked process beside BLEU / CIDEr-D, and PTB-tokenizes half of the distinct
             captions in one; ``None`` (default) uses 2 for corpora
-            of at least 20,000 items when 2 cores are free and ``fork`` exists. Same values.
+            of at least 20,000 items when the load average leaves a core idle and ``fork``
+            exists. Same values.
 
     Returns:
         ``{"BLEU-1": ..., "BLEU-4": ..., "CIDEr": ..., "ROUGE-L": ..., "METEOR": ...}`` scalars.

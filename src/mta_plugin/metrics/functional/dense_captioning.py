@@ -336,7 +336,7 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
         mode: ``"paper"`` or ``"tod3cap_compat"``.
         meteor: the METEOR process; ``None`` leaves METEOR out even if listed.
         workers: ``1``, ``2`` (ROUGE-L in a forked process) or ``None`` (2 on a large set
-            with 2 free cores); the values do not depend on it.
+            when a core is idle); the values do not depend on it.
 
     Returns:
         ``{"BLEU-1@0.25": ..., "CIDEr@0.5": ..., ...}`` floats.
