@@ -151,6 +151,7 @@ def _keeps_period_anywhere(original: str) -> bool:
 
 
 def _is_abbreviation_and_letter(dotted: str) -> bool:
+    """Whether the jar splits a ``word.x`` run into ``word.`` and ``x`` (ABBREV1 words before one letter)."""
     head, _, tail = dotted.rpartition(".")
     if len(tail) == 1 and head.lower() in ("ph.d", "ed.d"):
         return True
