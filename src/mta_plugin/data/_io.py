@@ -1,17 +1,21 @@
-"""Small file helpers shared by the readers and writers: JSON loading and atomic writes."""
+"""Small file helpers shared by the readers and writers: JSON loading and atomic writes.
+
+Writing goes through :mod:`mta_plugin._fileio` (atomic, fsynced, honouring the umask);
+``atomic_open`` is re-exported here for the modules that import it from this place.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
+from mta_plugin._fileio import atomic_open, atomic_write_json
 from mta_plugin.data.info_files import is_pickle_file
 from mta_plugin.errors import DataFormatError
+
+__all__ = ["atomic_open", "load_json", "write_json_atomic"]
 
 
 def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
@@ -51,45 +55,6 @@ def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
         ) from err
 
 
-@contextlib.contextmanager
-def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[Any]]:
-    """Open a temporary file next to ``path`` and move it onto ``path`` only on success.
-
-    A crash or exception inside the ``with`` block leaves ``path`` untouched (either absent
-    or with its previous content) and removes the temporary file.
-
-    Args:
-        path: The final file.
-        mode: ``"w"`` for text (UTF-8) or ``"wb"`` for bytes.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> target = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
-        >>> with atomic_open(target) as f:
-        ...     _ = f.write("hello")
-        >>> target.read_text()
-        'hello'
-    """
-    if mode not in ("w", "wb"):
-        raise ValueError(f"Expected `mode` to be 'w' or 'wb', got {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        encoding = "utf-8" if mode == "w" else None
-        with os.fdopen(fd, mode, encoding=encoding) as handle:
-            yield handle
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
-
-
 def write_json_atomic(path: str | os.PathLike[str], value: Any, indent: int | None = None) -> None:
-    """Write ``value`` as JSON to ``path`` atomically (temp file in the same folder, then
-    ``os.replace``)."""
-    with atomic_open(path, "w") as handle:
-        json.dump(value, handle, indent=indent)
+    """Write ``value`` as JSON to ``path`` atomically (see :mod:`mta_plugin._fileio`)."""
+    atomic_write_json(path, value, indent=indent)

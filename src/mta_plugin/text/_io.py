@@ -1,67 +1,19 @@
-"""Small file helpers shared by the text encoders and the caption-embedding cache.
+"""Small helpers shared by the text encoders and the caption-embedding cache.
 
-Every file is written atomically: the bytes go to a hidden temporary file in the
-destination folder, are flushed to disk, and the temporary file is then moved
-over the destination with :func:`os.replace`. Readers therefore see either the
-old file or the complete new one, never a half-written file, also when several
-processes (DDP ranks) write to the same folder.
+Files are written through :mod:`mta_plugin._fileio` (atomic, fsynced, honouring the umask).
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from mta_plugin.errors import MTAError
 
-TEMP_PREFIX = ".tmp-"
 _HASH_CHUNK = 1 << 20
 _FILE_DIGESTS: dict[tuple[str, int, int], str] = {}
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + :func:`os.replace`).
-
-    Args:
-        path: Destination file; its folder must exist.
-        data: The complete file content.
-
-    Returns:
-        The destination as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> target = pathlib.Path(tempfile.mkdtemp()) / "hello.txt"
-        >>> atomic_write_bytes(target, b"hi").read_bytes()
-        b'hi'
-    """
-    path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        # Never leave a temporary file behind, whatever interrupted the write.
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
-def atomic_write_json(path: str | os.PathLike[str], payload: Any) -> Path:
-    """Serialise ``payload`` as UTF-8 JSON and write it atomically to ``path``."""
-    text = json.dumps(payload, ensure_ascii=False, indent=1, sort_keys=True)
-    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
