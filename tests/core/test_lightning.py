@@ -238,7 +238,7 @@ def _step_captions() -> list[list[str]]:
     return [make_step_inputs(seed=s)[4] for s in range(3)]
 
 
-def test_warm_cache_gives_the_same_targets_whatever_the_order_and_lazy_encoding_would_not(tmp_path):
+def test_warm_cold_or_no_cache_give_the_same_targets_even_with_a_batch_sensitive_encoder(tmp_path):
     from mta_plugin.text_targets import TextTargets
 
     steps = _step_captions()
@@ -250,8 +250,11 @@ def test_warm_cache_gives_the_same_targets_whatever_the_order_and_lazy_encoding_
         assert targets.warm(order, progress=False) == 0  # nothing left to encode
         warmed.append(torch.cat([targets(step) for step in steps]))
     assert torch.equal(warmed[0], warmed[1])
-    lazy = TextTargets(BatchSensitiveEncoder(), str(tmp_path / "lazy"))  # encodes per step: other batches
-    assert not torch.equal(torch.cat([lazy(step) for step in steps]), warmed[0])
+    # Encoding on the fly in each step (other batches) gives the same bits: each caption is encoded alone.
+    lazy = TextTargets(BatchSensitiveEncoder(), str(tmp_path / "lazy"))
+    assert torch.equal(torch.cat([lazy(step) for step in steps]), warmed[0])
+    memory_only = TextTargets(BatchSensitiveEncoder())
+    assert torch.equal(torch.cat([memory_only(step) for step in steps]), warmed[0])
     assert TextTargets(BatchSensitiveEncoder()).warm(every, progress=False) == 0  # no cache directory
 
 
@@ -262,5 +265,6 @@ def test_callback_warms_the_cache_before_the_first_step(tmp_path):
                      warm_captions=lambda: every)
     trainer = _trainer(tmp_path, [cb], steps=4)
     trainer.fit(LitStack(), _loader(), _loader())
-    # one sorted pass over the distinct captions at setup; training steps found everything cached
-    assert encoder.calls == [sorted(set(every))]
+    # one sorted pass over the distinct captions at setup, each caption alone (the encoder is
+    # batch-sensitive); training steps found everything cached
+    assert encoder.calls == [[c] for c in sorted(set(every))]

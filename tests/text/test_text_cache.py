@@ -23,6 +23,7 @@ class CountingEncoder:
         self.inner = inner
         self.identity = inner.identity
         self.dim = inner.dim
+        self.batch_invariant = getattr(inner, "batch_invariant", False)  # a wrapper keeps the claim
         self.batches: list[list[str]] = []
 
     def encode(self, captions):
@@ -92,12 +93,12 @@ def test_layout_is_safetensors_plus_json_and_never_pickle(tmp_path, hashing):
     assert namespace["identity"] == hashing.identity and namespace["dim"] == 8
     (index_path,) = _files(cache, ".json")
     index = json.loads(index_path.read_text())
-    assert index["captions"] == ["a car", "a bus"]
-    assert index["keys"] == [caption_key(hashing.identity, c) for c in ("a car", "a bus")]
+    assert index["captions"] == ["a bus", "a car"]  # misses are stored in sorted order
+    assert index["keys"] == [caption_key(hashing.identity, c) for c in ("a bus", "a car")]
     from safetensors.torch import load_file
 
     stored = load_file(str(index_path.with_suffix(".safetensors")))["embeddings"]
-    assert torch.equal(stored, _expected(hashing, ["a car", "a bus"]))
+    assert torch.equal(stored, _expected(hashing, ["a bus", "a car"]))
     names = [p.name for p in tmp_path.rglob("*") if p.is_file()]
     assert not [n for n in names if n.endswith((".pt", ".pkl", ".pickle")) or n.startswith(".tmp")]
 
@@ -289,18 +290,3 @@ def test_cache_is_an_encoder_outside_module_trees_and_pickles(tmp_path, hashing)
     assert copy.stats.encoded == 0
     assert cache.get([]).shape == (0, 8)
 
-
-def test_atomic_write_leaves_nothing_behind_on_failure(tmp_path, monkeypatch):
-    from mta_plugin.text import _io
-
-    target = tmp_path / "file.bin"
-    target.write_bytes(b"old")
-
-    def fail(src, dst):
-        raise OSError("disk full")
-
-    monkeypatch.setattr(_io.os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
-        _io.atomic_write_bytes(target, b"new")
-    assert target.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.bin"]

@@ -1,20 +1,33 @@
-"""``mta-cache-text``: fill the caption-embedding cache for every caption of a dataset."""
+"""``mta-cache-text``: fill the caption-embedding cache for every caption of a dataset.
+
+The cache flushes a shard every ``chunk_size`` captions, so a run that is killed loses at
+most one chunk and the same command run again encodes only what is still missing. The
+cache encodes in its own canonical way (sorted, each caption alone unless the encoder is
+batch-invariant), so the embeddings equal those ``mta-train``'s warm-up or a training step
+would compute: a cache filled here gives bitwise-equal BLA targets.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from mta_plugin._fileio import to_plain
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._common import build_datamodule, log
 from mta_plugin.errors import MTAConfigError
-from mta_plugin.text_targets import build_text_encoder
 
 
 def run_cache_text(cfg: DictConfig) -> dict[str, Any]:
-    from mta_plugin.text import CaptionEmbeddingCache
+    """Everything ``mta-cache-text`` does, callable from Python with a composed config.
+
+    Returns:
+        A summary: ``captions`` (all occurrences), ``unique``, ``newly_encoded``,
+        ``cache`` (the namespace folder) and ``encoder`` (its identity).
+    """
+    from mta_plugin.text import CaptionEmbeddingCache, build_text_encoder
 
     if not cfg.mta.get("text_cache_dir"):
         raise MTAConfigError("Expected `mta.text_cache_dir` to name the cache folder, got null")
@@ -22,10 +35,11 @@ def run_cache_text(cfg: DictConfig) -> dict[str, Any]:
     captions: list[str] = []
     for split in cfg.splits:
         captions.extend(dm.all_captions(split))
-    unique = list(dict.fromkeys(captions))
-    encoder = build_text_encoder(OmegaConf.to_container(cfg.mta.text_encoder, resolve=True))
-    cache = CaptionEmbeddingCache(cfg.mta.text_cache_dir, encoder)
-    encoded = cache.warm(unique, batch_size=cfg.batch_size, progress=True)
+    unique = sorted(set(captions))
+    encoder = build_text_encoder(to_plain(cfg.mta.text_encoder))
+    cache = CaptionEmbeddingCache(cfg.mta.text_cache_dir, encoder, chunk_size=int(cfg.chunk_size),
+                                  exact=bool(cfg.get("exact", True)))
+    encoded = cache.warm(unique, batch_size=cfg.batch_size, progress=bool(cfg.get("progress", True)))
     summary = {"captions": len(captions), "unique": len(unique), "newly_encoded": encoded,
                "cache": str(cache.directory), "encoder": encoder.identity}
     log.info("Caption cache: %s", summary)

@@ -6,7 +6,10 @@ defaults:
   - _self_
 task_name: cache_text
 splits: [train, val]
-batch_size: 256
+batch_size: 256      # captions per encoder call, for batch-invariant encoders (or exact=false)
+chunk_size: 256      # captions between two flushes to disk: a killed run loses at most this many
+exact: true          # encode each caption alone: embeddings equal whichever way the cache is filled
+progress: true       # tqdm progress bar on stderr
 paths:
   output_dir: ${hydra:runtime.output_dir}
 hydra:

@@ -21,7 +21,8 @@ from mta_plugin.text.hashing import HashingTextEncoder
 from mta_plugin.text.hf_clip import HFCLIPTextEncoder
 from mta_plugin.text.minilm import MiniLMTextEncoder, packaged_minilm_path
 from mta_plugin.text.precomputed import MissingEmbeddingError, PrecomputedTextEmbeddings
-from mta_plugin.text.protocol import TextEncoder, check_embeddings
+from mta_plugin.text.protocol import TextEncoder, check_embeddings, encode_exact, is_batch_invariant
+from mta_plugin.text.targets import TextTargets
 
 __all__ = [
     "ENCODER_KINDS",
@@ -33,8 +34,11 @@ __all__ = [
     "MissingEmbeddingError",
     "PrecomputedTextEmbeddings",
     "TextEncoder",
+    "TextTargets",
     "build_text_encoder",
     "caption_key",
     "check_embeddings",
+    "encode_exact",
+    "is_batch_invariant",
     "packaged_minilm_path",
 ]

@@ -13,6 +13,19 @@ Each caption's key is ``caption_key(identity, caption)``, the SHA-256 of the
 encoder identity and the exact caption text (no normalisation: ``"a car"`` and
 ``"a car "`` are two entries).
 
+Filling. Misses are encoded in sorted order and flushed to disk every
+``chunk_size`` captions (one shard per chunk), so a process killed while
+warming loses at most the chunk it was encoding, and a rerun encodes only
+what is still missing. Each caption is encoded *on its own* (a batch of one)
+unless the encoder declares ``batch_invariant = True``: a transformer's last
+bits depend on the other captions of its batch (padding length, kernel
+blocking), so encoding alone is the only way the embedding of a caption is
+the same whichever way the cache is filled (``mta-cache-text`` over
+train+val, ``mta-train``'s warm-up over train, ``MTACallback(warm_captions=...)``,
+or a training step meeting an uncached caption). Cold and warm caches
+therefore give bitwise-equal BLA targets. ``exact=False`` batches misses
+instead (faster on a GPU, equal only to about 1e-7).
+
 Concurrency. Files are immutable once written, and every file is written
 atomically (temporary file + ``os.replace``). A shard's ``.json`` index is
 written *after* its ``.safetensors`` file and is the commit point: readers
@@ -57,9 +70,11 @@ from typing import Any, Literal
 
 import torch
 
+from mta_plugin._fileio import TEMP_PREFIX, atomic_write_bytes
+from mta_plugin._fileio import atomic_write_json as _write_json
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
-from mta_plugin.text._io import TEMP_PREFIX, atomic_write_bytes, atomic_write_json, check_captions
-from mta_plugin.text.protocol import TextEncoder, check_embeddings
+from mta_plugin.text._io import check_captions
+from mta_plugin.text.protocol import TextEncoder, check_embeddings, is_batch_invariant
 
 CACHE_FORMAT = "mta_plugin.caption_embedding_cache"
 CACHE_VERSION = 1
@@ -67,6 +82,13 @@ NAMESPACE_FILE = "namespace.json"
 SHARD_FOLDER = "shards"
 _TENSOR_KEY = "embeddings"
 _STALE_SECONDS = 3600.0
+DEFAULT_CHUNK_SIZE = 256
+"""Captions encoded between two flushes to disk: at most this many are lost to a kill."""
+
+
+def atomic_write_json(path: str | os.PathLike[str], payload: Any) -> Path:
+    """Write a cache metadata file: UTF-8 JSON, sorted keys, atomically (see :mod:`mta_plugin._fileio`)."""
+    return _write_json(path, payload, indent=1, sort_keys=True, ensure_ascii=False)
 
 
 def caption_key(identity: str, caption: str) -> str:
@@ -147,6 +169,11 @@ def _progress_bar(total: int, enabled: bool) -> Any:
     return tqdm(total=total, desc="Encoding captions", unit="caption")
 
 
+def _check_positive(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise MTAConfigError(f"Expected `{name}` to be a positive int, got {value!r}")
+
+
 class CaptionEmbeddingCache:
     """Caption -> embedding cache on disk, in front of a frozen :class:`TextEncoder`.
 
@@ -161,8 +188,13 @@ class CaptionEmbeddingCache:
         root: Cache root folder (created if missing); one namespace folder per
             encoder identity lives inside it.
         encoder: The frozen encoder computing the misses.
-        batch_size: Captions per ``encoder.encode`` call.
-        max_shard_rows: Rows per shard file at most.
+        batch_size: Captions per ``encoder.encode`` call for a batch-invariant
+            encoder, or with ``exact=False``.
+        max_shard_rows: Rows per shard file at most (``compact`` merges up to it).
+        chunk_size: Captions encoded between two flushes to disk (one shard per
+            chunk, at most ``max_shard_rows``): a killed fill loses at most one chunk.
+        exact: Encode each caption alone unless the encoder is batch-invariant, so
+            its embedding never depends on the captions it was filled with.
         on_corrupt: ``"raise"`` a :class:`DataFormatError` naming a corrupt
             shard, or ``"reencode"`` its captions after setting it aside.
 
@@ -189,15 +221,22 @@ class CaptionEmbeddingCache:
         *,
         batch_size: int = 256,
         max_shard_rows: int = 8192,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        exact: bool = True,
         on_corrupt: Literal["raise", "reencode"] = "raise",
     ) -> None:
         self._check_arguments(encoder, batch_size, max_shard_rows, on_corrupt)
+        _check_positive("chunk_size", chunk_size)
+        if not isinstance(exact, bool):
+            raise MTAConfigError(f"Expected `exact` to be a bool, got {exact!r}")
         self._root = Path(root)
         self._encoder = encoder
         self._identity = str(encoder.identity)
         self._dim = int(encoder.dim)
         self._batch_size = batch_size
         self._max_shard_rows = max_shard_rows
+        self._chunk_size = min(chunk_size, max_shard_rows)
+        self._exact = exact
         self._on_corrupt = on_corrupt
         self._directory = self._root / namespace_name(self._identity)
         self._shard_dir = self._directory / SHARD_FOLDER
@@ -227,9 +266,8 @@ class CaptionEmbeddingCache:
             raise MTAConfigError(
                 f"Expected `encoder.dim` to be a positive int, got {encoder.dim!r}"
             )
-        for name, value in (("batch_size", batch_size), ("max_shard_rows", max_shard_rows)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise MTAConfigError(f"Expected `{name}` to be a positive int, got {value!r}")
+        _check_positive("batch_size", batch_size)
+        _check_positive("max_shard_rows", max_shard_rows)
         if on_corrupt not in ("raise", "reencode"):
             raise MTAConfigError(
                 f"Expected `on_corrupt` to be one of 'raise', 'reencode', got {on_corrupt!r}"
@@ -246,6 +284,11 @@ class CaptionEmbeddingCache:
     def dim(self) -> int:
         """Embedding size."""
         return self._dim
+
+    @property
+    def batch_invariant(self) -> bool:
+        """Whether an embedding is independent of the captions it is requested with."""
+        return self._exact or is_batch_invariant(self._encoder)
 
     @property
     def encoder(self) -> TextEncoder:
@@ -267,8 +310,8 @@ class CaptionEmbeddingCache:
     def get(self, captions: Sequence[str]) -> torch.Tensor:
         """Embeddings of ``captions``, one row each, in order: float32 CPU ``[n, dim]``.
 
-        Cached captions are read; the distinct misses are encoded in batches of
-        ``batch_size``, written as a new shard and remembered.
+        Cached captions are read; the distinct misses are encoded in sorted order
+        (see the module docstring), written as new shards and remembered.
         """
         captions = check_captions(captions)
         if not captions:
@@ -280,8 +323,7 @@ class CaptionEmbeddingCache:
             self.stats.misses += len(missing)
             self.stats.hits += len(keys) - len(missing)
             if missing:
-                first = dict(zip(keys, captions))
-                self._encode_and_store(missing, [first[key] for key in missing], None)
+                self._encode_and_store(self._sorted_misses(missing, keys, captions), None)
             return self._gather(keys)
 
     def encode(self, captions: Sequence[str]) -> torch.Tensor:
@@ -294,8 +336,10 @@ class CaptionEmbeddingCache:
         """Make sure every caption of a dataset is cached; returns how many were encoded.
 
         Shards already on disk are read and verified; the missing distinct captions
-        are encoded in batches (``batch_size``, default the cache's) with a tqdm
-        progress bar when ``progress`` is true and tqdm is installed.
+        are encoded in sorted order and flushed every ``chunk_size`` captions, with a
+        tqdm progress bar when ``progress`` is true and tqdm is installed. A rerun
+        after a kill encodes only what no flushed chunk holds. ``batch_size``
+        (default the cache's) applies where batching is allowed (see ``exact``).
         """
         captions = check_captions(captions)
         if batch_size is not None and (
@@ -306,10 +350,10 @@ class CaptionEmbeddingCache:
             distinct = list(dict.fromkeys(captions))
             keys = [caption_key(self._identity, caption) for caption in distinct]
             missing = self._resolve(keys)
-            first = dict(zip(keys, distinct))
             bar = _progress_bar(len(missing), progress)
             try:
-                self._encode_and_store(missing, [first[key] for key in missing], bar, batch_size)
+                pairs = self._sorted_misses(missing, keys, distinct)
+                self._encode_and_store(pairs, bar, batch_size)
             finally:
                 bar.close()
             return len(missing)
@@ -556,21 +600,33 @@ class CaptionEmbeddingCache:
 
     # -- writing shards -------------------------------------------------------------------------
 
+    @staticmethod
+    def _sorted_misses(
+        missing: list[str], keys: list[str], captions: list[str]
+    ) -> list[tuple[str, str]]:
+        """(caption, key) of each miss, in caption order: the cache's one fill order."""
+        wanted = set(missing)
+        return sorted({(c, k) for k, c in zip(keys, captions) if k in wanted})
+
     def _encode_and_store(
-        self, keys: list[str], captions: list[str], bar: Any, batch_size: int | None = None
+        self, pairs: list[tuple[str, str]], bar: Any, batch_size: int | None = None
     ) -> None:
+        """Encode ``(caption, key)`` pairs and commit one shard per ``chunk_size`` of them."""
         step = self._batch_size if batch_size is None else batch_size
-        for start in range(0, len(keys), self._max_shard_rows):
-            chunk = captions[start : start + self._max_shard_rows]
+        if self._exact and not is_batch_invariant(self._encoder):
+            step = 1
+        for start in range(0, len(pairs), self._chunk_size):
+            chunk = pairs[start : start + self._chunk_size]
+            captions = [caption for caption, _ in chunk]
             parts = []
-            for offset in range(0, len(chunk), step):
-                batch = chunk[offset : offset + step]
+            for offset in range(0, len(captions), step):
+                batch = captions[offset : offset + step]
                 out = self._encoder.encode(batch)
                 parts.append(check_embeddings(out, len(batch), self._dim, self._identity))
                 self.stats.encoded += len(batch)
                 if bar is not None:
                     bar.update(len(batch))
-            self._write_shard(keys[start : start + self._max_shard_rows], chunk, torch.cat(parts))
+            self._write_shard([key for _, key in chunk], captions, torch.cat(parts))
 
     def _write_shard(self, keys: list[str], captions: list[str], matrix: torch.Tensor) -> bool:
         """Commit a new shard; keep it in memory either way. Returns whether it reached disk."""
@@ -648,6 +704,8 @@ class CaptionEmbeddingCache:
             "encoder": self._encoder,
             "batch_size": self._batch_size,
             "max_shard_rows": self._max_shard_rows,
+            "chunk_size": self._chunk_size,
+            "exact": self._exact,
             "on_corrupt": self._on_corrupt,
         }
 

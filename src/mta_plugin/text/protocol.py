@@ -39,6 +39,11 @@ class TextEncoder(Protocol):
 
     ``encode(captions)`` returns a float32 CPU tensor ``[len(captions), dim]``
     computed under ``torch.no_grad``; it never requires grad.
+
+    An encoder may also set ``batch_invariant = True`` when a caption's embedding
+    never depends on the other captions of the call (a table lookup, a hash);
+    without it, :func:`encode_exact` and the caption cache encode one caption at
+    a time (see :func:`encode_exact`).
     """
 
     identity: str
@@ -92,3 +97,33 @@ def check_embeddings(
             f"got NaN or infinity in {bad} of {count} rows"
         )
     return out
+
+
+def is_batch_invariant(encoder: object) -> bool:
+    """Whether ``encoder`` declares ``batch_invariant = True`` (a missing attribute means no)."""
+    return getattr(encoder, "batch_invariant", False) is True
+
+
+def encode_exact(encoder: TextEncoder, captions: Sequence[str], batch_size: int = 256) -> torch.Tensor:
+    """Embed ``captions`` so that each row does not depend on the others: float32 CPU ``[n, dim]``.
+
+    A transformer's output for one caption changes in its last bits with the
+    captions it is batched with (the padding length, and which kernel blocks a
+    row falls in), so a caption met in a training step, in ``mta-train``'s
+    warm-up or in ``mta-cache-text`` would get three slightly different targets.
+    Each caption is therefore encoded alone, unless the encoder declares
+    ``batch_invariant = True``, in which case batches of ``batch_size`` are used.
+
+    Example:
+        >>> from mta_plugin.text import HashingTextEncoder
+        >>> encode_exact(HashingTextEncoder(dim=4), ["a car", "a bus"]).shape
+        torch.Size([2, 4])
+    """
+    captions = list(captions)
+    dim, identity = int(encoder.dim), str(encoder.identity)
+    step = batch_size if is_batch_invariant(encoder) else 1
+    parts = [
+        check_embeddings(encoder.encode(captions[i : i + step]), len(captions[i : i + step]), dim, identity)
+        for i in range(0, len(captions), step)
+    ]
+    return torch.cat(parts) if parts else torch.zeros(0, dim)
