@@ -111,8 +111,13 @@ def _temp_name(path: Path) -> str:
     return f"{TEMP_PREFIX}{path.name}-{secrets.token_hex(4)}"
 
 
-def _commit(tmp: Path, path: Path) -> None:
-    """fsync + chmod ``tmp``, move it onto ``path`` and fsync the folder."""
+def commit_file(tmp: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """Move a complete file ``tmp`` onto ``path`` durably: fsync, umask mode, replace, fsync the folder.
+
+    For files another library wrote (``save_pretrained`` into a staging folder); ``tmp``
+    must be on the same file system as ``path``.
+    """
+    tmp, path = Path(tmp), Path(path)
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -121,6 +126,23 @@ def _commit(tmp: Path, path: Path) -> None:
     os.chmod(tmp, file_mode())
     os.replace(tmp, path)
     fsync_dir(path.parent)
+    return path
+
+
+def fsync_tree(folder: str | os.PathLike[str]) -> None:
+    """fsync every file and folder under ``folder`` (before a staged folder is renamed into place).
+
+    Files written plainly inside a staging folder (images of a dataset) get their
+    durability here, in one pass, instead of one temporary file each.
+    """
+    for current, _, files in os.walk(folder):
+        for name in files:
+            fd = os.open(os.path.join(current, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(current)
 
 
 @contextlib.contextmanager
@@ -145,7 +167,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp
         if not tmp.is_file():
             raise MTAConfigError(f"Expected the writer of `{path}` to write a file, got none at `{tmp}`")
-        _commit(tmp, path)
+        commit_file(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -291,10 +313,12 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "commit_file",
     "current_umask",
     "dir_mode",
     "file_mode",
     "fsync_dir",
+    "fsync_tree",
     "is_temp_name",
     "make_dirs",
     "make_staging_dir",

@@ -109,11 +109,11 @@ def draw_samples(samples: list[dict[str, Any]], directory: str | os.PathLike, ex
 def write_json_atomic(path: str | os.PathLike, payload: Mapping[str, Any]) -> Path:
     """Write JSON so that the file is either the old one or the complete new one.
 
-    The text goes to a hidden temporary file next to ``path``, is flushed to disk and then moved
-    over ``path`` with ``os.replace``; an exception midway removes the temporary file and leaves
-    the previous ``path`` as it was. Non-finite floats become ``null`` (strict JSON).
+    Written through :func:`mta_plugin._fileio.atomic_open` (temporary file, fsync, umask mode,
+    ``os.replace``); an exception midway leaves the previous ``path`` as it was. Non-finite
+    floats become ``null`` (strict JSON).
     """
-    from mta_plugin.data._io import atomic_open
+    from mta_plugin._fileio import atomic_open
 
     path = Path(path)
     with atomic_open(path, "w") as f:

@@ -15,7 +15,6 @@ When no MTA controller is attached they simply export the model as it is.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass
@@ -68,17 +67,11 @@ def export_onnx(model: nn.Module, path: str | os.PathLike, args: Any, **onnx_kwa
     Uses ``torch.onnx.export`` (needs the ``onnx`` package; the dynamo exporter
     also needs ``onnxscript``). Extra keyword arguments go to ``torch.onnx.export``.
     """
+    from mta_plugin._fileio import atomic_path
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        with detached(model), _eval_mode(model):
-            torch.onnx.export(model, _normalise_args(args), tmp, **onnx_kwargs)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp, detached(model), _eval_mode(model):
+        torch.onnx.export(model, _normalise_args(args), str(tmp), **onnx_kwargs)
     return path
 
 

@@ -62,9 +62,9 @@ def rebuild_bare(module: Any) -> Any:
 
 
 def save_program_atomic(program: torch.export.ExportedProgram, path: Path) -> Path:
-    """``torch.export.save`` through :func:`~mta_plugin.data._io.atomic_open`: the previous ``path`` stays intact
+    """``torch.export.save`` through :func:`~mta_plugin._fileio.atomic_open`: the previous ``path`` stays intact
     and no partial file is left when saving fails midway (disk full, an unserialisable node)."""
-    from mta_plugin.data._io import atomic_open
+    from mta_plugin._fileio import atomic_open
 
     with atomic_open(path, "wb") as handle:
         torch.export.save(program, handle)

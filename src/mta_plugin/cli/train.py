@@ -12,9 +12,9 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, OmegaConf
 
+from mta_plugin._fileio import atomic_open
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._common import build_datamodule, build_model, export_artifacts, log, mta_config, output_dir
-from mta_plugin.data._io import atomic_open
 from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
 from mta_plugin.lightning import MTACallback
 

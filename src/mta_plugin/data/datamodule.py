@@ -26,6 +26,7 @@ from typing import Any
 import lightning as L
 from torch.utils.data import DataLoader
 
+from mta_plugin._fileio import to_plain
 from mta_plugin.data.captions import DEFAULT_CAPTIONS_FILE, DEFAULT_FALLBACK_CAPTION, CaptionTable
 from mta_plugin.data.dataset import (
     DEFAULT_POINT_CLOUD_RANGE,
@@ -42,15 +43,6 @@ from mta_plugin.data.synthetic.generator import generate_synthetic_dataset
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 
 log = logging.getLogger(__name__)
-
-
-def _plain(value: Any) -> Any:
-    """OmegaConf containers to plain Python (without importing omegaconf eagerly)."""
-    if type(value).__module__.startswith("omegaconf"):
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(value, resolve=True)
-    return value
 
 
 class NuScenesCaptionDataModule(L.LightningDataModule):
@@ -113,8 +105,8 @@ class NuScenesCaptionDataModule(L.LightningDataModule):
         self.splits_file = str(splits_file)
         self.captions_path = self.data_root / captions_file
         self.splits_path = self.data_root / splits_file
-        self.image_size = check_image_size(_plain(image_size))
-        self.point_cloud_range = check_point_cloud_range(_plain(point_cloud_range))
+        self.image_size = check_image_size(to_plain(image_size))
+        self.point_cloud_range = check_point_cloud_range(to_plain(point_cloud_range))
         for name, value, low in (("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise MTAConfigError(f"Expected `{name}` to be an integer >= {low}, got {value!r}")
@@ -125,7 +117,7 @@ class NuScenesCaptionDataModule(L.LightningDataModule):
             raise MTAConfigError(
                 f"Expected `fallback_caption` to be a non-empty string, got {fallback_caption!r}"
             )
-        generate_if_missing = _plain(generate_if_missing)
+        generate_if_missing = to_plain(generate_if_missing)
         if generate_if_missing is not None and not isinstance(generate_if_missing, Mapping):
             raise MTAConfigError(
                 "Expected `generate_if_missing` to be a mapping of generator arguments or None, "

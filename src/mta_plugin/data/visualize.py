@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from mta_plugin._fileio import atomic_open
 from mta_plugin.boxes import DETECTION_CLASSES
-from mta_plugin.data._io import atomic_open
 from mta_plugin.data.geometry import box_corners
 from mta_plugin.errors import MTAError, ShapeError
 

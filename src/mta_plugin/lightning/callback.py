@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -190,18 +189,13 @@ def _probe_for(pl_module: pl.LightningModule) -> Any:
 
 def save_inference_checkpoint(pl_module: torch.nn.Module, path: str | os.PathLike) -> Path:
     """Write ``{"state_dict": bare state_dict, "hyper_parameters": ...}`` atomically; no MTA key inside."""
+    from mta_plugin._fileio import atomic_open
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"state_dict": inference_state_dict(pl_module)}
     hparams = getattr(pl_module, "hparams", None)
     if hparams:
         payload["hyper_parameters"] = dict(hparams)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "wb") as handle:
+        torch.save(payload, handle)
     return path

@@ -11,13 +11,13 @@ from __future__ import annotations
 import copy
 import json
 import os
-import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from mta_plugin._fileio import atomic_path, atomic_write_text, to_plain
 from mta_plugin.errors import DataFormatError, MTAConfigError
 from mta_plugin.reference.backbone import ImageBackbone
 from mta_plugin.reference.bev_head import DEFAULT_POINT_CLOUD_RANGE, BEVFormerLiteHead
@@ -153,7 +153,7 @@ def build_reference_stack(
     unknown = sorted(set(overrides) - set(cfg))
     if unknown:
         raise MTAConfigError(f"Expected build config keys among {sorted(cfg)}, got unknown {unknown}")
-    cfg.update(_plain(overrides))
+    cfg.update(to_plain(overrides, strict=True, what="build config"))
     tok = _resolve_tokenizer(tokenizer, cfg["llm_path"], caption_corpus)
     model = TOD3CapLite(
         img_backbone=ImageBackbone(cfg["backbone_channels"], cfg["embed_dims"]),
@@ -168,22 +168,6 @@ def build_reference_stack(
     )
     model.build_config = cfg
     return model
-
-
-def _plain(value: Any) -> Any:
-    """Plain JSON-able copy of a config value (Hydra passes ``ListConfig`` / ``DictConfig``)."""
-    if isinstance(value, (str, bytes, int, float, bool)) or value is None:
-        return value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, Iterable):
-        return [_plain(v) for v in value]
-    raise MTAConfigError(
-        f"Expected build config values to be JSON-like (numbers, strings, lists), got "
-        f"{type(value).__name__}"
-    )
 
 
 def _resolve_tokenizer(tokenizer: Any, llm_path: str | None, corpus: Iterable[str] | None) -> Any:
@@ -255,8 +239,7 @@ def _saved_state(model: TOD3CapLite) -> dict[str, torch.Tensor]:
 def save_reference_stack(model: TOD3CapLite, directory: str | os.PathLike) -> Path:
     """Write ``config.json``, ``model.safetensors`` and ``tokenizer/`` to ``directory``.
 
-    Every file is written to a temporary name in the same folder and moved in with
-    ``os.replace``.
+    Every file is written through :mod:`mta_plugin._fileio` (atomic, fsynced, umask modes).
 
     Raises:
         MTAConfigError: if ``model`` was not built by :func:`build_reference_stack`.
@@ -270,9 +253,9 @@ def save_reference_stack(model: TOD3CapLite, directory: str | os.PathLike) -> Pa
     target = Path(directory)
     target.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in _saved_state(model).items()}
-    _atomic_write(target / "model.safetensors", lambda p: save_file(state, str(p)))
-    text = json.dumps(model.build_config, indent=2, sort_keys=True)
-    _atomic_write(target / "config.json", lambda p: p.write_text(text, encoding="utf-8"))
+    with atomic_path(target / "model.safetensors") as tmp:
+        save_file(state, str(tmp))
+    atomic_write_text(target / "config.json", json.dumps(model.build_config, indent=2, sort_keys=True))
     save_tokenizer(model.tokenizer, target / "tokenizer")
     return target
 
@@ -304,14 +287,3 @@ def load_reference_stack(directory: str | os.PathLike, map_location: str = "cpu"
             f"{sorted(missing)[:5]} and unexpected {sorted(result.unexpected_keys)[:5]}"
         )
     return model
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)

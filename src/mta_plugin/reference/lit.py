@@ -22,6 +22,7 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 
+from mta_plugin._fileio import to_plain
 from mta_plugin.errors import MTAConfigError, MTAWarning
 from mta_plugin.lightning import MTAMixin
 from mta_plugin.reference.factory import build_reference_stack
@@ -32,16 +33,8 @@ DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
 DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True}
 
 
-def _plain(value: Any) -> Any:
-    if type(value).__module__.startswith("omegaconf"):
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(value, resolve=True)
-    return value
-
-
 def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
-    given = dict(_plain(given) or {})
+    given = dict(to_plain(given) or {})
     unknown = sorted(set(given) - set(defaults))
     if unknown:
         raise MTAConfigError(f"Unknown key(s) {unknown} in `{name}`; expected some of {sorted(defaults)}")
@@ -91,7 +84,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         class_frequencies: Mapping[str, int] | None = None,
     ) -> None:
         super().__init__()
-        stack_cfg = dict(_plain(stack) or {})
+        stack_cfg = dict(to_plain(stack) or {})
         preset_name = stack_cfg.pop("preset", "demo")
         self.loss_weights = _merged(DEFAULT_LOSS_WEIGHTS, loss_weights, "loss_weights")
         self.optim_cfg = _merged(DEFAULT_OPTIMIZER, optimizer, "optimizer")
@@ -107,7 +100,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         self.save_hyperparameters(ignore=["caption_corpus"])
         self.stack = build_reference_stack(preset_name, tokenizer=tokenizer, caption_corpus=caption_corpus,
                                            **stack_cfg)
-        self.class_frequencies = dict(_plain(class_frequencies) or {}) or None
+        self.class_frequencies = dict(to_plain(class_frequencies) or {}) or None
         self._val_metrics: dict[str, Any] | None = None
 
     # ----------------------------------------------------------------- graph

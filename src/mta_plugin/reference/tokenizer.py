@@ -15,8 +15,6 @@ For a real Llama checkpoint use :func:`load_tokenizer` on the checkpoint directo
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -102,7 +100,8 @@ def save_tokenizer(tokenizer, save_dir: str | os.PathLike) -> Path:
     """Save a tokenizer with ``save_pretrained``, atomically file by file.
 
     The files are first written to a temporary folder next to ``save_dir`` and then moved in
-    with ``os.replace``, so a crash never leaves a half-written ``tokenizer.json``.
+    one by one with :func:`mta_plugin._fileio.commit_file` (fsync, umask mode, ``os.replace``),
+    so a crash never leaves a half-written ``tokenizer.json``.
 
     Args:
         tokenizer: any ``transformers`` tokenizer.
@@ -111,15 +110,13 @@ def save_tokenizer(tokenizer, save_dir: str | os.PathLike) -> Path:
     Returns:
         The destination folder.
     """
-    target = Path(save_dir)
-    target.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".tokenizer-", dir=target.parent))
-    try:
+    from mta_plugin._fileio import commit_file, make_dirs, staging_dir
+
+    target = make_dirs(save_dir)
+    with staging_dir(target.parent, target.name) as staging:
         tokenizer.save_pretrained(staging)
         for item in staging.iterdir():
-            os.replace(item, target / item.name)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+            commit_file(item, target / item.name)
     return target
 
 

@@ -6,6 +6,7 @@ import inspect
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from mta_plugin._fileio import to_plain
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.text.hashing import HashingTextEncoder
 from mta_plugin.text.hf_clip import HFCLIPTextEncoder
@@ -19,22 +20,6 @@ ENCODER_KINDS: dict[str, Callable[..., TextEncoder]] = {
     "precomputed": PrecomputedTextEmbeddings,
     "hashing": HashingTextEncoder,
 }
-
-
-def _plain(cfg: Any) -> dict[str, Any]:
-    """A DictConfig or Mapping as a plain dict (interpolations resolved)."""
-    try:
-        from omegaconf import DictConfig, OmegaConf
-    except ImportError:  # pragma: no cover - omegaconf is a core dependency
-        DictConfig = ()  # type: ignore[assignment,misc]
-    if DictConfig and isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    if isinstance(cfg, Mapping):
-        return dict(cfg)
-    raise MTAConfigError(
-        "Expected the text encoder config to be a mapping such as {kind: minilm}, "
-        f"got {type(cfg).__name__}"
-    )
 
 
 def _check_options(kind: str, factory: Callable[..., Any], options: dict[str, Any]) -> None:
@@ -74,7 +59,12 @@ def build_text_encoder(cfg: Any = None) -> TextEncoder:
         cfg = {"kind": "minilm"}
     if isinstance(cfg, TextEncoder) and not isinstance(cfg, Mapping):
         return cfg
-    options = _plain(cfg)
+    options = to_plain(cfg)
+    if not isinstance(options, dict):
+        raise MTAConfigError(
+            "Expected the text encoder config to be a mapping such as {kind: minilm}, "
+            f"got {type(cfg).__name__}"
+        )
     if "_target_" in options:
         from hydra.utils import instantiate
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from mta_plugin._fileio import fsync_tree, make_dirs, make_staging_dir
 from mta_plugin.boxes import ATTRIBUTES
 from mta_plugin.data._io import write_json_atomic
 from mta_plugin.data.cameras import (
@@ -433,7 +433,7 @@ class _DatasetWriter:
 def _install(tmp: Path, root: Path, overwrite: bool) -> None:
     """Move the finished dataset folder onto ``root``."""
     if root.exists() and any(root.iterdir()):
-        trash = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
+        trash = make_staging_dir(root.parent, f"{root.name}.old")
         os.replace(root, trash / root.name)
         os.replace(tmp, root)
         shutil.rmtree(trash, ignore_errors=True)
@@ -518,8 +518,8 @@ def generate_synthetic_dataset(
             f"Expected `root` ({root}) to be absent or an empty folder, got existing content "
             f"(pass overwrite=True to replace it)"
         )
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    make_dirs(root.parent)
+    tmp = make_staging_dir(root.parent, root.name)  # not mkdtemp: the folder stays, with umask modes
     try:
         info = _write(
             tmp,
@@ -538,6 +538,7 @@ def generate_synthetic_dataset(
             splits_file,
             dict(class_frequencies) if class_frequencies else None,
         )
+        fsync_tree(tmp)  # images are written plainly inside the staging folder
         _install(tmp, root, overwrite)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
