@@ -52,3 +52,29 @@ def save_tiny_clip(folder: Path, seed: int):
     model.save_pretrained(folder)
     tokenizer.save_pretrained(folder)
     return model, tokenizer
+
+
+class SlowLoggingEncoder:
+    """Hashing vectors, ``delay`` seconds per caption, each encoded caption appended to ``log``.
+
+    Built by ``mta-cache-text`` from a ``_target_`` node in a subprocess that the test kills:
+    the log says what was encoded, the cache's shards what survived.
+    """
+
+    def __init__(self, log: str, delay: float = 0.0, dim: int = 16) -> None:
+        from mta_plugin.text import HashingTextEncoder
+
+        self._inner = HashingTextEncoder(dim=dim)
+        self.identity = self._inner.identity
+        self.dim = dim
+        self.batch_invariant = True
+        self.log, self.delay = log, delay
+
+    def encode(self, captions):
+        import time
+
+        time.sleep(self.delay * len(captions))
+        out = self._inner.encode(captions)
+        with open(self.log, "a", encoding="utf-8") as handle:
+            handle.writelines(caption.replace("\n", " ") + "\n" for caption in captions)
+        return out
