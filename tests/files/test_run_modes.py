@@ -57,13 +57,19 @@ def _compose(root: Path):
 
 @pytest.mark.parametrize("umask", [0o022, 0o002], ids=["umask022", "umask002"])
 def test_everything_a_run_writes_follows_the_umask(tmp_path, umask):
+    # Lightning saves its checkpoints through an fsspec transaction, which chmods the moved file with a
+    # umask that fsspec reads once per process (an lru_cache): forget it, since this test changes the umask.
+    from fsspec.implementations import local as fsspec_local
+
     root = tmp_path / "shared"
     old = os.umask(umask)
+    fsspec_local.get_umask.cache_clear()
     try:
         root.mkdir()
         results = run_train(_compose(root))
     finally:
         os.umask(old)
+        fsspec_local.get_umask.cache_clear()
     assert "onnx_error" not in results["export"], results["export"].get("onnx_error")
     for rel in EXPECTED:
         assert (root / rel).exists(), rel
