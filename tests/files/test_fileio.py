@@ -163,3 +163,9 @@ def test_to_plain_converts_omegaconf_dataclasses_and_paths():
     assert to_plain({"x": marker})["x"] is marker  # kept as is unless strict
     with pytest.raises(MTAConfigError, match="Expected `build config` to hold plain values.*object"):
         to_plain({"x": marker}, strict=True, what="build config")
+
+
+def test_module_examples_run():
+    import doctest
+
+    assert doctest.testmod(_fileio, raise_on_error=True).attempted >= 5

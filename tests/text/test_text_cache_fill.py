@@ -171,3 +171,23 @@ def test_fill_order_and_batching_do_not_change_a_single_bit(tmp_path, minilm):
         results[name] = targets(train)
     for name, got in results.items():
         assert torch.equal(got, alone), name
+
+
+def test_batch_invariance_is_declared_and_not_inherited_through_an_encode_override():
+    from mta_plugin.text import PrecomputedTextEmbeddings, encode_exact, is_batch_invariant
+
+    class Shifted(HashingTextEncoder):
+        def encode(self, captions):
+            return super().encode(captions) + 1e-6 * len(captions)  # depends on the batch
+
+    assert is_batch_invariant(HashingTextEncoder(dim=4))
+    assert is_batch_invariant(PrecomputedTextEmbeddings(embeddings={"a": [1.0]}))
+    assert not is_batch_invariant(Shifted(dim=4))
+    sensitive, invariant = _Counting(Shifted(dim=4)), _Counting(HashingTextEncoder(dim=4))
+    captions = [f"c{i}" for i in range(5)]
+    alone = torch.cat([Shifted(dim=4).encode([c]) for c in captions])
+    assert torch.equal(encode_exact(sensitive, captions), alone)
+    assert [len(b) for b in sensitive.batches] == [1] * 5
+    encode_exact(invariant, captions, batch_size=2)
+    assert [len(b) for b in invariant.batches] == [2, 2, 1]
+    assert encode_exact(invariant, []).shape == (0, 4)

@@ -34,14 +34,6 @@ class HashingTextEncoder:
         'hashing:dim4:seed0:l2'
     """
 
-    @property
-    def batch_invariant(self) -> bool:
-        """Each row is computed from its caption alone, so callers may batch freely.
-
-        A subclass that overrides ``encode`` loses the claim unless it restates it.
-        """
-        return type(self).encode is HashingTextEncoder.encode
-
     def __init__(self, dim: int = 64, *, seed: int = 0, normalize: bool = True) -> None:
         if not isinstance(dim, int) or dim < 1:
             raise MTAConfigError(f"Expected `dim` to be a positive int, got {dim!r}")
@@ -57,6 +49,14 @@ class HashingTextEncoder:
     def identity(self) -> str:
         """``hashing:dim<dim>:seed<seed>:<l2|raw>``."""
         return self._identity
+
+    @property
+    def batch_invariant(self) -> bool:
+        """Each row is computed from its caption alone, so callers may batch freely.
+
+        A subclass that overrides ``encode`` loses the claim unless it restates it.
+        """
+        return type(self).encode is HashingTextEncoder.encode
 
     @property
     def dim(self) -> int:

@@ -140,14 +140,6 @@ class PrecomputedTextEmbeddings:
         [[0.0, 1.0], [1.0, 0.0]]
     """
 
-    @property
-    def batch_invariant(self) -> bool:
-        """A row is a table lookup, the same whatever else is looked up with it.
-
-        A subclass that overrides ``encode`` loses the claim unless it restates it.
-        """
-        return type(self).encode is PrecomputedTextEmbeddings.encode
-
     def __init__(
         self,
         path: str | os.PathLike[str] | None = None,
@@ -202,6 +194,14 @@ class PrecomputedTextEmbeddings:
     def identity(self) -> str:
         """``precomputed:<sha256 of the (caption, vector) table>[:16]``."""
         return self._identity
+
+    @property
+    def batch_invariant(self) -> bool:
+        """A row is a table lookup, the same whatever else is looked up with it.
+
+        A subclass that overrides ``encode`` loses the claim unless it restates it.
+        """
+        return type(self).encode is PrecomputedTextEmbeddings.encode
 
     @property
     def dim(self) -> int:
