@@ -16,8 +16,8 @@ task_name: train
 seed: 0
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
 optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
-# encode the training captions into mta.text_cache_dir before fit, in sorted order: each caption once,
-# none during training steps, and the same BLA targets whether the cache was cold or warm
+# encode the training captions into mta.text_cache_dir before fit, so no training step encodes; the cache's
+# one fill rule (sorted, each caption alone) gives the same BLA targets whether it was cold, warm or skipped
 warm_text_cache: true
 evaluate:
   after_fit: true
