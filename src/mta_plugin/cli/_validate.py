@@ -28,7 +28,8 @@ KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
                        "paths"}),
     "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),
     "inspect": frozenset({"task_name", "depth", "filter", "loss_weights", "optimizer", "model", "data", "paths"}),
-    "cache_text": frozenset({"task_name", "splits", "batch_size", "mta", "data", "paths"}),
+    "cache_text": frozenset({"task_name", "splits", "batch_size", "chunk_size", "exact", "progress", "mta", "data",
+                             "paths"}),
 }
 
 # Values the commands themselves read: dotted key -> accepted type (a type hint).
@@ -40,7 +41,7 @@ SCALARS: dict[str, dict[str, Any]] = {
              "mode": typing.Literal["paper", "tod3cap_compat"] | None, "bev_samples": int, "allow_pickle": bool},
     "export": {"checkpoint": str, "onnx": bool, "torch_export": bool, "allow_pickle": bool},
     "inspect": {"depth": int | None, "filter": str | None},
-    "cache_text": {"splits": list[str], "batch_size": int},
+    "cache_text": {"splits": list[str], "batch_size": int, "chunk_size": int, "exact": bool, "progress": bool},
 }
 
 # Blocks whose sub-keys are all listed in SCALARS (an added sub-key is a typo).

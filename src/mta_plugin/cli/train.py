@@ -14,6 +14,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from mta_plugin._fileio import atomic_open
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._app import run_reported
 

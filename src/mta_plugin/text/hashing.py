@@ -51,6 +51,14 @@ class HashingTextEncoder:
         return self._identity
 
     @property
+    def batch_invariant(self) -> bool:
+        """Each row is computed from its caption alone, so callers may batch freely.
+
+        A subclass that overrides ``encode`` loses the claim unless it restates it.
+        """
+        return type(self).encode is HashingTextEncoder.encode
+
+    @property
     def dim(self) -> int:
         """Embedding size."""
         return self._dim

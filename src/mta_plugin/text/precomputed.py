@@ -196,6 +196,14 @@ class PrecomputedTextEmbeddings:
         return self._identity
 
     @property
+    def batch_invariant(self) -> bool:
+        """A row is a table lookup, the same whatever else is looked up with it.
+
+        A subclass that overrides ``encode`` loses the claim unless it restates it.
+        """
+        return type(self).encode is PrecomputedTextEmbeddings.encode
+
+    @property
     def dim(self) -> int:
         """Length of one vector."""
         return self._dim
