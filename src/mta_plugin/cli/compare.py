@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from mta_plugin.data._io import atomic_open
+from mta_plugin._fileio import atomic_open
 from mta_plugin.errors import DataFormatError, MTAError
 
 METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare")

@@ -14,7 +14,6 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from mta_plugin._fileio import atomic_open
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
 from mta_plugin.cli._app import run_reported
 
@@ -27,8 +26,8 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     import lightning.pytorch as pl
     from hydra.utils import instantiate
 
+    from mta_plugin._fileio import atomic_open
     from mta_plugin.cli._common import build_callbacks, build_datamodule, build_model, find_callback, output_dir
-    from mta_plugin.data._io import atomic_open
     from mta_plugin.lightning import MTACallback
 
     start = time.perf_counter()
