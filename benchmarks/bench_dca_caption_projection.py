@@ -39,6 +39,7 @@ from torch import nn
 from mta_plugin.heads import DCAHead, masked_mean_over_tokens
 
 D, LATENT, D_LM, CLASSES, BOX = 256, 8, 256, 10, 10
+OPTIONS = ["width_raw", "width", "rank64_raw", "rank64", "rank16", "lm_embed"]
 
 
 class LMEmbeddingDCA(nn.Module):
@@ -168,10 +169,11 @@ def main() -> None:
     parser.add_argument("--held-out", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--options", nargs="+", default=OPTIONS, choices=OPTIONS)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    options = ["width_raw", "width", "rank64_raw", "rank64", "rank16", "lm_embed"]
+    options = args.options
     rows: list[dict[str, Any]] = []
     for vocab in args.vocab:
         task = Task(vocab, args.tokens)

@@ -45,7 +45,7 @@ class ReferenceDetection(NuScenesDetection):
         ...         "det_boxes": box, "det_scores": torch.tensor([0.9]), "det_labels": torch.tensor([0])}
         >>> metric = ReferenceDetection()
         >>> metric.update([pred], [{"boxes": box, "labels": torch.tensor([0])}])
-        >>> round(metric.compute()["AP/car"], 3)
+        >>> round(float(metric.compute()["AP/car"]), 3)  # compute() returns 0-d tensors
         1.0
     """
 
