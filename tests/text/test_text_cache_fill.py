@@ -66,6 +66,7 @@ def _cfg(data_root: Path, cache: Path, extra: list[str]):
         cfg = compose("cache_text", overrides=DATA + [f"mta.text_cache_dir={cache}"] + extra)
     with open_dict(cfg):
         cfg.data.data_root = str(data_root)
+        cfg.paths.output_dir = str(cache.parent / "cache_text_run")  # no Hydra runtime when composed in a test
     return cfg
 
 
