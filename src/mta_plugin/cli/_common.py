@@ -250,7 +250,7 @@ def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: 
     if program:
         ep = export_program(module, args)
         save_program_atomic(ep, directory / "model.pt2")
-        result = compare_to_bare(module, bare, args)
+        result = compare_to_bare(module, bare, args, program=ep)  # the program just saved, not a second export
         report.update(result.as_dict())
         report["torch_export"] = str(directory / "model.pt2")
     if onnx:
