@@ -67,6 +67,58 @@ def test_scores_equal_pycocoevalcap(corpus):
     assert float(rouge_l(preds, targets, tokenizer="none")) == pytest.approx(ref["rouge"][0], abs=1e-9)
 
 
+def _whitespace_corpus():
+    """Captions whose ``split(" ")`` differs from ``split()``: ROUGE-L must not reuse the n-gram tokens."""
+    preds = ["a  red car", "car\tparked", " car", "car ", "", "a\u00a0car", "the car"]
+    targets = [["a red car"], ["car parked", "car\tparked"], ["car"], ["car", ""], [""], ["a car"], ["the  car"]]
+    return preds, targets
+
+
+@pytest.mark.parametrize("corpus", [_whitespace_corpus(), _edge_corpus(), _corpus(4, 60)],
+                         ids=["odd-whitespace", "edge-cases", "random"])
+def test_combined_call_equals_each_scorer_and_pycocoevalcap(corpus):
+    """``caption_scores`` shares one token pass between BLEU, CIDEr-D and ROUGE-L: same values as apart."""
+    preds, targets = corpus
+    ref = coco_caption_scores(preds, targets)
+    for workers in (1, 2):
+        out = caption_scores(preds, targets, tokenizer="none", workers=workers)
+        for n in range(4):
+            assert float(out[f"BLEU-{n + 1}"]) == pytest.approx(ref["bleu"][0][n], abs=1e-9)
+        assert float(out["CIDEr"]) == pytest.approx(ref["cider"][0], abs=1e-9)
+        assert float(out["ROUGE-L"]) == pytest.approx(ref["rouge"][0], abs=1e-9)
+    from mta_plugin.metrics.functional._ngrams import corpus_ngrams
+    from mta_plugin.metrics.functional.rouge import corpus_rouge_array, sentence_rouge_array
+
+    shared = corpus_rouge_array(corpus_ngrams(preds, [list(t) for t in targets], 4))
+    np.testing.assert_array_equal(shared, sentence_rouge_array(preds, [list(t) for t in targets]))
+    np.testing.assert_allclose(shared, ref["rouge"][1], rtol=0, atol=1e-12)
+
+
+def test_whitespace_table_is_what_str_split_splits_on():
+    from mta_plugin.metrics.functional._ngrams import _WHITESPACE_BUT_SPACE
+
+    assert _WHITESPACE_BUT_SPACE == "".join(c for c in map(chr, range(0x110000)) if c.isspace() and c != " ")
+
+
+def test_ngram_ids_follow_the_token_order_on_both_relabel_paths(monkeypatch):
+    """Dense-table and sort relabelling give the same ids, in lexicographic order of the n-grams."""
+    from mta_plugin.metrics.functional import _ngrams
+
+    preds, targets = _corpus(6, 80, min_len=1)
+    table = _ngrams.corpus_ngrams(preds, targets, 4)
+    monkeypatch.setattr(_ngrams, "_DENSE_TABLE_LIMIT", 0)
+    by_sort = _ngrams.corpus_ngrams(preds, targets, 4)
+    for name in ("entry_offsets", "entry_ngram", "entry_count", "ngram_order"):
+        np.testing.assert_array_equal(getattr(table, name), getattr(by_sort, name))
+    # ids of one order sort as their token sequences (checked by hand on the first sentence)
+    words = table.sentences[0].split()
+    vocab = {w: i for i, w in enumerate(dict.fromkeys(" ".join(table.sentences).split()), start=1)}
+    grams = sorted({tuple(vocab[w] for w in words[i:i + 2]) for i in range(len(words) - 1)})
+    lo, hi = table.entry_offsets[0], table.entry_offsets[1]
+    bigram_ids = [g for g in table.entry_ngram[lo:hi].tolist() if table.ngram_order[g] == 2]
+    assert len(bigram_ids) == len(grams) and bigram_ids == sorted(bigram_ids)
+
+
 def test_large_vocabulary_uses_the_exact_dense_keys():
     rng = random.Random(9)
     vocab = [f"w{i}" for i in range(60000)]  # 60001**4 > 2**62: n-grams cannot be packed

@@ -1,11 +1,18 @@
 """Vectorised n-gram statistics shared by BLEU and CIDEr-D.
 
 Captions are deduplicated, split on whitespace (``str.split()``, as pycocoevalcap's
-``precook``), mapped to integer token ids and their 1..n-grams packed into integers.
-Items that share the same list of references (every prediction matched to one
-ground-truth object) share one *reference set*, so clipping counts and document
-frequencies are computed once per set. Counting uses sorts of int64 keys, never a
-Python dict per caption.
+``precook``), mapped to integer token ids, and every 1..n-gram gets a dense id, order by
+order (an n-gram is its (n-1)-gram's id and one more token), so ids sort as the token
+sequences do and order ``k`` ids come before order ``k + 1``. Items that share the same
+list of references (every prediction matched to one ground-truth object) share one
+*reference set*, so clipping counts and document frequencies are computed once per set.
+
+Every pass over the n-gram entries runs on cache-sized chunks (about
+:data:`ENTRY_CHUNK` entries) and writes into preallocated arrays: on a TOD3Cap-val
+corpus (39 M entries) fresh full-size temporaries cost more in page faults than the
+arithmetic. Lookups of hypothesis n-grams in their reference sets go through the items
+sorted by reference set, so each chunk searches a small, cache-resident slice of the
+table. Counting uses sorts of int64 keys, never a Python dict per caption.
 """
 
 from __future__ import annotations
@@ -15,10 +22,17 @@ from itertools import chain
 
 import numpy as np
 
-from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts, sorted_unique
+from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts
 from mta_plugin.metrics.functional._parallel import paused_gc
 
-_ORDER_SHIFT = 58  # large vocabularies: the n-gram order lives in the top bits of the key
+ENTRY_CHUNK = 1 << 18
+"""Entries (or token positions) handled per chunk by the passes over all n-grams."""
+
+MATCH_CHUNK = 1 << 16
+"""Hypothesis entries looked up per chunk (their table window then stays in the CPU cache)."""
+
+_DENSE_TABLE_LIMIT = 1 << 24
+"""Largest (previous id x vocabulary) space relabelled with a lookup table instead of a sort."""
 
 
 @dataclass(frozen=True)
@@ -31,6 +45,7 @@ class RefsetTable:
         max_count: ``[K]`` highest count of the n-gram among the set's references (BLEU clipping).
         row_ref: ``[W]`` position of the reference inside its set.
         row_count: ``[W]`` count of the n-gram in that reference.
+        set_start: ``[S + 1]`` first key of each reference set (its slice of ``keys``).
     """
 
     keys: np.ndarray
@@ -38,6 +53,7 @@ class RefsetTable:
     max_count: np.ndarray
     row_ref: np.ndarray
     row_count: np.ndarray
+    set_start: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -57,6 +73,10 @@ class CorpusNgrams:
         entry_ngram: ``[E]`` n-gram id of each entry (sorted within a sentence).
         entry_count: ``[E]`` occurrences of that n-gram in that sentence.
         ngram_order: ``[G]`` order (1..max_n) of each n-gram id.
+        sentences: the ``U`` distinct sentences (hypotheses first, then references).
+        token_ids: ``[T]`` token id (from 1) of every ``str.split()`` token of every distinct sentence.
+        space_split: whether every non-empty sentence has the same tokens under ``split(" ")``
+            (pycocoevalcap's ROUGE-L) as under ``split()``, so ROUGE-L can reuse ``token_ids``.
     """
 
     num_items: int
@@ -71,6 +91,9 @@ class CorpusNgrams:
     entry_ngram: np.ndarray
     entry_count: np.ndarray
     ngram_order: np.ndarray
+    sentences: list = field(default_factory=list, repr=False)
+    token_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32), repr=False)
+    space_split: bool = False
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -79,11 +102,7 @@ class CorpusNgrams:
         return max(len(self.ngram_order), 1)
 
     def order_of(self, ngram_ids: np.ndarray) -> np.ndarray:
-        """Order (1..max_n) of n-gram ids, without a gather: ids are sorted by order.
-
-        Keys of order ``k`` sort before those of order ``k + 1`` (both key layouts), so the
-        ids of one order form one range and a few comparisons give the order.
-        """
+        """Order (1..max_n) of n-gram ids (ids are sorted by order: a few comparisons, no gather)."""
         if "order_starts" not in self._cache:
             self._cache["order_starts"] = np.searchsorted(self.ngram_order, np.arange(2, self.max_n + 1))
         order = np.ones(len(ngram_ids), dtype=np.int64)
@@ -121,22 +140,58 @@ class CorpusNgrams:
         return self._cache["refset"]
 
     def _build_refset_table(self) -> RefsetTable:
-        sets = np.repeat(np.arange(len(self.refset_items), dtype=np.int64), np.diff(self.refset_offsets))
-        position = np.arange(len(self.refset_sentences)) - self.refset_offsets[sets]
-        owner, entry = self.expand(self.refset_sentences)
-        keys = sets[owner] * self.num_ngrams + self.entry_ngram[entry]
-        refs_per_set = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
-        order = np.argsort(keys * refs_per_set + position[owner])
-        keys, row_ref, row_count = keys[order], position[owner][order], self.entry_count[entry][order]
-        starts = run_starts(keys)
-        max_count = np.maximum.reduceat(row_count, starts) if len(keys) else np.zeros(0, np.int64)
-        return RefsetTable(keys[starts], np.r_[starts, len(keys)], max_count, row_ref, row_count)
+        """The table, built over chunks of reference sets (keys are set-major, so chunks concatenate)."""
+        g = self.num_ngrams
+        num_sets = len(self.refset_items)
+        set_sizes = np.diff(self.refset_offsets)
+        ref_entries = np.diff(self.entry_offsets)[self.refset_sentences]
+        rows_total = int(ref_entries.sum())
+        keys = np.empty(rows_total, dtype=np.int64)
+        row_start = np.empty(rows_total + 1, dtype=np.int64)
+        max_count = np.empty(rows_total, dtype=np.int32)
+        row_ref = np.empty(rows_total, dtype=np.int32)
+        row_count = np.empty(rows_total, dtype=np.int32)
+        set_start = np.zeros(num_sets + 1, dtype=np.int64)
+        set_rows = np.zeros(num_sets + 1, dtype=np.int64)
+        np.cumsum(np.add.reduceat(ref_entries, self.refset_offsets[:-1]) if num_sets and len(ref_entries)
+                  else np.zeros(num_sets, np.int64), out=set_rows[1:])
+        filled = 0
+        for lo, hi in _chunks(set_rows, ENTRY_CHUNK):
+            r_lo, r_hi = self.refset_offsets[lo], self.refset_offsets[hi]
+            sents = self.refset_sentences[r_lo:r_hi]
+            owner, entry = self.expand(sents)  # references in set order, entries by n-gram id
+            ref_set = np.repeat(np.arange(hi - lo, dtype=np.int64), set_sizes[lo:hi])
+            position = (np.arange(r_lo, r_hi) - self.refset_offsets[lo:hi][ref_set])[owner]
+            local = ref_set[owner] * g + self.entry_ngram[entry]
+            counts = self.entry_count[entry]
+            width = int(set_sizes[lo:hi].max())
+            if width > 1:  # several references: interleave them by n-gram, keeping reference order
+                order = np.argsort(local * width + position)
+                local, position, counts = local[order], position[order], counts[order]
+            starts = run_starts(local)
+            n_keys = len(starts)
+            base = set_start[lo]
+            keys[base:base + n_keys] = local[starts] + lo * g
+            row_start[base:base + n_keys] = starts + filled
+            max_count[base:base + n_keys] = np.maximum.reduceat(counts, starts) if n_keys else counts[:0]
+            row_ref[filled:filled + len(local)] = position
+            row_count[filled:filled + len(local)] = counts
+            np.cumsum(np.bincount(local[starts] // g, minlength=hi - lo), out=set_start[lo + 1:hi + 1])
+            set_start[lo + 1:hi + 1] += base
+            filled += len(local)
+        n_keys = int(set_start[-1])
+        row_start[n_keys] = filled
+        return RefsetTable(keys[:n_keys], row_start[:n_keys + 1], max_count[:n_keys], row_ref[:filled],
+                           row_count[:filled], set_start)
 
     def document_frequency(self) -> np.ndarray:
         """``[G]`` number of items whose references contain each n-gram (CIDEr's DF)."""
-        table = self.refset_table()
-        weights = self.refset_items[table.keys // self.num_ngrams].astype(np.float64)
-        return np.bincount(table.keys % self.num_ngrams, weights=weights, minlength=self.num_ngrams)
+        table, g = self.refset_table(), self.num_ngrams
+        df = np.zeros(g, dtype=np.float64)
+        for lo in range(0, len(table.keys), ENTRY_CHUNK):
+            keys = table.keys[lo:lo + ENTRY_CHUNK]
+            df += np.bincount(keys % g, weights=self.refset_items[keys // g].astype(np.float64), minlength=g)
+        return df
 
     def cider_weights(self) -> np.ndarray:
         """``[G]`` CIDEr-D's ``log(items) - log(max(1, df))`` per n-gram (cached)."""
@@ -148,12 +203,17 @@ class CorpusNgrams:
     def sentence_norms(self) -> np.ndarray:
         """``[U, max_n]`` L2 norm of each distinct sentence's TF-IDF vector per order (cached)."""
         if "norms" not in self._cache:
-            weight = self.cider_weights()
-            values = self.entry_count * weight[self.entry_ngram]
-            sentence = np.repeat(np.arange(len(self.lengths)), np.diff(self.entry_offsets))
-            sq = np.bincount(sentence * self.max_n + self.entry_order - 1, weights=values * values,
-                             minlength=len(self.lengths) * self.max_n)
-            self._cache["norms"] = np.sqrt(sq).reshape(len(self.lengths), self.max_n)
+            n, weight = self.max_n, self.cider_weights()
+            order = self.ngram_order.astype(np.int64) - 1
+            sq = np.zeros(len(self.lengths) * n)
+            for lo, hi in _chunks(self.entry_offsets, ENTRY_CHUNK):
+                a, b = self.entry_offsets[lo], self.entry_offsets[hi]
+                gid = self.entry_ngram[a:b]
+                values = self.entry_count[a:b] * weight[gid]
+                sentence = np.repeat(np.arange(hi - lo, dtype=np.int64), np.diff(self.entry_offsets[lo:hi + 1]))
+                sq[lo * n:hi * n] = np.bincount(sentence * n + order[gid], weights=values * values,
+                                                minlength=(hi - lo) * n)
+            self._cache["norms"] = np.sqrt(sq).reshape(len(self.lengths), n)
         return self._cache["norms"]
 
     def match_statistics(self) -> tuple[np.ndarray, np.ndarray]:
@@ -168,158 +228,174 @@ class CorpusNgrams:
             return self._cache["match"]
         n, items = self.max_n, self.num_items
         table, weight = self.refset_table(), self.cider_weights()
+        order_of = self.ngram_order.astype(np.int64)
         width = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
-        clipped, dots = np.zeros(items * n), np.zeros(items * width * n)
-        for item, entry, pos, found in self.hyp_matches():
-            item, entry, pos = item[found], entry[found], pos[found]
+        clipped, dots = np.zeros((items, n)), np.zeros((items, width, n))
+        for chunk, local, entry, pos in self.hyp_matches():
             gid = self.entry_ngram[entry]
-            order = self.order_of(gid)
+            order = order_of[gid]
             count = self.entry_count[entry]
-            clipped += np.bincount(item * n + order - 1, weights=np.minimum(count, table.max_count[pos]),
-                                   minlength=len(clipped))
+            clipped[chunk] = np.bincount(local * n + order - 1, weights=np.minimum(count, table.max_count[pos]),
+                                         minlength=len(chunk) * n).reshape(len(chunk), n)
             k, row = expand_ranges(table.row_start[pos], table.row_start[pos + 1])
             w = weight[gid[k]]
             vh, vr = count[k] * w, table.row_count[row] * w  # pycocoevalcap: float(tf) * (ref_len - df)
-            dots += np.bincount((item[k] * width + table.row_ref[row]) * n + order[k] - 1,
-                                weights=np.minimum(vh, vr) * vr, minlength=len(dots))
-        self._cache["match"] = (clipped.reshape(items, n), dots.reshape(items, width, n))
+            dots[chunk] = np.bincount((local[k] * width + table.row_ref[row]) * n + order[k] - 1,
+                                      weights=np.minimum(vh, vr) * vr,
+                                      minlength=len(chunk) * width * n).reshape(len(chunk), width, n)
+        self._cache["match"] = (clipped, dots)
         return self._cache["match"]
 
-    def hyp_matches(self, chunk: int = 1 << 14):
-        """Join every hypothesis entry with its item's reference set, in chunks of items.
+    def hyp_matches(self):
+        """Join every hypothesis entry with its item's reference set, over chunks of items.
+
+        Items are taken in the order of their reference sets (stable), so the keys of one
+        chunk fall in a narrow, cache-resident slice of the table.
 
         Yields:
-            ``(item, entry, pos, found)`` arrays: for each entry of each hypothesis, its
-            item, entry index, the index of its key in :attr:`RefsetTable.keys` and
-            whether the reference set has that n-gram at all.
+            ``(chunk, owner, entry, pos)``: the items of the chunk; and for each of their
+            hypothesis entries that the item's reference set also has (item-major, entries
+            in order), the item's position in ``chunk``, the entry index and the index of
+            its key in :attr:`RefsetTable.keys`.
         """
-        table = self.refset_table()
-        for start in range(0, self.num_items, chunk):
-            items = np.arange(start, min(start + chunk, self.num_items))
-            owner, entry = self.expand(self.hyp_sentence[items])
-            item = items[owner]
-            keys = self.item_refset[item] * self.num_ngrams + self.entry_ngram[entry]
-            pos = np.minimum(np.searchsorted(table.keys, keys), max(len(table.keys) - 1, 0))
-            found = table.keys[pos] == keys if len(table.keys) else np.zeros(len(keys), dtype=bool)
-            yield item, entry, pos, found
+        table, g = self.refset_table(), self.num_ngrams
+        by_set = np.argsort(self.item_refset, kind="stable")
+        cumulative = np.zeros(len(by_set) + 1, dtype=np.int64)
+        np.cumsum(np.diff(self.entry_offsets)[self.hyp_sentence[by_set]], out=cumulative[1:])
+        for lo, hi in _chunks(cumulative, MATCH_CHUNK):
+            chunk = by_set[lo:hi]
+            owner, entry = self.expand(self.hyp_sentence[chunk])
+            sets = self.item_refset[chunk]
+            first, last = table.set_start[sets[0]], table.set_start[sets[-1] + 1]
+            keys = sets[owner] * g + self.entry_ngram[entry]
+            window = table.keys[first:last]
+            pos = np.minimum(np.searchsorted(window, keys), max(len(window) - 1, 0))
+            found = np.flatnonzero(window[pos] == keys) if len(window) else np.zeros(0, dtype=np.int64)
+            yield chunk, owner[found], entry[found], pos[found] + first
 
 
-def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
-    lengths = np.fromiter(map(len, map(str.split, sentences)), dtype=np.int64, count=len(sentences))
-    words = " ".join(sentences).split()  # same words as splitting each sentence
-    # ids start at 1 so that 0 never appears inside a packed n-gram
-    vocab = {w: i for i, w in enumerate(dict.fromkeys(words), start=1)}
-    ids = np.fromiter(map(vocab.__getitem__, words), dtype=np.int64, count=len(words))
-    return ids, lengths, len(vocab)
+def _chunks(offsets: np.ndarray, per_chunk: int) -> list[tuple[int, int]]:
+    """Consecutive ranges ``[lo, hi)`` of CSR rows holding about ``per_chunk`` elements each.
 
-
-def _token_positions(lengths: np.ndarray, num_tokens: int) -> tuple[np.ndarray, np.ndarray]:
-    """The sentence of every token and how many tokens its sentence has from it on (itself included)."""
-    sentence_of = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
-    remaining = np.cumsum(lengths)[sentence_of] - np.arange(num_tokens, dtype=np.int64)
-    return sentence_of, remaining
-
-
-def _chunk_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) -> tuple[np.ndarray, np.ndarray]:
-    """Packed keys ``t1 * base^(k-1) + ... + tk`` of all 1..max_n-grams of some sentences.
-
-    Keys of order ``k`` lie in ``[base^(k-1), base^k)``, so orders never collide.
+    Args:
+        offsets: ``[R + 1]`` non-decreasing CSR offsets.
+        per_chunk: target number of elements per range (a larger row gets a range alone).
     """
-    sentence_of, remaining = _token_positions(lengths, len(tokens))
-    keys_all, sent_all = [], []
-    key = np.zeros(len(tokens), dtype=np.int64)
-    for k in range(1, max_n + 1):
-        valid = remaining >= k
-        m = max(len(tokens) - k + 1, 0)
-        key[:m] = key[:m] * base + tokens[k - 1:k - 1 + m]
-        keys_all.append(key[valid])
-        sent_all.append(sentence_of[valid])
-    return np.concatenate(keys_all), np.concatenate(sent_all)
-
-
-def _dense_keys(tokens: np.ndarray, lengths: np.ndarray, max_n: int, base: int) -> tuple[np.ndarray, np.ndarray]:
-    """Exact n-gram keys for vocabularies too large to pack ``max_n`` ids in 62 bits.
-
-    Every order re-indexes (previous n-gram id, next token) densely; the order sits in the
-    top bits.
-    """
-    sentence_of, remaining = _token_positions(lengths, len(tokens))
-    keys_all, sent_all = [], []
-    key = np.zeros(len(tokens), dtype=np.int64)
-    for k in range(1, max_n + 1):
-        valid = remaining >= k
-        shifted = np.zeros(len(tokens), dtype=np.int64)
-        m = max(len(tokens) - k + 1, 0)
-        shifted[:m] = tokens[k - 1:k - 1 + m]
-        pair = key * base + shifted
-        key = np.searchsorted(sorted_unique(pair), pair).astype(np.int64) + 1
-        keys_all.append(key[valid] + (k << _ORDER_SHIFT))
-        sent_all.append(sentence_of[valid])
-    return np.concatenate(keys_all), np.concatenate(sent_all)
-
-
-def _sentence_chunks(lengths: np.ndarray, tokens_per_chunk: int) -> list[tuple[int, int]]:
-    """Consecutive sentence ranges of about ``tokens_per_chunk`` tokens (cache-sized work)."""
-    ends = np.cumsum(lengths)
+    rows = len(offsets) - 1
     bounds = [0]
-    while bounds[-1] < len(lengths):
-        done = int(ends[bounds[-1] - 1]) if bounds[-1] else 0
-        bounds.append(max(int(np.searchsorted(ends, done + tokens_per_chunk, side="right")), bounds[-1] + 1))
+    while bounds[-1] < rows:
+        target = offsets[bounds[-1]] + per_chunk
+        bounds.append(max(int(np.searchsorted(offsets, target, side="right")) - 1, bounds[-1] + 1))
+        bounds[-1] = min(bounds[-1], rows)
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: int,
-                  tokens_per_chunk: int = 1 << 17):
-    """Per-sentence n-gram counts: ``(entry_sentence, entry_ngram, entry_count, ngram_order)``.
+def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """``(ids [T], lengths [U], vocabulary size, space_split)`` of the ``str.split()`` tokens.
 
-    Works on cache-sized chunks of sentences and writes into preallocated outputs: large
-    fresh temporaries cost more in page faults than in arithmetic.
+    ``space_split`` says whether every non-empty sentence splits the same on single
+    spaces (pycocoevalcap's ROUGE-L tokens): no other whitespace, no runs of spaces, no
+    leading or trailing space. Checked once on the joined text.
     """
-    base = vocab + 1
-    offsets = np.r_[0, np.cumsum(lengths)]
-    if float(base) ** max_n < 2.0**62:
-        chunks = _sentence_chunks(lengths, tokens_per_chunk)
+    lengths = np.fromiter(map(len, map(str.split, sentences)), dtype=np.int64, count=len(sentences))
+    joined = " ".join(filter(None, sentences))
+    words = joined.split()  # the words of every sentence, in order
+    distinct = dict.fromkeys(words)
+    vocab = dict(zip(distinct, range(1, len(distinct) + 1)))  # 0 is never a token id
+    ids = np.fromiter(map(vocab.__getitem__, words), dtype=np.int32, count=len(words))
+    space_split = (joined[:1] != " " and joined[-1:] != " " and "  " not in joined
+                   and not any(c in joined for c in _WHITESPACE_BUT_SPACE))
+    return ids, lengths, len(vocab), space_split
 
-        def keys_of(lo: int, hi: int):
-            return _chunk_keys(tokens[offsets[lo]:offsets[hi]], lengths[lo:hi], max_n, base)
 
-        bounds = base ** np.arange(1, max_n, dtype=np.int64)
-        order_of = lambda u: np.searchsorted(bounds, u, side="right") + 1  # noqa: E731
-    else:
-        chunks = [(0, len(lengths))]
-        whole = _dense_keys(tokens, lengths, max_n, base)
+_WHITESPACE_BUT_SPACE = (
+    "\t\n\x0b\x0c\r\x1c\x1d\x1e\x1f\x85\xa0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006"
+    "\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000"
+)
+"""Every character ``str.split()`` splits on, except the space (tests check it against ``str.isspace``)."""
 
-        def keys_of(lo: int, hi: int):
-            return whole
 
-        order_of = lambda u: u >> _ORDER_SHIFT  # noqa: E731
+def _relabel(values: np.ndarray, space: int) -> tuple[np.ndarray, int]:
+    """Dense ids (from 0, in the order of the values) of the ints in ``[0, space)``; ``space`` itself is ignored.
+
+    ``space`` marks positions without an n-gram: they get an id of ``-1`` or more that
+    nothing reads. Returns ``(ids, number of distinct values below space)``.
+    """
+    if space <= _DENSE_TABLE_LIMIT:
+        seen = np.zeros(space + 1, dtype=bool)
+        seen[values] = True
+        seen[space] = False
+        table = np.cumsum(seen, dtype=np.int32)
+        return table[values] - 1, int(table[-1])
+    order = np.argsort(values)
+    ordered = values[order]
+    new = np.empty(len(values), dtype=bool)
+    new[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
+    new &= ordered != space
+    ids = np.empty(len(values), dtype=np.int32)
+    ids[order] = np.cumsum(new, dtype=np.int32) - 1
+    return ids, int(new.sum())
+
+
+def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int,
+                  vocab: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-sentence n-gram counts: ``(entry_offsets, entry_ngram, entry_count, ngram_order)``.
+
+    An order-``k`` n-gram's id is the rank of ``(id of its first k-1 tokens, last token)``,
+    so ids follow the lexicographic order of the token sequences, order by order, without
+    packing ``max_n`` token ids into one integer (any vocabulary size). Ids live in a
+    ``[max_n, T]`` array indexed by the n-gram's first token; each sentence's entries are
+    then sorted by id and counted, over chunks of sentences.
+    """
+    num_tokens = len(tokens)
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    index_type = np.int32 if num_tokens < 2**31 else np.int64
+    remaining = np.repeat(offsets[1:].astype(index_type), lengths)  # tokens left in the sentence, itself included
+    remaining -= np.arange(num_tokens, dtype=index_type)
+    ids = np.empty((max_n, num_tokens), dtype=np.int32)
+    ids[0] = tokens - 1
+    sizes = [vocab]
+    for k in range(1, max_n):
+        space = sizes[-1] * (vocab + 1)
+        m = max(num_tokens - k, 0)
+        pair = ids[k - 1, :m].astype(np.int64)
+        pair *= vocab + 1
+        pair += tokens[k:k + m]
+        pair[remaining[:m] <= k] = space  # the n-gram would cross the end of its sentence
+        ids[k, :m], size = _relabel(pair, space)
+        sizes.append(size)
+    first_id = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
+    total = max(int(sum(sizes)), 1)
+    ngram_order = np.repeat(np.arange(1, max_n + 1, dtype=np.int64), sizes)
     positions = int(np.maximum(lengths[:, None] - np.arange(max_n)[None, :], 0).sum()) if len(lengths) else 0
-    sentence = np.empty(positions, dtype=np.int32)
-    ngram = np.empty(positions, dtype=np.int32)
-    count = np.empty(positions, dtype=np.int32)
-    local_universe, spans, filled = [], [], 0
-    for lo, hi in chunks:
-        keys, local = keys_of(lo, hi)
-        universe = sorted_unique(keys)  # this chunk's n-grams; ids are remapped to global ones below
-        num = max(len(universe), 1)
-        pairs = np.sort(local * num + np.searchsorted(universe, keys))
-        starts = run_starts(pairs)
-        end = filled + len(starts)
-        distinct = pairs[starts]
-        sentence[filled:end] = distinct // num + lo
-        ngram[filled:end] = distinct % num
-        count[filled:end] = np.diff(np.append(starts, len(pairs)))
-        local_universe.append(universe)
-        spans.append((filled, end))
+    entry_ngram = np.empty(positions, dtype=np.int32 if total < 2**31 else np.int64)
+    entry_count = np.empty(positions, dtype=np.int32)
+    entry_offsets = np.zeros(len(lengths) + 1, dtype=np.int64)
+    sentence_of = np.repeat(np.arange(len(lengths), dtype=index_type), lengths)
+    orders = np.arange(1, max_n + 1, dtype=index_type)[:, None]
+    shift = max(int(total - 1).bit_length(), 1)  # key = local sentence << shift | n-gram id
+    mask = (1 << shift) - 1
+    filled = 0
+    for lo, hi in _chunks(offsets, ENTRY_CHUNK // max_n):
+        t_lo, t_hi = offsets[lo], offsets[hi]
+        keys = np.left_shift((sentence_of[None, t_lo:t_hi] - lo).astype(np.int64), shift)
+        keys = keys | (ids[:, t_lo:t_hi] + first_id[:, None])
+        keys = np.sort(keys[remaining[None, t_lo:t_hi] >= orders])
+        runs = run_starts(keys)
+        end = filled + len(runs)
+        distinct = keys[runs]
+        entry_ngram[filled:end] = distinct & mask
+        entry_count[filled:end] = np.diff(np.append(runs, len(keys)))
+        np.cumsum(np.bincount(distinct >> shift, minlength=hi - lo), out=entry_offsets[lo + 1:hi + 1])
+        entry_offsets[lo + 1:hi + 1] += filled
         filled = end
-    uniq = sorted_unique(np.concatenate(local_universe)) if local_universe else np.zeros(0, np.int64)
-    for universe, (start, end) in zip(local_universe, spans):
-        ngram[start:end] = np.searchsorted(uniq, universe).astype(np.int32)[ngram[start:end]]
-    return sentence[:filled], ngram[:filled], count[:filled], np.asarray(order_of(uniq), dtype=np.int64)
+    return entry_offsets, entry_ngram[:filled], entry_count[:filled], ngram_order
 
 
 def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int = 4) -> CorpusNgrams:
-    """Count the n-grams of a corpus once, for BLEU and CIDEr-D.
+    """Count the n-grams of a corpus once, for BLEU and CIDEr-D (and the tokens for ROUGE-L).
 
     Args:
         hypotheses: one (tokenized) hypothesis per item.
@@ -335,19 +411,20 @@ def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int
 
 def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int) -> CorpusNgrams:
     keys = list(map(tuple, references))
-    refsets = {r: i for i, r in enumerate(dict.fromkeys(keys))}
+    distinct_sets = dict.fromkeys(keys)
+    refsets = dict(zip(distinct_sets, range(len(distinct_sets))))
     item_refset = np.fromiter(map(refsets.__getitem__, keys), dtype=np.int64, count=len(keys))
     set_sizes = np.fromiter(map(len, refsets), dtype=np.int64, count=len(refsets))
     refset_offsets = np.zeros(len(refsets) + 1, dtype=np.int64)
     np.cumsum(set_sizes, out=refset_offsets[1:])
-    index = {s: i for i, s in enumerate(dict.fromkeys(chain(hypotheses, chain.from_iterable(refsets))))}
+    distinct = dict.fromkeys(chain(hypotheses, chain.from_iterable(refsets)))
+    index = dict(zip(distinct, range(len(distinct))))
     hyp_sentence = np.fromiter(map(index.__getitem__, hypotheses), dtype=np.int64, count=len(hypotheses))
     refset_sentences = np.fromiter(map(index.__getitem__, chain.from_iterable(refsets)), dtype=np.int64,
                                    count=int(set_sizes.sum()))
-    tokens, lengths, vocab = _token_ids(list(index))
-    sentence, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab)
-    offsets = np.zeros(len(index) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(sentence, minlength=len(index)), out=offsets[1:])
+    sentences = list(index)
+    tokens, lengths, vocab, space_split = _token_ids(sentences)
+    offsets, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab)
     return CorpusNgrams(
         num_items=len(hypotheses),
         max_n=max_n,
@@ -361,4 +438,7 @@ def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: in
         entry_ngram=ngram,
         entry_count=count,
         ngram_order=ngram_order,
+        sentences=sentences,
+        token_ids=tokens,
+        space_split=space_split,
     )

@@ -4,18 +4,40 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._inputs import caption_inputs
-from mta_plugin.metrics.functional._ngrams import corpus_ngrams
+from mta_plugin.metrics.functional._ngrams import CorpusNgrams, corpus_ngrams
 from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array
 from mta_plugin.metrics.functional.cider import sentence_cider_array
 from mta_plugin.metrics.functional.meteor import MeteorScorer, shared_meteor_scorer
-from mta_plugin.metrics.functional.rouge import sentence_rouge_array
+from mta_plugin.metrics.functional.rouge import corpus_rouge_array, sentence_rouge_array
 
 CAPTION_SCORERS = ("bleu", "cider", "rouge", "meteor")
+
+
+def corpus_statistics(hyps: list[str], refs: list[list[str]], scorers: Sequence[str],
+                      workers: int | None) -> tuple[CorpusNgrams | None, np.ndarray | None]:
+    """The n-gram counts (for BLEU / CIDEr-D) and the per-item ROUGE-L of tokenized captions.
+
+    On one process ROUGE-L reuses the n-gram pass's token ids; with two it is computed
+    from the strings in a forked process while this one counts n-grams. Same values.
+
+    Returns:
+        ``(corpus or None, rouge [I] or None)``, each ``None`` when no listed scorer needs it.
+    """
+    parallel = resolve_workers(workers, len(hyps)) > 1
+    need_ngrams = "bleu" in scorers or "cider" in scorers
+    forked = None
+    if "rouge" in scorers and (parallel or not need_ngrams):
+        forked = Deferred(sentence_rouge_array, hyps, refs, parallel=parallel)
+    corpus = corpus_ngrams(hyps, refs, 4) if need_ngrams else None
+    if "rouge" not in scorers:
+        return corpus, None
+    return corpus, forked.result() if forked is not None else corpus_rouge_array(corpus)
 
 
 def caption_scores(
@@ -54,11 +76,9 @@ def caption_scores(
     if isinstance(scorers, str) or not scorers or any(s not in CAPTION_SCORERS for s in scorers):
         raise MTAConfigError(f"Expected `scorers` to be a non-empty list from {CAPTION_SCORERS}, got {scorers!r}")
     hyps, refs = caption_inputs(preds, target, tokenizer, workers)
-    parallel = resolve_workers(workers, len(hyps)) > 1
-    rouge = Deferred(sentence_rouge_array, hyps, refs, parallel=parallel) if "rouge" in scorers else None
+    corpus, rouge = corpus_statistics(hyps, refs, scorers, workers)
     out: dict[str, torch.Tensor] = {}
-    if "bleu" in scorers or "cider" in scorers:
-        corpus = corpus_ngrams(hyps, refs, 4)
+    if corpus is not None:
         if "bleu" in scorers:
             for k, value in enumerate(corpus_bleu_array(corpus, 4)):
                 out[f"BLEU-{k + 1}"] = torch.tensor(value, dtype=torch.float64)
@@ -66,8 +86,7 @@ def caption_scores(
             values = sentence_cider_array(corpus)
             out["CIDEr"] = torch.tensor(values.mean() if len(values) else 0.0, dtype=torch.float64)
     if rouge is not None:
-        values = rouge.result()
-        out["ROUGE-L"] = torch.tensor(values.mean() if len(values) else 0.0, dtype=torch.float64)
+        out["ROUGE-L"] = torch.tensor(rouge.mean() if len(rouge) else 0.0, dtype=torch.float64)
     if "meteor" in scorers:
         out["METEOR"] = torch.tensor((meteor or shared_meteor_scorer()).score(hyps, refs)[0],
                                      dtype=torch.float64)

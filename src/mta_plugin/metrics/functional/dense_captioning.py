@@ -50,9 +50,8 @@ import numpy as np
 import torch
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
-from mta_plugin.metrics.functional._ngrams import corpus_ngrams
-from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array, sentence_bleu_array
+from mta_plugin.metrics.functional.captions import corpus_statistics
 from mta_plugin.metrics.functional.cider import sentence_cider_array
 from mta_plugin.metrics.functional.iou3d import box_iou_3d_pairwise, scale_iou
 from mta_plugin.metrics.functional.meteor import (
@@ -62,7 +61,6 @@ from mta_plugin.metrics.functional.meteor import (
     find_meteor_jar,
     shared_meteor_scorer,
 )
-from mta_plugin.metrics.functional.rouge import sentence_rouge_array
 from mta_plugin.metrics.functional.tokenize import tokenize_all
 
 MODES = ("paper", "tod3cap_compat")
@@ -272,19 +270,16 @@ def match_dense_captions(preds: Sequence[Mapping], targets: Sequence[Mapping],
 
 def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.ndarray | None,
                      meteor: MeteorScorer | None, workers: int | None) -> dict[str, np.ndarray]:
-    parallel = resolve_workers(workers, len(items.iou)) > 1
-    rouge = (Deferred(sentence_rouge_array, items.candidates, items.references, parallel=parallel)
-             if "rouge" in scorers else None)
+    corpus, rouge = corpus_statistics(items.candidates, items.references, scorers, workers)
     out: dict[str, np.ndarray] = {}
-    if "bleu" in scorers or "cider" in scorers:
-        corpus = corpus_ngrams(items.candidates, items.references, 4)
+    if corpus is not None:
         if "bleu" in scorers:
             bleu = sentence_bleu_array(corpus, 4)
             out.update({f"BLEU-{k + 1}": bleu[:, k] for k in range(4)})
         if "cider" in scorers:
             out["CIDEr"] = sentence_cider_array(corpus)
     if rouge is not None:
-        out["ROUGE-L"] = rouge.result()
+        out["ROUGE-L"] = rouge
     if meteor is not None:
         values = np.zeros(len(items.iou))
         chosen = np.nonzero(meteor_on)[0]
@@ -296,17 +291,15 @@ def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.
 
 def _corpus_scores(cands: list[str], refs: list[list[str]], scorers: Sequence[str],
                    meteor: MeteorScorer | None, workers: int | None) -> dict[str, float]:
-    parallel = resolve_workers(workers, len(cands)) > 1
-    rouge = Deferred(sentence_rouge_array, cands, refs, parallel=parallel) if "rouge" in scorers else None
+    corpus, rouge = corpus_statistics(cands, refs, scorers, workers)
     out: dict[str, float] = {}
-    if "bleu" in scorers or "cider" in scorers:
-        corpus = corpus_ngrams(cands, refs, 4)
+    if corpus is not None:
         if "bleu" in scorers:
             out.update({f"BLEU-{k + 1}": float(v) for k, v in enumerate(corpus_bleu_array(corpus, 4))})
         if "cider" in scorers:
             out["CIDEr"] = float(np.mean(sentence_cider_array(corpus)))
     if rouge is not None:
-        out["ROUGE-L"] = float(np.mean(rouge.result()))
+        out["ROUGE-L"] = float(np.mean(rouge))
     if meteor is not None:
         out["METEOR"] = meteor.score(cands, refs)[0]
     return out

@@ -17,6 +17,7 @@ import torch
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 from mta_plugin.metrics.functional._inputs import caption_inputs
+from mta_plugin.metrics.functional._ngrams import CorpusNgrams
 from mta_plugin.metrics.functional._parallel import paused_gc
 
 
@@ -67,8 +68,12 @@ def _csr_tokens(sentences: list[str]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, pair_ref: np.ndarray,
-                    chunk: int = 1 << 16) -> np.ndarray:
-    """LCS of many (hypothesis, reference of <= 63 tokens) pairs: the recurrence on uint64 lanes."""
+                    chunk: int = 1 << 14) -> np.ndarray:
+    """LCS of many (hypothesis, reference of <= 63 tokens) pairs: the recurrence on uint64 lanes.
+
+    Pairs are taken in reference order, so each chunk looks its tokens up in a narrow,
+    cache-resident window of the (reference, token) -> position-mask table.
+    """
     lengths = np.diff(offsets)
     refs = sorted_unique(pair_ref)
     owner = np.repeat(refs, lengths[refs])
@@ -82,20 +87,25 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
     table_masks = np.bitwise_or.reduceat(bits, starts) if len(keys) else bits
     out = np.zeros(len(pair_hyp), dtype=np.int64)
     one = np.uint64(1)
+    by_ref = np.argsort(pair_ref, kind="stable")
     for start in range(0, len(pair_hyp), chunk):
-        h, r = pair_hyp[start:start + chunk], pair_ref[start:start + chunk]
+        sel = by_ref[start:start + chunk]
+        h, r = pair_hyp[sel], pair_ref[sel]
+        lo, hi = np.searchsorted(table_keys, (int(r[0]) * vocab, (int(r[-1]) + 1) * vocab))
+        window_keys, window_masks = table_keys[lo:hi], table_masks[lo:hi]
         width = int(lengths[h].max()) if len(h) else 0
         rows = np.repeat(np.arange(len(h)), lengths[h])
         cols = np.arange(len(rows)) - np.repeat(np.cumsum(lengths[h]) - lengths[h], lengths[h])
         query = np.full((len(h), width), -1, dtype=np.int64)  # -1: padding, never in the table
         query[rows, cols] = r[rows] * vocab + ids[offsets[h][rows] + cols]
-        pos = np.minimum(np.searchsorted(table_keys, query), len(table_keys) - 1)
-        masks = np.where(table_keys[pos] == query, table_masks[pos], np.uint64(0))
+        pos = np.minimum(np.searchsorted(window_keys, query), max(len(window_keys) - 1, 0))
+        masks = (np.where(window_keys[pos] == query, window_masks[pos], np.uint64(0)) if len(window_keys)
+                 else np.zeros(query.shape, dtype=np.uint64))
         lanes = np.zeros(len(h), dtype=np.uint64)
         for t in range(width):
             x = lanes | masks[:, t]
             lanes = x & ((x - ((lanes << one) | one)) ^ x)
-        out[start:start + len(h)] = _popcount(lanes)
+        out[sel] = _popcount(lanes)
     return out
 
 
@@ -114,18 +124,23 @@ def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float) -
                            count=int(counts.sum()))
     distinct = list(index)
     ids, offsets = _csr_tokens(distinct)
+    return _rouge_of_pairs(distinct, ids, offsets, hyp_id[pair_item], pair_ref, counts, beta)
+
+
+def _rouge_of_pairs(sentences: list[str], ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray,
+                    pair_ref: np.ndarray, counts: np.ndarray, beta: float) -> np.ndarray:
+    """ROUGE-L per item from its (hypothesis, reference) pairs, item-major (``counts`` pairs per item)."""
     lengths = np.diff(offsets)
-    pair_hyp = hyp_id[pair_item]
-    lcs = np.zeros(len(pair_item), dtype=np.int64)
+    lcs = np.zeros(len(pair_hyp), dtype=np.int64)
     short = lengths[pair_ref] <= 63
     if short.any():
         lcs[short] = _lcs_vectorised(ids, offsets, pair_hyp[short], pair_ref[short])
     for k in np.flatnonzero(~short).tolist():  # long references: Python integers as bit vectors
-        lcs[k] = lcs_length(distinct[pair_hyp[k]].split(" "), _match_masks(distinct[pair_ref[k]].split(" ")))
+        lcs[k] = lcs_length(sentences[pair_hyp[k]].split(" "), _match_masks(sentences[pair_ref[k]].split(" ")))
     prec = lcs / lengths[pair_hyp].astype(np.float64)
     rec = lcs / lengths[pair_ref].astype(np.float64)
-    scores = np.zeros(len(hyps), dtype=np.float64)
-    if len(pair_item):
+    scores = np.zeros(len(counts), dtype=np.float64)
+    if len(pair_hyp):
         first = np.r_[0, np.cumsum(counts)[:-1]]
         prec_max = np.maximum.reduceat(prec, first)
         rec_max = np.maximum.reduceat(rec, first)
@@ -133,6 +148,40 @@ def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float) -
         beta2 = beta**2
         scores[ok] = ((1 + beta2) * prec_max[ok] * rec_max[ok]) / (rec_max[ok] + beta2 * prec_max[ok])
     return scores
+
+
+def corpus_rouge_array(corpus: CorpusNgrams, beta: float = 1.2) -> np.ndarray:
+    """Per-item ROUGE-L of a :class:`CorpusNgrams`, reusing its token ids (``[I]``).
+
+    pycocoevalcap splits on single spaces, so an empty caption is one empty token; when
+    some sentence would split differently on ``" "`` than on whitespace (tabs, runs of
+    spaces), the captions are re-read from their strings instead. Same values either way.
+    """
+    with paused_gc():
+        counts = np.diff(corpus.refset_offsets)[corpus.item_refset]
+        item, _, pair_ref = corpus.item_refs()
+        pair_hyp = corpus.hyp_sentence[item]
+        if not corpus.space_split:
+            ids, offsets = _csr_tokens(corpus.sentences)
+        else:
+            ids, offsets = _with_empty_tokens(corpus.token_ids, corpus.lengths)
+        return _rouge_of_pairs(corpus.sentences, ids, offsets, pair_hyp, pair_ref, counts, float(beta))
+
+
+def _with_empty_tokens(ids: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``str.split()`` token ids turned into ``split(" ")`` ones: an empty sentence gets one empty token."""
+    empty = lengths == 0
+    sizes = np.where(empty, 1, lengths)
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    if not empty.any():
+        return ids, offsets
+    out = np.empty(int(offsets[-1]), dtype=ids.dtype)
+    out[offsets[:-1][empty]] = int(ids.max(initial=0)) + 1  # the empty word, in no other sentence
+    keep = np.ones(len(out), dtype=bool)
+    keep[offsets[:-1][empty]] = False
+    out[keep] = ids
+    return out, offsets
 
 
 def _check_beta(beta: float) -> None:
