@@ -163,6 +163,35 @@ def test_two_workers_give_the_same_values_as_one(monkeypatch):
         caption_scores(preds, targets, workers=0)
 
 
+def test_chunked_and_threaded_passes_give_the_values_of_one_pass(monkeypatch):
+    """Tiny chunks (hundreds of them) on one and two threads: bit-identical, and equal to pycocoevalcap."""
+    from mta_plugin.metrics.functional import _ngrams, rouge
+    from mta_plugin.metrics.functional.bleu import corpus_bleu_array, sentence_bleu_array
+    from mta_plugin.metrics.functional.cider import sentence_cider_array
+    from mta_plugin.metrics.functional.rouge import corpus_rouge_array, sentence_rouge_array
+
+    preds, targets = _corpus(8, 400, min_len=0)
+    targets = [list(t) for t in targets]
+    whole = _ngrams.corpus_ngrams(preds, targets, 4)
+    expected = (sentence_bleu_array(whole), corpus_bleu_array(whole), sentence_cider_array(whole),
+                corpus_rouge_array(whole))
+    monkeypatch.setattr(_ngrams, "ENTRY_CHUNK", 64)
+    monkeypatch.setattr(_ngrams, "MATCH_CHUNK", 16)
+    monkeypatch.setattr(rouge, "LCS_CHUNK", 8)
+    for threads in (1, 2):
+        corpus = _ngrams.corpus_ngrams(preds, targets, 4, threads=threads)
+        assert len(_ngrams._chunks(corpus.entry_offsets, _ngrams.ENTRY_CHUNK)) > 100
+        got = (sentence_bleu_array(corpus), corpus_bleu_array(corpus), sentence_cider_array(corpus),
+               corpus_rouge_array(corpus))
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(sentence_rouge_array(preds, targets, threads=threads), expected[3])
+    ref = coco_caption_scores(preds, targets)
+    np.testing.assert_allclose(expected[2], ref["cider"][1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(expected[0], np.array(ref["bleu"][1]).T, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(expected[3], ref["rouge"][1], rtol=0, atol=1e-12)
+
+
 def test_a_failing_forked_scorer_raises_in_the_caller():
     from mta_plugin.metrics.functional._parallel import Deferred
 

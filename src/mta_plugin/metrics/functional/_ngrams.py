@@ -17,13 +17,15 @@ table. Counting uses sorts of int64 keys, never a Python dict per caption.
 
 from __future__ import annotations
 
+import itertools
+from collections import defaultdict
 from dataclasses import dataclass, field
-from itertools import chain
+from itertools import chain, repeat
 
 import numpy as np
 
 from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts
-from mta_plugin.metrics.functional._parallel import paused_gc
+from mta_plugin.metrics.functional._parallel import paused_gc, thread_map
 
 ENTRY_CHUNK = 1 << 18
 """Entries (or token positions) handled per chunk by the passes over all n-grams."""
@@ -77,6 +79,7 @@ class CorpusNgrams:
         token_ids: ``[T]`` token id (from 1) of every ``str.split()`` token of every distinct sentence.
         space_split: whether every non-empty sentence has the same tokens under ``split(" ")``
             (pycocoevalcap's ROUGE-L) as under ``split()``, so ROUGE-L can reuse ``token_ids``.
+        threads: threads for the chunked passes (same values with any number).
     """
 
     num_items: int
@@ -94,6 +97,7 @@ class CorpusNgrams:
     sentences: list = field(default_factory=list, repr=False)
     token_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32), repr=False)
     space_split: bool = False
+    threads: int = 1
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -153,13 +157,13 @@ class CorpusNgrams:
         row_count = np.empty(rows_total, dtype=np.int32)
         set_start = np.zeros(num_sets + 1, dtype=np.int64)
         set_rows = np.zeros(num_sets + 1, dtype=np.int64)
-        np.cumsum(np.add.reduceat(ref_entries, self.refset_offsets[:-1]) if num_sets and len(ref_entries)
-                  else np.zeros(num_sets, np.int64), out=set_rows[1:])
-        filled = 0
-        for lo, hi in _chunks(set_rows, ENTRY_CHUNK):
+        if num_sets and len(ref_entries):
+            np.cumsum(np.add.reduceat(ref_entries, self.refset_offsets[:-1]), out=set_rows[1:])
+
+        def table_chunk(bounds: tuple[int, int]):
+            lo, hi = bounds
             r_lo, r_hi = self.refset_offsets[lo], self.refset_offsets[hi]
-            sents = self.refset_sentences[r_lo:r_hi]
-            owner, entry = self.expand(sents)  # references in set order, entries by n-gram id
+            owner, entry = self.expand(self.refset_sentences[r_lo:r_hi])  # set order, entries by id
             ref_set = np.repeat(np.arange(hi - lo, dtype=np.int64), set_sizes[lo:hi])
             position = (np.arange(r_lo, r_hi) - self.refset_offsets[lo:hi][ref_set])[owner]
             local = ref_set[owner] * g + self.entry_ngram[entry]
@@ -169,28 +173,36 @@ class CorpusNgrams:
                 order = np.argsort(local * width + position)
                 local, position, counts = local[order], position[order], counts[order]
             starts = run_starts(local)
-            n_keys = len(starts)
-            base = set_start[lo]
-            keys[base:base + n_keys] = local[starts] + lo * g
-            row_start[base:base + n_keys] = starts + filled
-            max_count[base:base + n_keys] = np.maximum.reduceat(counts, starts) if n_keys else counts[:0]
-            row_ref[filled:filled + len(local)] = position
-            row_count[filled:filled + len(local)] = counts
-            np.cumsum(np.bincount(local[starts] // g, minlength=hi - lo), out=set_start[lo + 1:hi + 1])
+            top = np.maximum.reduceat(counts, starts) if len(starts) else counts[:0]
+            distinct = local[starts]
+            return distinct + lo * g, starts, top, position, counts, np.bincount(distinct // g, minlength=hi - lo)
+
+        chunks = _chunks(set_rows, ENTRY_CHUNK)
+        for (lo, hi), (chunk_keys, starts, top, position, counts, per_set) in zip(
+                chunks, thread_map(table_chunk, chunks, self.threads)):
+            base, filled = set_start[lo], set_rows[lo]
+            keys[base:base + len(chunk_keys)] = chunk_keys
+            row_start[base:base + len(chunk_keys)] = starts + filled
+            max_count[base:base + len(chunk_keys)] = top
+            row_ref[filled:filled + len(position)] = position
+            row_count[filled:filled + len(position)] = counts
+            np.cumsum(per_set, out=set_start[lo + 1:hi + 1])
             set_start[lo + 1:hi + 1] += base
-            filled += len(local)
         n_keys = int(set_start[-1])
-        row_start[n_keys] = filled
-        return RefsetTable(keys[:n_keys], row_start[:n_keys + 1], max_count[:n_keys], row_ref[:filled],
-                           row_count[:filled], set_start)
+        row_start[n_keys] = rows_total
+        return RefsetTable(keys[:n_keys], row_start[:n_keys + 1], max_count[:n_keys], row_ref, row_count, set_start)
 
     def document_frequency(self) -> np.ndarray:
         """``[G]`` number of items whose references contain each n-gram (CIDEr's DF)."""
         table, g = self.refset_table(), self.num_ngrams
-        df = np.zeros(g, dtype=np.float64)
-        for lo in range(0, len(table.keys), ENTRY_CHUNK):
+
+        def df_chunk(lo: int) -> np.ndarray:
             keys = table.keys[lo:lo + ENTRY_CHUNK]
-            df += np.bincount(keys % g, weights=self.refset_items[keys // g].astype(np.float64), minlength=g)
+            return np.bincount(keys % g, weights=self.refset_items[keys // g].astype(np.float64), minlength=g)
+
+        df = np.zeros(g, dtype=np.float64)
+        for part in thread_map(df_chunk, range(0, len(table.keys), ENTRY_CHUNK), self.threads):
+            df += part  # chunk order, as one pass would add
         return df
 
     def cider_weights(self) -> np.ndarray:
@@ -206,13 +218,18 @@ class CorpusNgrams:
             n, weight = self.max_n, self.cider_weights()
             order = self.ngram_order.astype(np.int64) - 1
             sq = np.zeros(len(self.lengths) * n)
-            for lo, hi in _chunks(self.entry_offsets, ENTRY_CHUNK):
+
+            def norms_chunk(bounds: tuple[int, int]) -> None:
+                lo, hi = bounds
                 a, b = self.entry_offsets[lo], self.entry_offsets[hi]
                 gid = self.entry_ngram[a:b]
                 values = self.entry_count[a:b] * weight[gid]
                 sentence = np.repeat(np.arange(hi - lo, dtype=np.int64), np.diff(self.entry_offsets[lo:hi + 1]))
                 sq[lo * n:hi * n] = np.bincount(sentence * n + order[gid], weights=values * values,
                                                 minlength=(hi - lo) * n)
+
+            for _ in thread_map(norms_chunk, _chunks(self.entry_offsets, ENTRY_CHUNK), self.threads):
+                pass
             self._cache["norms"] = np.sqrt(sq).reshape(len(self.lengths), n)
         return self._cache["norms"]
 
@@ -231,7 +248,9 @@ class CorpusNgrams:
         order_of = self.ngram_order.astype(np.int64)
         width = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
         clipped, dots = np.zeros((items, n)), np.zeros((items, width, n))
-        for chunk, local, entry, pos in self.hyp_matches():
+
+        def match_chunk(chunk: np.ndarray) -> None:
+            local, entry, pos = self._hyp_matches(chunk)
             gid = self.entry_ngram[entry]
             order = order_of[gid]
             count = self.entry_count[entry]
@@ -243,35 +262,38 @@ class CorpusNgrams:
             dots[chunk] = np.bincount((local[k] * width + table.row_ref[row]) * n + order[k] - 1,
                                       weights=np.minimum(vh, vr) * vr,
                                       minlength=len(chunk) * width * n).reshape(len(chunk), width, n)
+
+        for _ in thread_map(match_chunk, self._item_chunks(), self.threads):
+            pass
         self._cache["match"] = (clipped, dots)
         return self._cache["match"]
 
-    def hyp_matches(self):
-        """Join every hypothesis entry with its item's reference set, over chunks of items.
+    def _item_chunks(self) -> list[np.ndarray]:
+        """Items in the order of their reference sets (stable), cut into chunks of about :data:`MATCH_CHUNK` entries.
 
-        Items are taken in the order of their reference sets (stable), so the keys of one
-        chunk fall in a narrow, cache-resident slice of the table.
-
-        Yields:
-            ``(chunk, owner, entry, pos)``: the items of the chunk; and for each of their
-            hypothesis entries that the item's reference set also has (item-major, entries
-            in order), the item's position in ``chunk``, the entry index and the index of
-            its key in :attr:`RefsetTable.keys`.
+        The keys of one chunk then fall in a narrow, cache-resident slice of the table.
         """
-        table, g = self.refset_table(), self.num_ngrams
         by_set = np.argsort(self.item_refset, kind="stable")
         cumulative = np.zeros(len(by_set) + 1, dtype=np.int64)
         np.cumsum(np.diff(self.entry_offsets)[self.hyp_sentence[by_set]], out=cumulative[1:])
-        for lo, hi in _chunks(cumulative, MATCH_CHUNK):
-            chunk = by_set[lo:hi]
-            owner, entry = self.expand(self.hyp_sentence[chunk])
-            sets = self.item_refset[chunk]
-            first, last = table.set_start[sets[0]], table.set_start[sets[-1] + 1]
-            keys = sets[owner] * g + self.entry_ngram[entry]
-            window = table.keys[first:last]
-            pos = np.minimum(np.searchsorted(window, keys), max(len(window) - 1, 0))
-            found = np.flatnonzero(window[pos] == keys) if len(window) else np.zeros(0, dtype=np.int64)
-            yield chunk, owner[found], entry[found], pos[found] + first
+        return [by_set[lo:hi] for lo, hi in _chunks(cumulative, MATCH_CHUNK)]
+
+    def _hyp_matches(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hypothesis entries of ``chunk``'s items that their reference set also has.
+
+        Returns:
+            ``(owner, entry, pos)``, item-major with entries in order: the item's position
+            in ``chunk``, the entry index and the index of its key in :attr:`RefsetTable.keys`.
+        """
+        table, g = self.refset_table(), self.num_ngrams
+        owner, entry = self.expand(self.hyp_sentence[chunk])
+        sets = self.item_refset[chunk]
+        first, last = table.set_start[sets[0]], table.set_start[sets[-1] + 1]
+        keys = sets[owner] * g + self.entry_ngram[entry]
+        window = table.keys[first:last]
+        pos = np.minimum(np.searchsorted(window, keys), max(len(window) - 1, 0))
+        found = np.flatnonzero(window[pos] == keys) if len(window) else np.zeros(0, dtype=np.int64)
+        return owner[found], entry[found], pos[found] + first
 
 
 def _chunks(offsets: np.ndarray, per_chunk: int) -> list[tuple[int, int]]:
@@ -290,6 +312,11 @@ def _chunks(offsets: np.ndarray, per_chunk: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
+def _first_seen_ids(start: int = 0) -> defaultdict:
+    """A dict that numbers keys in order of first lookup: one C-level hashing pass per key list."""
+    return defaultdict(itertools.count(start).__next__)
+
+
 def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int, bool]:
     """``(ids [T], lengths [U], vocabulary size, space_split)`` of the ``str.split()`` tokens.
 
@@ -297,14 +324,17 @@ def _token_ids(sentences: list[str]) -> tuple[np.ndarray, np.ndarray, int, bool]
     spaces (pycocoevalcap's ROUGE-L tokens): no other whitespace, no runs of spaces, no
     leading or trailing space. Checked once on the joined text.
     """
-    lengths = np.fromiter(map(len, map(str.split, sentences)), dtype=np.int64, count=len(sentences))
     joined = " ".join(filter(None, sentences))
-    words = joined.split()  # the words of every sentence, in order
-    distinct = dict.fromkeys(words)
-    vocab = dict(zip(distinct, range(1, len(distinct) + 1)))  # 0 is never a token id
-    ids = np.fromiter(map(vocab.__getitem__, words), dtype=np.int32, count=len(words))
     space_split = (joined[:1] != " " and joined[-1:] != " " and "  " not in joined
                    and not any(c in joined for c in _WHITESPACE_BUT_SPACE))
+    if space_split:  # words are separated by single spaces: count them instead of splitting
+        lengths = np.fromiter(map(str.count, sentences, repeat(" ")), dtype=np.int64, count=len(sentences)) + 1
+        lengths[np.fromiter(map(len, sentences), dtype=np.int64, count=len(sentences)) == 0] = 0
+    else:
+        lengths = np.fromiter(map(len, map(str.split, sentences)), dtype=np.int64, count=len(sentences))
+    words = joined.split()  # the words of every sentence, in order
+    vocab = _first_seen_ids(start=1)  # 0 is never a token id
+    ids = np.fromiter(map(vocab.__getitem__, words), dtype=np.int32, count=len(words))
     return ids, lengths, len(vocab), space_split
 
 
@@ -338,8 +368,8 @@ def _relabel(values: np.ndarray, space: int) -> tuple[np.ndarray, int]:
     return ids, int(new.sum())
 
 
-def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int,
-                  vocab: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: int,
+                  threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-sentence n-gram counts: ``(entry_offsets, entry_ngram, entry_count, ngram_order)``.
 
     An order-``k`` n-gram's id is the rank of ``(id of its first k-1 tokens, last token)``,
@@ -360,7 +390,7 @@ def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int,
     for k in range(1, max_n):
         space = sizes[-1] * (vocab + 1)
         m = max(num_tokens - k, 0)
-        pair = ids[k - 1, :m].astype(np.int64)
+        pair = ids[k - 1, :m].astype(np.int64 if space >= 2**31 - 1 else np.int32)
         pair *= vocab + 1
         pair += tokens[k:k + m]
         pair[remaining[:m] <= k] = space  # the n-gram would cross the end of its sentence
@@ -377,54 +407,61 @@ def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int,
     orders = np.arange(1, max_n + 1, dtype=index_type)[:, None]
     shift = max(int(total - 1).bit_length(), 1)  # key = local sentence << shift | n-gram id
     mask = (1 << shift) - 1
-    filled = 0
-    for lo, hi in _chunks(offsets, ENTRY_CHUNK // max_n):
+
+    def count_chunk(bounds: tuple[int, int]):
+        lo, hi = bounds
         t_lo, t_hi = offsets[lo], offsets[hi]
         keys = np.left_shift((sentence_of[None, t_lo:t_hi] - lo).astype(np.int64), shift)
         keys = keys | (ids[:, t_lo:t_hi] + first_id[:, None])
         keys = np.sort(keys[remaining[None, t_lo:t_hi] >= orders])
         runs = run_starts(keys)
-        end = filled + len(runs)
         distinct = keys[runs]
-        entry_ngram[filled:end] = distinct & mask
-        entry_count[filled:end] = np.diff(np.append(runs, len(keys)))
-        np.cumsum(np.bincount(distinct >> shift, minlength=hi - lo), out=entry_offsets[lo + 1:hi + 1])
+        return distinct & mask, np.diff(np.append(runs, len(keys))), np.bincount(distinct >> shift, minlength=hi - lo)
+
+    chunks = _chunks(offsets, ENTRY_CHUNK // max_n)
+    filled = 0
+    for (lo, hi), (ngram, count, per_sentence) in zip(chunks, thread_map(count_chunk, chunks, threads)):
+        end = filled + len(ngram)
+        entry_ngram[filled:end] = ngram
+        entry_count[filled:end] = count
+        np.cumsum(per_sentence, out=entry_offsets[lo + 1:hi + 1])
         entry_offsets[lo + 1:hi + 1] += filled
         filled = end
     return entry_offsets, entry_ngram[:filled], entry_count[:filled], ngram_order
 
 
-def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int = 4) -> CorpusNgrams:
+def corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int = 4,
+                  threads: int = 1) -> CorpusNgrams:
     """Count the n-grams of a corpus once, for BLEU and CIDEr-D (and the tokens for ROUGE-L).
 
     Args:
         hypotheses: one (tokenized) hypothesis per item.
         references: the (tokenized) references of each item.
         max_n: highest n-gram order.
+        threads: threads for the chunked numpy passes (here and in the statistics computed
+            from the result later); the values do not depend on it.
 
     Returns:
         The sparse counts as a :class:`CorpusNgrams`.
     """
     with paused_gc():
-        return _corpus_ngrams(hypotheses, references, max_n)
+        return _corpus_ngrams(hypotheses, references, max_n, threads)
 
 
-def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int) -> CorpusNgrams:
+def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: int, threads: int) -> CorpusNgrams:
     keys = list(map(tuple, references))
-    distinct_sets = dict.fromkeys(keys)
-    refsets = dict(zip(distinct_sets, range(len(distinct_sets))))
+    refsets = _first_seen_ids()
     item_refset = np.fromiter(map(refsets.__getitem__, keys), dtype=np.int64, count=len(keys))
     set_sizes = np.fromiter(map(len, refsets), dtype=np.int64, count=len(refsets))
     refset_offsets = np.zeros(len(refsets) + 1, dtype=np.int64)
     np.cumsum(set_sizes, out=refset_offsets[1:])
-    distinct = dict.fromkeys(chain(hypotheses, chain.from_iterable(refsets)))
-    index = dict(zip(distinct, range(len(distinct))))
+    index = _first_seen_ids()  # hypotheses first, then the references of each set in order
     hyp_sentence = np.fromiter(map(index.__getitem__, hypotheses), dtype=np.int64, count=len(hypotheses))
     refset_sentences = np.fromiter(map(index.__getitem__, chain.from_iterable(refsets)), dtype=np.int64,
                                    count=int(set_sizes.sum()))
     sentences = list(index)
     tokens, lengths, vocab, space_split = _token_ids(sentences)
-    offsets, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab)
+    offsets, ngram, count, ngram_order = _count_ngrams(tokens, lengths, max_n, vocab, threads)
     return CorpusNgrams(
         num_items=len(hypotheses),
         max_n=max_n,
@@ -441,4 +478,5 @@ def _corpus_ngrams(hypotheses: list[str], references: list[list[str]], max_n: in
         sentences=sentences,
         token_ids=tokens,
         space_split=space_split,
+        threads=threads,
     )

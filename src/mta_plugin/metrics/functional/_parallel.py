@@ -1,10 +1,11 @@
-"""Run one scorer in a forked process while the caller computes the others (both cores).
+"""Both cores for the scorers: forked processes for Python-level work, threads for numpy passes.
 
-The caption scorers are independent given the tokenized corpus: ROUGE-L (its own LCS
-pass) can run beside the shared BLEU / CIDEr-D n-gram statistics. A forked child sees
-the corpus without copying or pickling it and sends back one numpy array. Where fork
-is unavailable (Windows, macOS default), inside a daemonic process (a DataLoader worker)
-or for a small corpus, the work runs inline: the values are the same either way.
+PTB tokenization is pure Python: half of it runs in a forked child (:class:`Deferred`),
+which sees the captions without pickling them and sends back its tokens. The n-gram and
+ROUGE-L passes are chunked numpy work that releases the GIL: :func:`thread_map` spreads
+their chunks over threads. Where fork is unavailable (Windows, macOS default) or inside
+a daemonic process (a DataLoader worker) the tokenization runs inline; for a small
+corpus everything does. The values are the same either way.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from __future__ import annotations
 import gc
 import multiprocessing as mp
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
@@ -59,8 +61,10 @@ def _a_core_is_free() -> bool:
         return True
 
 
-def resolve_workers(workers: int | None, num_items: int) -> int:
-    """How many processes to use: ``workers``, or for ``None`` 2 on a large corpus with a free core.
+def resolve_workers(workers: int | None, num_items: int, processes: bool = True) -> int:
+    """How many processes (or threads) to use: ``workers``, or for ``None`` 2 on a large corpus with a free core.
+
+    ``processes=False`` asks for threads, which need no ``fork``.
 
     Raises:
         MTAConfigError: if ``workers`` is not ``None`` or a positive int.
@@ -70,7 +74,21 @@ def resolve_workers(workers: int | None, num_items: int) -> int:
     if workers is None:
         big = num_items >= PARALLEL_MIN_ITEMS
         workers = 2 if big and available_cores() >= 2 and _a_core_is_free() else 1
-    return workers if workers == 1 or _can_fork() else 1
+    return workers if workers == 1 or not processes or _can_fork() else 1
+
+
+def thread_map(fn: Callable[[Any], Any], items: Sequence[Any], threads: int) -> Iterator[Any]:
+    """``fn`` of every item, yielded in order; on ``threads`` threads when more than one.
+
+    The chunked numpy passes of the scorers spend their time in numpy loops (sorts,
+    searches, gathers, arithmetic), which release the GIL, so threads use both cores
+    without copying the corpus. Every chunk is computed exactly as inline: same values.
+    """
+    if threads <= 1 or len(items) <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        yield from pool.map(fn, items)
 
 
 def _child(send: Any, fn: Callable[..., Any], args: tuple) -> None:

@@ -10,7 +10,7 @@ import torch
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._inputs import caption_inputs
 from mta_plugin.metrics.functional._ngrams import CorpusNgrams, corpus_ngrams
-from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
+from mta_plugin.metrics.functional._parallel import resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array
 from mta_plugin.metrics.functional.cider import sentence_cider_array
 from mta_plugin.metrics.functional.meteor import MeteorScorer, shared_meteor_scorer
@@ -23,21 +23,17 @@ def corpus_statistics(hyps: list[str], refs: list[list[str]], scorers: Sequence[
                       workers: int | None) -> tuple[CorpusNgrams | None, np.ndarray | None]:
     """The n-gram counts (for BLEU / CIDEr-D) and the per-item ROUGE-L of tokenized captions.
 
-    On one process ROUGE-L reuses the n-gram pass's token ids; with two it is computed
-    from the strings in a forked process while this one counts n-grams. Same values.
+    ROUGE-L reuses the n-gram pass's token ids; with ``workers=2`` the chunked numpy
+    passes of both run on two threads. Same values.
 
     Returns:
         ``(corpus or None, rouge [I] or None)``, each ``None`` when no listed scorer needs it.
     """
-    parallel = resolve_workers(workers, len(hyps)) > 1
-    need_ngrams = "bleu" in scorers or "cider" in scorers
-    forked = None
-    if "rouge" in scorers and (parallel or not need_ngrams):
-        forked = Deferred(sentence_rouge_array, hyps, refs, parallel=parallel)
-    corpus = corpus_ngrams(hyps, refs, 4) if need_ngrams else None
+    threads = resolve_workers(workers, len(hyps), processes=False)
+    corpus = corpus_ngrams(hyps, refs, 4, threads) if "bleu" in scorers or "cider" in scorers else None
     if "rouge" not in scorers:
         return corpus, None
-    return corpus, forked.result() if forked is not None else corpus_rouge_array(corpus)
+    return corpus, sentence_rouge_array(hyps, refs, threads=threads) if corpus is None else corpus_rouge_array(corpus)
 
 
 def caption_scores(
@@ -56,11 +52,11 @@ def caption_scores(
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         tokenizer: ``"ptb"``, ``"tod3cap"`` or ``"none"``.
         meteor: the METEOR process (default: a shared one, started on first use).
-        workers: processes to score with: ``1`` runs everything here; ``2`` computes ROUGE-L
-            in a forked process beside BLEU / CIDEr-D, and PTB-tokenizes half of the distinct
-            captions in one; ``None`` (default) uses 2 for corpora
-            of at least 20,000 items when the load average leaves a core idle and ``fork``
-            exists. Same values.
+        workers: cores to score with: ``1`` runs everything on this thread; ``2`` PTB-tokenizes
+            half of the distinct captions in a forked process (where ``fork`` exists) and runs
+            the chunked n-gram and ROUGE-L passes on two threads; ``None`` (default) uses 2
+            for corpora of at least 20,000 items when the load average leaves a core idle.
+            Same values.
 
     Returns:
         ``{"BLEU-1": ..., "BLEU-4": ..., "CIDEr": ..., "ROUGE-L": ..., "METEOR": ...}`` scalars.

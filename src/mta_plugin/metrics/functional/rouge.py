@@ -18,7 +18,7 @@ from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 from mta_plugin.metrics.functional._inputs import caption_inputs
 from mta_plugin.metrics.functional._ngrams import CorpusNgrams
-from mta_plugin.metrics.functional._parallel import paused_gc
+from mta_plugin.metrics.functional._parallel import paused_gc, thread_map
 
 
 def _match_masks(tokens: list[str]) -> dict[str, int]:
@@ -67,8 +67,12 @@ def _csr_tokens(sentences: list[str]) -> tuple[np.ndarray, np.ndarray]:
     return ids, np.r_[0, np.cumsum(lengths)]
 
 
+LCS_CHUNK = 1 << 14
+"""(hypothesis, reference) pairs run through the bit-parallel recurrence at once."""
+
+
 def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, pair_ref: np.ndarray,
-                    chunk: int = 1 << 14) -> np.ndarray:
+                    threads: int = 1) -> np.ndarray:
     """LCS of many (hypothesis, reference of <= 63 tokens) pairs: the recurrence on uint64 lanes.
 
     Pairs are taken in reference order, so each chunk looks its tokens up in a narrow,
@@ -88,7 +92,9 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
     out = np.zeros(len(pair_hyp), dtype=np.int64)
     one = np.uint64(1)
     by_ref = np.argsort(pair_ref, kind="stable")
-    for start in range(0, len(pair_hyp), chunk):
+    chunk = LCS_CHUNK
+
+    def lcs_chunk(start: int) -> None:
         sel = by_ref[start:start + chunk]
         h, r = pair_hyp[sel], pair_ref[sel]
         lo, hi = np.searchsorted(table_keys, (int(r[0]) * vocab, (int(r[-1]) + 1) * vocab))
@@ -106,16 +112,19 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
             x = lanes | masks[:, t]
             lanes = x & ((x - ((lanes << one) | one)) ^ x)
         out[sel] = _popcount(lanes)
+
+    for _ in thread_map(lcs_chunk, range(0, len(pair_hyp), chunk), threads):
+        pass
     return out
 
 
-def sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float = 1.2) -> np.ndarray:
-    """Per-sample ROUGE-L on tokenized captions, ``[N]``."""
+def sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float = 1.2, threads: int = 1) -> np.ndarray:
+    """Per-sample ROUGE-L on tokenized captions, ``[N]`` (``threads`` for the LCS pass; same values)."""
     with paused_gc():
-        return _sentence_rouge_array(hyps, refs, beta)
+        return _sentence_rouge_array(hyps, refs, beta, threads)
 
 
-def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float) -> np.ndarray:
+def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float, threads: int) -> np.ndarray:
     index: dict[str, int] = {}
     hyp_id = np.fromiter((index.setdefault(h, len(index)) for h in hyps), dtype=np.int64, count=len(hyps))
     counts = np.fromiter(map(len, refs), dtype=np.int64, count=len(refs))
@@ -124,17 +133,17 @@ def _sentence_rouge_array(hyps: list[str], refs: list[list[str]], beta: float) -
                            count=int(counts.sum()))
     distinct = list(index)
     ids, offsets = _csr_tokens(distinct)
-    return _rouge_of_pairs(distinct, ids, offsets, hyp_id[pair_item], pair_ref, counts, beta)
+    return _rouge_of_pairs(distinct, ids, offsets, hyp_id[pair_item], pair_ref, counts, beta, threads)
 
 
 def _rouge_of_pairs(sentences: list[str], ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray,
-                    pair_ref: np.ndarray, counts: np.ndarray, beta: float) -> np.ndarray:
+                    pair_ref: np.ndarray, counts: np.ndarray, beta: float, threads: int) -> np.ndarray:
     """ROUGE-L per item from its (hypothesis, reference) pairs, item-major (``counts`` pairs per item)."""
     lengths = np.diff(offsets)
     lcs = np.zeros(len(pair_hyp), dtype=np.int64)
     short = lengths[pair_ref] <= 63
     if short.any():
-        lcs[short] = _lcs_vectorised(ids, offsets, pair_hyp[short], pair_ref[short])
+        lcs[short] = _lcs_vectorised(ids, offsets, pair_hyp[short], pair_ref[short], threads=threads)
     for k in np.flatnonzero(~short).tolist():  # long references: Python integers as bit vectors
         lcs[k] = lcs_length(sentences[pair_hyp[k]].split(" "), _match_masks(sentences[pair_ref[k]].split(" ")))
     prec = lcs / lengths[pair_hyp].astype(np.float64)
@@ -165,7 +174,8 @@ def corpus_rouge_array(corpus: CorpusNgrams, beta: float = 1.2) -> np.ndarray:
             ids, offsets = _csr_tokens(corpus.sentences)
         else:
             ids, offsets = _with_empty_tokens(corpus.token_ids, corpus.lengths)
-        return _rouge_of_pairs(corpus.sentences, ids, offsets, pair_hyp, pair_ref, counts, float(beta))
+        return _rouge_of_pairs(corpus.sentences, ids, offsets, pair_hyp, pair_ref, counts, float(beta),
+                               corpus.threads)
 
 
 def _with_empty_tokens(ids: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
