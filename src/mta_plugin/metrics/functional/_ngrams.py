@@ -346,17 +346,13 @@ _WHITESPACE_BUT_SPACE = (
 
 
 def _relabel(values: np.ndarray, space: int) -> tuple[np.ndarray, int]:
-    """Dense ids (from 0, in the order of the values) of the ints in ``[0, space)``; ``space`` itself is ignored.
+    """Dense ids (from 0, in the order of the values) of the ints in ``[0, space)``, by one sort.
 
-    ``space`` marks positions without an n-gram: they get an id of ``-1`` or more that
-    nothing reads. Returns ``(ids, number of distinct values below space)``.
+    ``space`` marks positions without an n-gram: they get an id that nothing reads.
+    Returns ``(ids, number of distinct values below space)``.
     """
-    if space <= _DENSE_TABLE_LIMIT:
-        seen = np.zeros(space + 1, dtype=bool)
-        seen[values] = True
-        seen[space] = False
-        table = np.cumsum(seen, dtype=np.int32)
-        return table[values] - 1, int(table[-1])
+    if len(values) == 0:
+        return np.zeros(0, dtype=np.int32), 0
     order = np.argsort(values)
     ordered = values[order]
     new = np.empty(len(values), dtype=bool)
@@ -387,15 +383,44 @@ def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: in
     ids = np.empty((max_n, num_tokens), dtype=np.int32)
     ids[0] = tokens - 1
     sizes = [vocab]
+    spans = [(a, min(a + ENTRY_CHUNK, num_tokens)) for a in range(0, num_tokens, ENTRY_CHUNK)]
     for k in range(1, max_n):
         space = sizes[-1] * (vocab + 1)
-        m = max(num_tokens - k, 0)
-        pair = ids[k - 1, :m].astype(np.int64 if space >= 2**31 - 1 else np.int32)
-        pair *= vocab + 1
-        pair += tokens[k:k + m]
-        pair[remaining[:m] <= k] = space  # the n-gram would cross the end of its sentence
-        ids[k, :m], size = _relabel(pair, space)
-        sizes.append(size)
+        value_type = np.int64 if space >= 2**31 - 1 else np.int32
+
+        def pairs(span: tuple[int, int], k: int = k, space: int = space, value_type=value_type) -> np.ndarray:
+            """``(id of the (k)-gram at p, token p + k)`` packed, for positions ``p`` in the span."""
+            a = span[0]
+            b = max(a, min(span[1], num_tokens - k))
+            pair = ids[k - 1, a:b].astype(value_type)
+            pair *= vocab + 1
+            pair += tokens[a + k:b + k]
+            np.copyto(pair, value_type(space), where=remaining[a:b] <= k)  # would cross its sentence's end
+            return pair
+
+        if space <= _DENSE_TABLE_LIMIT:  # relabel with a lookup table, chunk by chunk
+            seen = np.zeros(space + 1, dtype=bool)
+
+            def mark(span: tuple[int, int], pairs=pairs, seen=seen) -> None:
+                seen[pairs(span)] = True
+
+            for _ in thread_map(mark, spans, threads):
+                pass
+            seen[space] = False
+            table = np.cumsum(seen, dtype=np.int32)
+
+            def look_up(span: tuple[int, int], pairs=pairs, table=table, k: int = k) -> None:
+                pair = pairs(span)
+                ids[k, span[0]:span[0] + len(pair)] = table[pair] - 1
+
+            for _ in thread_map(look_up, spans, threads):
+                pass
+            sizes.append(int(table[-1]))
+        else:
+            m = max(num_tokens - k, 0)
+            ids[k, :m], size = _relabel(np.concatenate([pairs(span) for span in spans]) if spans else
+                                        np.zeros(0, dtype=value_type), space)
+            sizes.append(size)
     first_id = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
     total = max(int(sum(sizes)), 1)
     ngram_order = np.repeat(np.arange(1, max_n + 1, dtype=np.int64), sizes)
