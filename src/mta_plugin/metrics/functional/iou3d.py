@@ -12,11 +12,15 @@ axis-aligned edge puts the new vertex exactly on it, and no point-in-polygon tol
 is involved, so the result does not depend on where the boxes are or how big they are:
 it agrees with exact rational arithmetic on the same float64 inputs to within
 ``max(1e-12, 1e-9 * IoU)`` (tested on random, near-touching and yaw-near-±π pairs) and
-always lies in [0, 1]. All of it is batched in torch, float64 inside.
+always lies in [0, 1]. All of it is batched in float64 numpy arrays, one array per
+coordinate (about half the time of the former torch kernel on the few hundred pairs of a
+``DenseCaptioning.update`` batch); cos, sin and the shoelace sums go through torch, so
+every value is bit-identical to that kernel's (issue 11, item 2).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from mta_plugin.errors import ShapeError
@@ -48,59 +52,134 @@ def bev_corners(boxes: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
-def _corners_in_frame_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """CCW corners ``[K, 4, 2]`` of boxes ``b`` in the frame of boxes ``a`` (centre, heading)."""
-    cos_a, sin_a = torch.cos(a[:, 6]), torch.sin(a[:, 6])
-    cos_b, sin_b = torch.cos(b[:, 6]), torch.sin(b[:, 6])
+def _torch_op(fn, values: np.ndarray) -> np.ndarray:
+    """``fn`` (a torch op) of a float64 array: cos, sin and row sums stay torch's own.
+
+    numpy's ``cos`` / ``sin`` (libm) and its pairwise ``sum`` round differently from
+    torch's (SLEEF, vectorised lanes); going through torch for these three keeps every IoU
+    bit-identical to the torch kernel this one replaces (issue 11, item 2).
+    """
+    return fn(torch.from_numpy(values)).numpy()
+
+
+_CORNER_U = np.array([1.0, 1.0, -1.0, -1.0])  # corner signs along the length, CCW from front-right
+_CORNER_V = np.array([-1.0, 1.0, 1.0, -1.0])  # and across it
+
+
+def _corners_in_frame_of(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CCW corners ``x, y`` (``[K, 4]`` each) of boxes ``b`` in the frame of boxes ``a`` (centre, heading)."""
+    yaws = np.stack([a[:, 6], b[:, 6]])
+    (cos_a, cos_b), (sin_a, sin_b) = _torch_op(torch.cos, yaws), _torch_op(torch.sin, yaws)
     dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]  # exact for boxes near each other (Sterbenz)
     cx, cy = cos_a * dx + sin_a * dy, cos_a * dy - sin_a * dx
     cos_r, sin_r = cos_a * cos_b + sin_a * sin_b, cos_a * sin_b - sin_a * cos_b  # R_a^T R_b
-    half_l, half_w = b[:, 4] / 2, b[:, 3] / 2
-    u = torch.stack([half_l, half_l, -half_l, -half_l], dim=1)
-    v = torch.stack([-half_w, half_w, half_w, -half_w], dim=1)
+    u = (b[:, 4] / 2)[:, None] * _CORNER_U  # exact: a sign change
+    v = (b[:, 3] / 2)[:, None] * _CORNER_V
     x = cx[:, None] + u * cos_r[:, None] - v * sin_r[:, None]
     y = cy[:, None] + u * sin_r[:, None] + v * cos_r[:, None]
-    return torch.stack([x, y], dim=-1)
+    return x, y
 
 
-def _clip_half_plane(poly: torch.Tensor, valid: torch.Tensor, axis: int, sign: float,
-                     limit: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """One Sutherland-Hodgman step: keep the part of each polygon with ``sign * p[axis] <= limit``.
+def _next_vertex(values: np.ndarray, last: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``values`` of each polygon's next vertex (cyclic over its ``last + 1`` valid ones).
+
+    Slots past the valid ones get unspecified values; nothing reads them.
+    """
+    out = np.empty_like(values)
+    out[:, :-1] = values[:, 1:]
+    out[rows, last] = values[:, 0]
+    return out
+
+
+def _clip_half_plane(along: np.ndarray, across: np.ndarray, count: np.ndarray, sign: float,
+                     limit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One Sutherland-Hodgman step: keep the part of each polygon with ``sign * along <= limit``.
 
     Args:
-        poly: ``[K, n, 2]`` convex polygons, valid vertices first and in order.
-        valid: ``[K, n]`` which vertices exist.
-        axis: 0 (x) or 1 (y).
+        along: ``[K, n]`` vertex coordinates along the clipping axis; the first ``count``
+            slots of each row are the vertices of a convex polygon, in order.
+        across: ``[K, n]`` the other coordinate.
+        count: ``[K]`` vertices per polygon.
         sign: +1 or -1.
         limit: ``[K]`` the half-plane offset (a half side of the clipping rectangle).
 
     Returns:
-        ``(poly [K, n + 1, 2], valid [K, n + 1])``: a convex polygon loses at most as many
-        vertices as it gains, plus one.
+        ``(along [K, n + 1], across [K, n + 1], count [K])``: a convex polygon loses at most
+        as many vertices as it gains, plus one (beyond that, the first ``n + 1`` are kept).
     """
-    k, n = valid.shape
-    count = valid.sum(dim=1, keepdim=True)
-    index = torch.arange(n, device=poly.device).expand(k, n)
-    nxt_index = torch.where(index + 1 < count, index + 1, torch.zeros_like(index))
-    nxt = poly.gather(1, nxt_index[..., None].expand(k, n, 2))
-    depth = limit[:, None] - sign * poly[..., axis]  # >= 0: inside
-    depth_nxt = limit[:, None] - sign * nxt[..., axis]
-    inside, inside_nxt = depth >= 0, depth_nxt >= 0
-    crossing = valid & (inside != inside_nxt)
-    t = depth / torch.where(crossing, depth - depth_nxt, torch.ones_like(depth))  # no cancellation: signs differ
-    point = poly + t[..., None] * (nxt - poly)
-    point[..., axis] = sign * limit[:, None]  # exactly on the clipping edge
-    candidates = torch.stack([poly, point], dim=2).reshape(k, 2 * n, 2)
-    keep = torch.stack([valid & inside, crossing], dim=2).reshape(k, 2 * n)
-    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, : n + 1]
-    return candidates.gather(1, order[..., None].expand(k, n + 1, 2)), keep.gather(1, order)
+    k, n = along.shape
+    rows, last = np.arange(k), np.maximum(count - 1, 0)
+    depth = limit[:, None] - along if sign > 0 else limit[:, None] + along  # >= 0: inside
+    depth_nxt = _next_vertex(depth, last, rows)
+    across_nxt = _next_vertex(across, last, rows)
+    valid = np.arange(n) < count[:, None]
+    inside = depth >= 0
+    keep = np.empty((k, n, 2), dtype=bool)  # per vertex: itself, then the crossing after it
+    keep[..., 0] = valid & inside
+    keep[..., 1] = valid & (inside != (depth_nxt >= 0))
+    new_along = np.empty((k, n, 2))
+    new_along[..., 0] = along
+    new_along[..., 1] = (sign * limit)[:, None]  # exactly on the clipping edge
+    new_across = np.empty((k, n, 2))
+    new_across[..., 0] = across
+    new_across[..., 1] = across + depth / (depth - depth_nxt) * (across_nxt - across)  # signs differ
+    return _compact(new_along, new_across, keep.reshape(k, 2 * n), n + 1)
 
 
-def _polygon_area(poly: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Shoelace area of ``[K, n, 2]`` polygons, relative to their first vertex (small terms)."""
-    rel = torch.where(valid[..., None], poly - poly[:, :1, :], torch.zeros_like(poly))
-    nxt = rel.roll(-1, dims=1)  # invalid slots sit at the first vertex: they add nothing
-    return 0.5 * (rel[..., 0] * nxt[..., 1] - rel[..., 1] * nxt[..., 0]).sum(dim=1).abs()
+def _compact(along: np.ndarray, across: np.ndarray, keep: np.ndarray,
+             width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first ``width`` kept candidates of each polygon, in order (``keep [K, m]``)."""
+    k, m = keep.shape
+    slot = np.cumsum(keep, axis=1) - 1  # destination of each kept candidate
+    source = np.flatnonzero(keep & (slot < width))
+    dest = slot.ravel()[source] + (source // m) * width
+    out_along, out_across = np.zeros(k * width), np.zeros(k * width)
+    out_along[dest] = along.ravel()[source]
+    out_across[dest] = across.ravel()[source]
+    count = np.minimum(slot[:, -1] + 1, width)
+    return out_along.reshape(k, width), out_across.reshape(k, width), count
+
+
+def _polygon_area(x: np.ndarray, y: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Shoelace area of ``[K, n]`` polygons, relative to their first vertex (small terms)."""
+    valid = np.arange(x.shape[1]) < count[:, None]
+    rel_x, rel_y = np.where(valid, x - x[:, :1], 0.0), np.where(valid, y - y[:, :1], 0.0)
+    nxt_x = np.concatenate([rel_x[:, 1:], rel_x[:, :1]], axis=1)  # invalid slots sit at the first
+    nxt_y = np.concatenate([rel_y[:, 1:], rel_y[:, :1]], axis=1)  # vertex: they add nothing
+    return 0.5 * np.abs(_torch_op(lambda t: t.sum(dim=1), rel_x * nxt_y - rel_y * nxt_x))
+
+
+def _bev_overlap_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`bev_overlap_area` on float64 arrays ``[K, >=7]``."""
+    if len(a) == 0:
+        return np.zeros(0)
+    with np.errstate(all="ignore"):  # slots past the valid ones may hold anything; never read
+        x, y = _corners_in_frame_of(a, b)
+        count = np.full(len(a), 4)
+        half_l, half_w = a[:, 4] / 2, a[:, 3] / 2
+        x, y, count = _clip_half_plane(x, y, count, 1.0, half_l)
+        x, y, count = _clip_half_plane(x, y, count, -1.0, half_l)
+        y, x, count = _clip_half_plane(y, x, count, 1.0, half_w)
+        y, x, count = _clip_half_plane(y, x, count, -1.0, half_w)
+        return np.where(count >= 3, _polygon_area(x, y, count), 0.0)
+
+
+def pair_iou_numpy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotated 3D IoU of aligned pairs of float64 boxes ``a[k]``, ``b[k]`` (``[K, >=7]`` arrays).
+
+    The kernel of :func:`box_iou_3d_pairwise` (and of ``DenseCaptioning.update``, once per
+    batch), on arrays so callers that hold numpy data skip the tensor round trip. Inputs
+    are not checked.
+    """
+    area = _bev_overlap_area(a, b)
+    with np.errstate(all="ignore"):  # non-finite input gives NaN, as torch did, without a warning
+        dz = b[:, 2] - a[:, 2]  # heights in a's frame too
+        top = np.minimum(a[:, 5] / 2, dz + b[:, 5] / 2)
+        bottom = np.maximum(-a[:, 5] / 2, dz - b[:, 5] / 2)
+        inter = area * np.maximum(top - bottom, 0.0)
+        union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
+        iou = np.where(union > 0, inter / np.maximum(union, 1e-300), 0.0)
+    return np.clip(iou, 0.0, 1.0)  # exact IoU lies in [0, 1]; rounding may not
 
 
 def bev_overlap_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -109,15 +188,12 @@ def bev_overlap_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Box ``b`` is clipped in the frame of box ``a`` against its four sides, so every new
     vertex lies exactly on a side of ``a`` (see the module docstring).
     """
-    if len(a) == 0:
-        return a.new_zeros(0)
-    poly = _corners_in_frame_of(a, b)
-    valid = torch.ones(poly.shape[:2], dtype=torch.bool, device=poly.device)
-    half_l, half_w = a[:, 4] / 2, a[:, 3] / 2
-    for axis, sign, limit in ((0, 1.0, half_l), (0, -1.0, half_l), (1, 1.0, half_w), (1, -1.0, half_w)):
-        poly, valid = _clip_half_plane(poly, valid, axis, sign, limit)
-    area = _polygon_area(poly, valid)
-    return torch.where(valid.sum(dim=1) >= 3, area, torch.zeros_like(area))
+    area = _bev_overlap_area(_as_array(a), _as_array(b))
+    return torch.from_numpy(area).to(a.device)
+
+
+def _as_array(boxes: torch.Tensor) -> np.ndarray:
+    return boxes.detach()[:, :7].to("cpu", torch.float64).numpy()
 
 
 def box_iou_3d_pairwise(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Tensor:
@@ -128,7 +204,8 @@ def box_iou_3d_pairwise(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Ten
         boxes2: decoded boxes ``[K, >=7]``.
 
     Returns:
-        IoU ``[K]`` in the dtype of ``boxes1`` (float64 for integer input).
+        IoU ``[K]`` in the dtype of ``boxes1`` (float64 for integer input), on its device.
+        Computed on the CPU in float64 (:func:`pair_iou_numpy`).
 
     Raises:
         ShapeError: if the inputs are not ``[K, >=7]`` with the same ``K``.
@@ -138,15 +215,8 @@ def box_iou_3d_pairwise(boxes1: torch.Tensor, boxes2: torch.Tensor) -> torch.Ten
     if len(boxes1) != len(boxes2):
         raise ShapeError(f"Expected `boxes1` and `boxes2` to pair up, got {len(boxes1)} and {len(boxes2)} boxes")
     out_dtype = boxes1.dtype if boxes1.is_floating_point() else torch.float64
-    a, b = boxes1[:, :7].to(torch.float64), boxes2[:, :7].to(torch.float64)
-    area = bev_overlap_area(a, b)
-    dz = b[:, 2] - a[:, 2]  # heights in a's frame too
-    top = torch.minimum(a[:, 5] / 2, dz + b[:, 5] / 2)
-    bottom = torch.maximum(-a[:, 5] / 2, dz - b[:, 5] / 2)
-    inter = area * (top - bottom).clamp_min(0)
-    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
-    iou = torch.where(union > 0, inter / union.clamp_min(1e-300), torch.zeros_like(inter))
-    return iou.clamp(0.0, 1.0).to(out_dtype)  # exact IoU lies in [0, 1]; rounding may not
+    iou = torch.from_numpy(pair_iou_numpy(_as_array(boxes1), _as_array(boxes2)))
+    return iou.to(boxes1.device, out_dtype)
 
 
 def box_iou_3d(boxes1: torch.Tensor, boxes2: torch.Tensor, chunk_size: int = 65536) -> torch.Tensor:
