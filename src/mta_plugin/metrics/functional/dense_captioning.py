@@ -54,7 +54,7 @@ from mta_plugin.metrics.functional._ngrams import corpus_ngrams
 from mta_plugin.metrics.functional._parallel import Deferred, resolve_workers
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array, sentence_bleu_array
 from mta_plugin.metrics.functional.cider import sentence_cider_array
-from mta_plugin.metrics.functional.iou3d import box_iou_3d_pairwise, scale_iou
+from mta_plugin.metrics.functional.iou3d import pair_iou_numpy, scale_iou
 from mta_plugin.metrics.functional.meteor import (
     MeteorScorer,
     MeteorUnavailableError,
@@ -129,13 +129,18 @@ def _field(record: Mapping, key: str, name: str):
     return record[key]
 
 
-def _boxes(value, name: str) -> torch.Tensor:
+def _boxes(value, name: str, check_values: bool = True) -> np.ndarray:
+    """Decoded boxes as a float64 ``[N, >=7]`` CPU array, checked (values: unless told not to).
+
+    ``check_values=False`` checks the shape only: :func:`_collect` checks the values of a
+    whole batch at once and, if any is bad, checks again sample by sample to name it.
+    """
     boxes = torch.as_tensor(value, dtype=torch.float64)
-    if boxes.ndim != 2 or boxes.shape[1] < 7 or not torch.isfinite(boxes[:, :7]).all():
+    if boxes.ndim != 2 or boxes.shape[1] < 7 or (check_values and not torch.isfinite(boxes[:, :7]).all()):
         raise DataFormatError(f"Expected `{name}` to be finite decoded boxes [N, 9], got {tuple(boxes.shape)}")
-    if len(boxes) and (boxes[:, 3:6] <= 0).any():
+    if check_values and len(boxes) and (boxes[:, 3:6] <= 0).any():
         raise DataFormatError(f"Expected `{name}` sizes w, l, h > 0, got {float(boxes[:, 3:6].min())}")
-    return boxes
+    return boxes.detach().cpu().numpy()
 
 
 def _all_str(values) -> bool:
@@ -159,47 +164,113 @@ def _captions(value, n: int, name: str, nested: bool) -> list:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _near_pairs(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
-    """Global (pred row, GT row) of every same-sample pair whose BEV circumcircles touch.
+@dataclass
+class _Batch:
+    """Checked inputs of :func:`match_dense_captions`, one entry per sample."""
 
-    One vectorised pass over all samples' pred x GT pairs: no per-sample torch calls.
-    Centre gaps are taken coordinate-wise (no ``|a|^2 + |b|^2 - 2ab`` cancellation).
+    pred_boxes: list[np.ndarray]
+    gt_boxes: list[np.ndarray]
+    pred_captions: list[list[str]]
+    gt_captions: list[list[list[str]]]
+
+
+def _collect(preds: Sequence[Mapping], targets: Sequence[Mapping], check_values: bool = False) -> _Batch:
+    """Check and convert every sample, in the order ``preds[i]`` boxes, ``targets[i]`` boxes, captions.
+
+    By default box values (finite, sizes > 0) are checked once for the whole batch (one
+    numpy pass instead of four torch calls per sample); when that finds a bad value, or a
+    sample fails another check, the batch is checked again sample by sample with values,
+    so the error raised is the one of the first sample and field at fault.
+    """
+    batch = _Batch([], [], [], [])
+    try:
+        for i, (pred, target) in enumerate(zip(preds, targets)):
+            batch.pred_boxes.append(_boxes(_field(pred, "boxes", f"preds[{i}]"), f"preds[{i}]['boxes']",
+                                           check_values))
+            batch.gt_boxes.append(_boxes(_field(target, "boxes", f"targets[{i}]"), f"targets[{i}]['boxes']",
+                                         check_values))
+            batch.pred_captions.append(_captions(_field(pred, "captions", f"preds[{i}]"), len(batch.pred_boxes[-1]),
+                                                 f"preds[{i}]['captions']", nested=False))
+            batch.gt_captions.append(_captions(_field(target, "captions", f"targets[{i}]"), len(batch.gt_boxes[-1]),
+                                               f"targets[{i}]['captions']", nested=True))
+    except Exception:  # noqa: BLE001 - any failure: find the first one in sample order
+        if check_values:
+            raise
+        return _collect(preds, targets, check_values=True)
+    if not check_values and not _values_ok(batch.pred_boxes + batch.gt_boxes):
+        return _collect(preds, targets, check_values=True)
+    return batch
+
+
+def _values_ok(boxes: list[np.ndarray]) -> bool:
+    """Whether every box is finite in ``x..yaw`` with sizes ``w, l, h > 0`` (one pass over the batch)."""
+    if not boxes:
+        return True
+    values = np.concatenate([b[:, :7] for b in boxes])
+    return bool(np.isfinite(values).all() and (values[:, 3:6] > 0).all())
+
+
+_PAD_BUDGET = 1 << 18  # padded (sample, pred, GT) cells per group in _near_pairs: bounds memory
+
+
+def _sample_groups(n_pred: np.ndarray, n_gt: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive ``[lo, hi)`` runs of samples whose padded pred x GT grid fits :data:`_PAD_BUDGET`."""
+    groups, lo, max_p, max_g = [], 0, 0, 0
+    for s in range(len(n_pred)):
+        p, g = max(max_p, n_pred[s]), max(max_g, n_gt[s])
+        if s > lo and (s + 1 - lo) * p * g > _PAD_BUDGET:
+            groups.append((lo, s))
+            lo, p, g = s, n_pred[s], n_gt[s]
+        max_p, max_g = p, g
+    groups.append((lo, len(n_pred)))
+    return groups
+
+
+def _padded(boxes: list[np.ndarray], width: int) -> np.ndarray:
+    """``[S, width, 7]`` zero-padded stack of per-sample ``[n, >=7]`` boxes."""
+    out = np.zeros((len(boxes), width, 7))
+    for s, b in enumerate(boxes):
+        out[s, :len(b)] = b[:, :7]
+    return out
+
+
+def _near_pairs(pred: np.ndarray, gt: np.ndarray, n_pred: np.ndarray,
+                n_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sample, pred row, GT row) of every same-sample pair whose BEV circumcircles touch.
+
+    Args:
+        pred: ``[S, N, 7]`` padded predicted boxes of ``S`` samples; ``n_pred`` real rows each.
+        gt: ``[S, M, 7]`` padded ground-truth boxes; ``n_gt`` real rows each.
+
+    One broadcast pass over all samples' pred x GT grids, no per-sample calls. Centre gaps
+    are taken coordinate-wise (no ``|a|^2 + |b|^2 - 2ab`` cancellation).
+    """
+    reach = (np.hypot(pred[..., 3], pred[..., 4]) / 2)[:, :, None] + (np.hypot(gt[..., 3], gt[..., 4]) / 2)[:, None]
+    gap = np.hypot(pred[:, :, None, 0] - gt[:, None, :, 0], pred[:, :, None, 1] - gt[:, None, :, 1])
+    real = (np.arange(pred.shape[1]) < n_pred[:, None])[:, :, None] & (np.arange(gt.shape[1]) < n_gt[:, None])[:, None]
+    return np.nonzero((gap <= reach + 1e-6) & real)
+
+
+def _paired_iou(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> list[np.ndarray]:
+    """Rotated IoU ``[N, M]`` of each sample's predictions x ground truth (pairs that cannot overlap: 0).
+
+    Samples are handled in groups (:func:`_sample_groups`), each in one padded
+    ``[S, N, M]`` grid: the returned matrices are views into it.
     """
     n_pred = np.array([len(p) for p in pred_boxes], dtype=np.int64)
     n_gt = np.array([len(g) for g in gt_boxes], dtype=np.int64)
-    p_start, g_start = np.cumsum(n_pred) - n_pred, np.cumsum(n_gt) - n_gt
-    pairs = n_pred * n_gt
-    sample = np.repeat(np.arange(len(n_pred)), pairs)
-    k = np.arange(int(pairs.sum()), dtype=np.int64) - np.repeat(np.cumsum(pairs) - pairs, pairs)
-    rows = p_start[sample] + k // np.maximum(n_gt[sample], 1)
-    cols = g_start[sample] + k % np.maximum(n_gt[sample], 1)
-    if len(rows) == 0:
-        return rows, cols
-    p = torch.cat(pred_boxes).numpy()
-    g = torch.cat(gt_boxes).numpy()
-    reach = np.hypot(p[rows, 3], p[rows, 4]) / 2 + np.hypot(g[cols, 3], g[cols, 4]) / 2 + 1e-6
-    near = np.hypot(p[rows, 0] - g[cols, 0], p[rows, 1] - g[cols, 1]) <= reach
-    return rows[near], cols[near]
-
-
-def _paired_iou(pred_boxes: list[torch.Tensor], gt_boxes: list[torch.Tensor]) -> list[np.ndarray]:
-    """Rotated IoU matrices of all samples at once (pairs that cannot overlap are skipped)."""
-    shapes = [(len(p), len(g)) for p, g in zip(pred_boxes, gt_boxes)]
-    out = [np.zeros(shape) for shape in shapes]
-    rows, cols = _near_pairs(pred_boxes, gt_boxes)
-    if len(rows) == 0:
-        return out
-    all_p, all_g = torch.cat(pred_boxes), torch.cat(gt_boxes)
-    rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
-    ious = torch.cat([box_iou_3d_pairwise(all_p[rows_t[i:i + 65536]], all_g[cols_t[i:i + 65536]])
-                      for i in range(0, len(rows_t), 65536)]).numpy()
-    p_start = np.cumsum([0] + [s[0] for s in shapes])
-    g_start = np.cumsum([0] + [s[1] for s in shapes])
-    owner = np.searchsorted(p_start, rows, side="right") - 1
-    bounds = np.searchsorted(owner, np.arange(len(shapes) + 1))
-    for s in np.flatnonzero(np.diff(bounds)).tolist():
-        lo, hi = bounds[s], bounds[s + 1]
-        out[s][rows[lo:hi] - p_start[s], cols[lo:hi] - g_start[s]] = ious[lo:hi]
+    out = []
+    for lo, hi in _sample_groups(n_pred, n_gt):
+        width_p, width_g = int(n_pred[lo:hi].max(initial=0)), int(n_gt[lo:hi].max(initial=0))
+        pred, gt = _padded(pred_boxes[lo:hi], width_p), _padded(gt_boxes[lo:hi], width_g)
+        grid = np.zeros((hi - lo, width_p, width_g))
+        if width_p and width_g:
+            sample, rows, cols = _near_pairs(pred, gt, n_pred[lo:hi], n_gt[lo:hi])
+            for i in range(0, len(sample), 65536):  # bounds the kernel's memory
+                part = slice(i, i + 65536)
+                grid[sample[part], rows[part], cols[part]] = pair_iou_numpy(
+                    pred[sample[part], rows[part]], gt[sample[part], cols[part]])
+        out += [grid[s, :n_pred[lo + s], :n_gt[lo + s]] for s in range(hi - lo)]
     return out
 
 
@@ -209,6 +280,53 @@ def _hungarian(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     except ImportError as exc:  # pragma: no cover - scipy is a dependency of the metrics
         raise ModuleNotFoundError("Dense captioning needs scipy: `pip install scipy`") from exc
     return linear_sum_assignment(iou, maximize=True)
+
+
+def _positive_matches(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pred rows, GT cols) of the pairs with IoU > 0 in a maximum-summed-IoU one-to-one assignment.
+
+    When no row and no column holds more than one positive IoU, every positive pair is in
+    *every* optimal assignment (leaving one out loses its IoU, and its row and column can
+    only be given zeros instead), so those pairs are the answer and scipy is not called:
+    the result is the same as keeping the positive pairs of
+    ``linear_sum_assignment(iou, maximize=True)``, ties included. Otherwise scipy decides.
+    """
+    positive = iou > 0
+    if (positive.sum(axis=0) <= 1).all() and (positive.sum(axis=1) <= 1).all():
+        return np.nonzero(positive)  # rows ascending, as scipy returns them
+    rows, cols = _hungarian(iou)
+    kept = iou[rows, cols] > 0
+    return rows[kept], cols[kept]
+
+
+def _paper_items(batch: _Batch) -> tuple[np.ndarray, list[str], list[list[str]]]:
+    """Per GT object: its match IoU (0 if none), the matched raw caption ("" if none), its references."""
+    n_gt = [len(g) for g in batch.gt_captions]
+    best = np.zeros(sum(n_gt))
+    cands = [""] * len(best)
+    start = 0
+    for iou, p_cap, m in zip(_paired_iou(batch.pred_boxes, batch.gt_boxes), batch.pred_captions, n_gt):
+        if iou.size:
+            rows, cols = _positive_matches(iou)
+            best[start + cols] = iou[rows, cols]
+            for r, c in zip(rows.tolist(), cols.tolist()):
+                cands[start + c] = p_cap[r]
+        start += m
+    return best, cands, [r for g in batch.gt_captions for r in g]
+
+
+def _tod3cap_items(batch: _Batch) -> tuple[np.ndarray, list[str], list[list[str]]]:
+    """Per prediction of a sample with GT: its max-``scale_iou`` GT's IoU and references, and its caption."""
+    ious, cands, refs = [], [], []
+    for pb, gb, p_cap, g_cap in zip(batch.pred_boxes, batch.gt_boxes, batch.pred_captions, batch.gt_captions):
+        if len(gb) == 0:
+            continue  # TOD3Cap skips predictions of samples without ground truth
+        iou = scale_iou(torch.from_numpy(gb), torch.from_numpy(pb)).numpy()  # [M, N]; argmax: first maximal GT
+        best = iou.argmax(axis=0) if len(pb) else np.zeros(0, dtype=np.int64)
+        ious.append(iou[best, np.arange(len(pb))])
+        cands.extend(p_cap)
+        refs.extend(g_cap[j] for j in best)
+    return (np.concatenate(ious) if ious else np.zeros(0)), cands, refs
 
 
 def match_dense_captions(preds: Sequence[Mapping], targets: Sequence[Mapping],
@@ -230,44 +348,15 @@ def match_dense_captions(preds: Sequence[Mapping], targets: Sequence[Mapping],
         raise MTAConfigError(f"Expected `mode` to be one of {MODES}, got {mode!r}")
     if len(preds) != len(targets):
         raise DataFormatError(f"Expected as many `preds` as `targets`, got {len(preds)} and {len(targets)}")
-    p_boxes, g_boxes, p_caps, g_caps = [], [], [], []
-    for i, (pred, target) in enumerate(zip(preds, targets)):
-        p_boxes.append(_boxes(_field(pred, "boxes", f"preds[{i}]"), f"preds[{i}]['boxes']"))
-        g_boxes.append(_boxes(_field(target, "boxes", f"targets[{i}]"), f"targets[{i}]['boxes']"))
-        p_caps.append(_captions(_field(pred, "captions", f"preds[{i}]"), len(p_boxes[-1]),
-                                f"preds[{i}]['captions']", nested=False))
-        g_caps.append(_captions(_field(target, "captions", f"targets[{i}]"), len(g_boxes[-1]),
-                                f"targets[{i}]['captions']", nested=True))
-    tokenizer = "ptb" if mode == "paper" else "tod3cap"
-    ious, cands, refs = [], [], []
-    if mode == "paper":
-        for iou, p_cap, g_cap in zip(_paired_iou(p_boxes, g_boxes), p_caps, g_caps):
-            best = np.zeros(len(g_cap))
-            cand = [""] * len(g_cap)
-            if iou.size:
-                rows, cols = _hungarian(iou)
-                for r, c in zip(rows, cols):
-                    if iou[r, c] > 0:
-                        best[c], cand[c] = iou[r, c], p_cap[r]
-            ious.append(best)
-            cands.extend(cand)
-            refs.extend(g_cap)
-    else:
-        for pb, gb, p_cap, g_cap in zip(p_boxes, g_boxes, p_caps, g_caps):
-            if len(gb) == 0:
-                continue  # TOD3Cap skips predictions of samples without ground truth
-            iou = scale_iou(gb, pb).numpy()  # [M, N]; argmax takes the first maximal GT
-            best = iou.argmax(axis=0) if len(pb) else np.zeros(0, dtype=np.int64)
-            ious.append(iou[best, np.arange(len(pb))])
-            cands.extend(p_cap)
-            refs.extend(g_cap[j] for j in best)
-    flat_refs = tokenize_all([r for rs in refs for r in rs], tokenizer)
+    batch = _collect(preds, targets)
+    iou, cands, refs = (_paper_items if mode == "paper" else _tod3cap_items)(batch)
+    flat = [r for rs in refs for r in rs]
+    tokens = tokenize_all(flat + cands, "ptb" if mode == "paper" else "tod3cap")  # one pass over both
     tok_refs, pos = [], 0
     for rs in refs:
-        tok_refs.append(flat_refs[pos:pos + len(rs)])
+        tok_refs.append(tokens[pos:pos + len(rs)])
         pos += len(rs)
-    iou_all = np.concatenate(ious) if ious else np.zeros(0)
-    return CaptionItems(iou_all, tokenize_all(cands, tokenizer), tok_refs)
+    return CaptionItems(iou, tokens[len(flat):], tok_refs)
 
 
 def _sentence_scores(items: CaptionItems, scorers: Sequence[str], meteor_on: np.ndarray | None,
