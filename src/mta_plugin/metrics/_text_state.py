@@ -18,7 +18,10 @@ def encode_texts(texts: Sequence[str]) -> torch.Tensor:
         >>> decode_texts(torch.cat([encode_texts(["a b", ""]), encode_texts(["c"])]))
         ['a b', '', 'c']
     """
-    data = "".join(t.replace("\n", " ") + "\n" for t in texts).encode("utf-8")
+    joined = "\n".join(texts) + "\n" if len(texts) else ""
+    if joined.count("\n") != len(texts):  # a caption holds a newline (tokenized ones never do)
+        joined = "".join(t.replace("\n", " ") + "\n" for t in texts)
+    data = joined.encode("utf-8")
     return torch.frombuffer(bytearray(data), dtype=torch.uint8) if data else torch.zeros(0, dtype=torch.uint8)
 
 

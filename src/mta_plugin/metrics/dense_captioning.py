@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from itertools import chain, islice
 from typing import Any, ClassVar
 
 import torch
@@ -86,7 +87,7 @@ class DenseCaptioning(TypedListStateMetric):
         items = match_dense_captions(preds, targets, self.mode)
         self.item_iou.append(torch.from_numpy(items.iou).to(self.device))
         self.candidate_text.append(encode_texts(items.candidates).to(self.device))
-        self.reference_text.append(encode_texts([r for rs in items.references for r in rs]).to(self.device))
+        self.reference_text.append(encode_texts(list(chain.from_iterable(items.references))).to(self.device))
         self.reference_count.append(torch.tensor([len(r) for r in items.references], dtype=torch.int64,
                                                  device=self.device))
 
@@ -94,11 +95,8 @@ class DenseCaptioning(TypedListStateMetric):
         """The (synced, when called inside ``compute``) caption items."""
         iou = self._state_tensor("item_iou").numpy()
         candidates = decode_texts(self._state_tensor("candidate_text"))
-        flat = decode_texts(self._state_tensor("reference_text"))
-        references, pos = [], 0
-        for count in self._state_tensor("reference_count").tolist():
-            references.append(flat[pos:pos + count])
-            pos += count
+        flat = iter(decode_texts(self._state_tensor("reference_text")))
+        references = [list(islice(flat, count)) for count in self._state_tensor("reference_count").tolist()]
         return CaptionItems(iou, candidates, references)
 
     def compute(self) -> dict[str, torch.Tensor]:

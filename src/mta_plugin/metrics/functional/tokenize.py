@@ -252,8 +252,36 @@ _CHUNKS = _ChunkCache()
 chunks of driving captions ("meters", "left-front", "12.5") repeat from batch to batch."""
 
 
+_SEPARATOR = "\x01"
+"""Put between captions as a chunk of its own by :func:`_ptb_tokenize_many`: the lexer keeps it
+as one token, so it marks the caption boundaries in the tokenized batch."""
+
+
 def _ptb_tokenize_many(texts: list[str]) -> list[str]:
-    """:func:`ptb_tokenize` of many distinct captions through the chunk cache (same result)."""
+    """:func:`ptb_tokenize` of many captions through the chunk cache (same result).
+
+    The whole list is split into chunks, looked up and joined as one string, with
+    :data:`_SEPARATOR` between captions: a few C-level passes instead of a split, a join
+    and four checks per caption (issue 11, item 2). Captions that hold the separator
+    themselves take :func:`_ptb_tokenize_each`.
+    """
+    if not texts:
+        return []
+    joined = f" {_SEPARATOR} ".join(texts)
+    if joined.count(_SEPARATOR) != len(texts) - 1:
+        return _ptb_tokenize_each(texts)
+    cache = _CHUNKS
+    tokens = " ".join(filter(None, map(cache.__getitem__, joined.split())))  # "": chunks of punctuation only
+    out = list(map(str.strip, tokens.split(_SEPARATOR)))
+    if _NEEDS_CONTEXT in tokens:
+        out = [ptb_tokenize(text) if _NEEDS_CONTEXT in tok else tok for text, tok in zip(texts, out)]
+    if len(cache) > _CHUNK_CACHE_LIMIT:
+        cache.clear()
+    return out
+
+
+def _ptb_tokenize_each(texts: list[str]) -> list[str]:
+    """:func:`_ptb_tokenize_many` caption by caption (for captions that hold :data:`_SEPARATOR`)."""
     cache = _CHUNKS
     lookup = cache.__getitem__
     out = []
