@@ -226,29 +226,44 @@ def _sample_groups(n_pred: np.ndarray, n_gt: np.ndarray) -> list[tuple[int, int]
     return groups
 
 
-def _padded(boxes: list[np.ndarray], width: int) -> np.ndarray:
-    """``[S, width, 7]`` zero-padded stack of per-sample ``[n, >=7]`` boxes."""
-    out = np.zeros((len(boxes), width, 7))
+_FAR = 1e300  # x of padding slots: predictions at +_FAR, GT at -_FAR, so no padding pair is ever near
+
+
+def _padded(boxes: list[np.ndarray], width: int, far: float) -> np.ndarray:
+    """``[7, S, width]`` stack of per-sample ``[n, >=7]`` boxes, one row per box field.
+
+    Padding slots have ``x = far`` and zero elsewhere. Field-major, so each field of all
+    samples is one contiguous ``[S, width]`` array for the broadcasts of :func:`_near_pairs`.
+    """
+    out = np.zeros((7, len(boxes), width))
+    out[0] = far
     for s, b in enumerate(boxes):
-        out[s, :len(b)] = b[:, :7]
+        out[:, s, :len(b)] = b[:, :7].T
     return out
 
 
-def _near_pairs(pred: np.ndarray, gt: np.ndarray, n_pred: np.ndarray,
-                n_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _near_pairs(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(sample, pred row, GT row) of every same-sample pair whose BEV circumcircles touch.
 
     Args:
-        pred: ``[S, N, 7]`` padded predicted boxes of ``S`` samples; ``n_pred`` real rows each.
-        gt: ``[S, M, 7]`` padded ground-truth boxes; ``n_gt`` real rows each.
+        pred: ``[7, S, N]`` padded predicted boxes of ``S`` samples (:func:`_padded`, x ``+_FAR``).
+        gt: ``[7, S, M]`` padded ground-truth boxes (x ``-_FAR``).
 
-    One broadcast pass over all samples' pred x GT grids, no per-sample calls. Centre gaps
-    are taken coordinate-wise (no ``|a|^2 + |b|^2 - 2ab`` cancellation).
+    A pair is near when its centre gap ``hypot(dx, dy)`` is at most the sum of the two
+    circumradii plus 1e-6. The gaps are taken coordinate-wise (no ``|a|^2 + |b|^2 - 2ab``
+    cancellation) and ``hypot`` is only evaluated for the pairs whose ``|dx|`` and ``|dy|``
+    are within the sample's largest such sum (a superset: ``hypot >= max(|dx|, |dy|)`` and
+    rounding is monotone), the costly part of one broadcast pass over all grids.
     """
-    reach = (np.hypot(pred[..., 3], pred[..., 4]) / 2)[:, :, None] + (np.hypot(gt[..., 3], gt[..., 4]) / 2)[:, None]
-    gap = np.hypot(pred[:, :, None, 0] - gt[:, None, :, 0], pred[:, :, None, 1] - gt[:, None, :, 1])
-    real = (np.arange(pred.shape[1]) < n_pred[:, None])[:, :, None] & (np.arange(gt.shape[1]) < n_gt[:, None])[:, None]
-    return np.nonzero((gap <= reach + 1e-6) & real)
+    radius_p, radius_g = np.hypot(pred[3], pred[4]) / 2, np.hypot(gt[3], gt[4]) / 2
+    bound = ((radius_p.max(axis=1) + radius_g.max(axis=1)) + 1e-6)[:, None, None]
+    dx = pred[0][:, :, None] - gt[0][:, None, :]
+    dy = pred[1][:, :, None] - gt[1][:, None, :]
+    flat = np.flatnonzero((np.abs(dx) <= bound) & (np.abs(dy) <= bound))
+    sample, rest = np.divmod(flat, dx.shape[1] * dx.shape[2])
+    rows, cols = np.divmod(rest, dx.shape[2])
+    near = np.hypot(dx.ravel()[flat], dy.ravel()[flat]) <= (radius_p[sample, rows] + radius_g[sample, cols]) + 1e-6
+    return sample[near], rows[near], cols[near]
 
 
 def _paired_iou(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> list[np.ndarray]:
@@ -262,14 +277,13 @@ def _paired_iou(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> lis
     out = []
     for lo, hi in _sample_groups(n_pred, n_gt):
         width_p, width_g = int(n_pred[lo:hi].max(initial=0)), int(n_gt[lo:hi].max(initial=0))
-        pred, gt = _padded(pred_boxes[lo:hi], width_p), _padded(gt_boxes[lo:hi], width_g)
         grid = np.zeros((hi - lo, width_p, width_g))
         if width_p and width_g:
-            sample, rows, cols = _near_pairs(pred, gt, n_pred[lo:hi], n_gt[lo:hi])
+            pred, gt = _padded(pred_boxes[lo:hi], width_p, _FAR), _padded(gt_boxes[lo:hi], width_g, -_FAR)
+            sample, rows, cols = _near_pairs(pred, gt)
             for i in range(0, len(sample), 65536):  # bounds the kernel's memory
-                part = slice(i, i + 65536)
-                grid[sample[part], rows[part], cols[part]] = pair_iou_numpy(
-                    pred[sample[part], rows[part]], gt[sample[part], cols[part]])
+                s, r, c = sample[i:i + 65536], rows[i:i + 65536], cols[i:i + 65536]
+                grid[s, r, c] = pair_iou_numpy(pred[:, s, r].T, gt[:, s, c].T)
         out += [grid[s, :n_pred[lo + s], :n_gt[lo + s]] for s in range(hi - lo)]
     return out
 
@@ -292,7 +306,7 @@ def _positive_matches(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ``linear_sum_assignment(iou, maximize=True)``, ties included. Otherwise scipy decides.
     """
     positive = iou > 0
-    if (positive.sum(axis=0) <= 1).all() and (positive.sum(axis=1) <= 1).all():
+    if positive.sum(axis=0).max() <= 1 and positive.sum(axis=1).max() <= 1:
         return np.nonzero(positive)  # rows ascending, as scipy returns them
     rows, cols = _hungarian(iou)
     kept = iou[rows, cols] > 0
