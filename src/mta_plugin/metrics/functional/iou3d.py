@@ -108,15 +108,15 @@ def _clip_half_plane(along: np.ndarray, across: np.ndarray, count: np.ndarray, s
         as many vertices as it gains, plus one (beyond that, the first ``n + 1`` are kept).
     """
     k, n = along.shape
-    rows, last = np.arange(k), np.maximum(count - 1, 0)
+    rows, last = np.arange(k), count - 1  # count 0: the last slot gets written, and is never read
     depth = limit[:, None] - along if sign > 0 else limit[:, None] + along  # >= 0: inside
     depth_nxt = _next_vertex(depth, last, rows)
     across_nxt = _next_vertex(across, last, rows)
     valid = np.arange(n) < count[:, None]
     inside = depth >= 0
     keep = np.empty((k, n, 2), dtype=bool)  # per vertex: itself, then the crossing after it
-    keep[..., 0] = valid & inside
-    keep[..., 1] = valid & (inside != (depth_nxt >= 0))
+    np.logical_and(valid, inside, out=keep[..., 0])
+    np.logical_and(valid, inside != (depth_nxt >= 0), out=keep[..., 1])
     new_along = np.empty((k, n, 2))
     new_along[..., 0] = along
     new_along[..., 1] = (sign * limit)[:, None]  # exactly on the clipping edge
@@ -128,16 +128,15 @@ def _clip_half_plane(along: np.ndarray, across: np.ndarray, count: np.ndarray, s
 
 def _compact(along: np.ndarray, across: np.ndarray, keep: np.ndarray,
              width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The first ``width`` kept candidates of each polygon, in order (``keep [K, m]``)."""
+    """The first ``width`` kept candidates of each polygon, in order (``keep [K, m]``, ``m < 128``)."""
     k, m = keep.shape
-    slot = np.cumsum(keep, axis=1) - 1  # destination of each kept candidate
-    source = np.flatnonzero(keep & (slot < width))
-    dest = slot.ravel()[source] + (source // m) * width
+    slot = np.add.accumulate(keep.view(np.int8), axis=1, dtype=np.int8)  # 1 + destination if kept
+    source = np.flatnonzero(keep & (slot <= width))
+    dest = (source // m) * width + slot.ravel()[source] - 1
     out_along, out_across = np.zeros(k * width), np.zeros(k * width)
     out_along[dest] = along.ravel()[source]
     out_across[dest] = across.ravel()[source]
-    count = np.minimum(slot[:, -1] + 1, width)
-    return out_along.reshape(k, width), out_across.reshape(k, width), count
+    return out_along.reshape(k, width), out_across.reshape(k, width), np.minimum(slot[:, -1], width)
 
 
 def _polygon_area(x: np.ndarray, y: np.ndarray, count: np.ndarray) -> np.ndarray:
