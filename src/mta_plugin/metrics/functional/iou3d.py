@@ -80,6 +80,13 @@ def _corners_in_frame_of(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.n
     return x, y
 
 
+_UPPER_ONES = {m: np.triu(np.ones((m, m), dtype=np.float32)) for m in range(8, 18, 2)}
+"""``keep @ _UPPER_ONES[m]``: running counts along a row of ``m`` flags, exact in float32 (a BLAS
+call several times cheaper than ``cumsum`` on a few hundred short rows)."""
+_FIRST = {n: np.arange(n) < np.arange(n + 1)[:, None] for n in range(4, 10)}
+"""``_FIRST[n][count]``: which of ``n`` slots are the first ``count`` (a lookup, not a broadcast compare)."""
+
+
 def _next_vertex(values: np.ndarray, last: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """``values`` of each polygon's next vertex (cyclic over its ``last + 1`` valid ones).
 
@@ -112,7 +119,7 @@ def _clip_half_plane(along: np.ndarray, across: np.ndarray, count: np.ndarray, s
     depth = limit[:, None] - along if sign > 0 else limit[:, None] + along  # >= 0: inside
     depth_nxt = _next_vertex(depth, last, rows)
     across_nxt = _next_vertex(across, last, rows)
-    valid = np.arange(n) < count[:, None]
+    valid = _FIRST[n][count]
     inside = depth >= 0
     keep = np.empty((k, n, 2), dtype=bool)  # per vertex: itself, then the crossing after it
     np.logical_and(valid, inside, out=keep[..., 0])
@@ -128,20 +135,21 @@ def _clip_half_plane(along: np.ndarray, across: np.ndarray, count: np.ndarray, s
 
 def _compact(along: np.ndarray, across: np.ndarray, keep: np.ndarray,
              width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The first ``width`` kept candidates of each polygon, in order (``keep [K, m]``, ``m < 128``)."""
+    """The first ``width`` kept candidates of each polygon, in order (``keep [K, m]``, ``m`` in 8..16)."""
     k, m = keep.shape
-    slot = np.add.accumulate(keep.view(np.int8), axis=1, dtype=np.int8)  # 1 + destination if kept
+    slot = keep.astype(np.float32) @ _UPPER_ONES[m]  # 1 + destination if kept
     source = np.flatnonzero(keep & (slot <= width))
-    dest = (source // m) * width + slot.ravel()[source] - 1
+    dest = (source // m) * width + slot.ravel()[source].astype(np.intp) - 1
     out_along, out_across = np.zeros(k * width), np.zeros(k * width)
     out_along[dest] = along.ravel()[source]
     out_across[dest] = across.ravel()[source]
-    return out_along.reshape(k, width), out_across.reshape(k, width), np.minimum(slot[:, -1], width)
+    count = np.minimum(slot[:, -1], width).astype(np.intp)
+    return out_along.reshape(k, width), out_across.reshape(k, width), count
 
 
 def _polygon_area(x: np.ndarray, y: np.ndarray, count: np.ndarray) -> np.ndarray:
     """Shoelace area of ``[K, n]`` polygons, relative to their first vertex (small terms)."""
-    valid = np.arange(x.shape[1]) < count[:, None]
+    valid = _FIRST[x.shape[1]][count]
     rel_x, rel_y = np.where(valid, x - x[:, :1], 0.0), np.where(valid, y - y[:, :1], 0.0)
     nxt_x = np.concatenate([rel_x[:, 1:], rel_x[:, :1]], axis=1)  # invalid slots sit at the first
     nxt_y = np.concatenate([rel_y[:, 1:], rel_y[:, :1]], axis=1)  # vertex: they add nothing
