@@ -271,8 +271,10 @@ def _ptb_tokenize_many(texts: list[str]) -> list[str]:
     if joined.count(_SEPARATOR) != len(texts) - 1:
         return _ptb_tokenize_each(texts)
     cache = _CHUNKS
-    tokens = " ".join(filter(None, map(cache.__getitem__, joined.split())))  # "": chunks of punctuation only
+    tokens = " ".join(list(map(cache.__getitem__, joined.split())))
     out = list(map(str.strip, tokens.split(_SEPARATOR)))
+    if "  " in tokens:  # a chunk of punctuation only gave "" inside a caption (rare)
+        out = [" ".join(tok.split()) if "  " in tok else tok for tok in out]
     if _NEEDS_CONTEXT in tokens:
         out = [ptb_tokenize(text) if _NEEDS_CONTEXT in tok else tok for text, tok in zip(texts, out)]
     if len(cache) > _CHUNK_CACHE_LIMIT:
