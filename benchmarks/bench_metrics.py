@@ -15,7 +15,8 @@ largest difference of the values:
 * nuScenes detection: ``NuScenesDetection.update + compute`` from tensors against the
   devkit's ``filter_eval_boxes + DetectionEval.evaluate`` on prebuilt ``EvalBoxes``
   (building the devkit boxes is timed apart and not counted against the devkit);
-* ``DenseCaptioning`` end to end (rotated IoU, matching, scoring) for information.
+* ``DenseCaptioning`` end to end (rotated IoU, matching, scoring) for information, and with
+  ``--sections dense_update`` its ``update`` alone (best of 3, both modes).
 
 A markdown table of all rows closes the output, with the load average at start and end.
 Use ``--scale 0.25`` (a quarter of the samples) on a loaded machine, ``--quick`` for a
@@ -270,7 +271,8 @@ def bench_detection(preds, targets) -> None:
     _report("nuScenes detection (mAP, NDS, TP errors)", t_ours, t_ref, diff)
 
 
-def bench_dense(samples: int, per_sample: int) -> None:
+def dense_scenes(samples: int, per_sample: int) -> tuple[list[dict], list[dict]]:
+    """``per_sample`` captioned predictions (noisy copies of 1-39 GT boxes) per sample, one reference per GT."""
     rng, text_rng = np.random.default_rng(1), random.Random(1)
     preds, targets = [], []
     for _ in range(samples):
@@ -285,6 +287,29 @@ def bench_dense(samples: int, per_sample: int) -> None:
         pb[:, 6] += rng.normal(0, 0.2, per_sample)
         preds.append({"boxes": torch.from_numpy(pb), "captions": [_caption(text_rng) for _ in range(per_sample)]})
         targets.append({"boxes": torch.from_numpy(gt), "captions": [[_caption(text_rng)] for _ in range(m)]})
+    return preds, targets
+
+
+def bench_dense_update(samples: int, per_sample: int, repeats: int = 3) -> None:
+    """``DenseCaptioning.update`` alone (batches of 8 samples, cold tokenizer cache), best of ``repeats``."""
+    preds, targets = dense_scenes(samples, per_sample)
+    for mode in ("paper", "tod3cap_compat"):
+        times = []
+        for _ in range(repeats):
+            _fresh_tokenizer()
+            metric = DenseCaptioning(scorers=("bleu",), mode=mode)
+            start = time.perf_counter()
+            for s in range(0, samples, 8):
+                metric.update(preds[s:s + 8], targets[s:s + 8])
+            times.append(time.perf_counter() - start)
+        load = os.getloadavg()
+        print(f"  DenseCaptioning.update {mode:<15} best of {repeats}: {min(times):6.2f} s "
+              f"({', '.join(f'{t:.2f}' for t in times)}; load average {load[0]:.2f})", flush=True)
+        _report(f"`DenseCaptioning.update` alone, {mode}", min(times), None)
+
+
+def bench_dense(samples: int, per_sample: int) -> None:
+    preds, targets = dense_scenes(samples, per_sample)
     print(f"dense captioning: {samples} samples, {samples * per_sample} predicted captions", flush=True)
     for mode in ("paper", "tod3cap_compat"):
         totals, values = {}, {}
@@ -312,7 +337,8 @@ def main() -> None:
     parser.add_argument("--max-gt-per-sample", type=int, default=80)
     parser.add_argument("--meteor-items", type=int, default=20000)
     parser.add_argument("--sections", default="captions,detection,dense",
-                        help="comma-separated; add 'meteor' for METEOR (the same jar on both sides)")
+                        help="comma-separated; add 'meteor' for METEOR (the same jar on both sides), "
+                             "'dense_update' for DenseCaptioning.update alone (best of 3, both modes)")
     parser.add_argument("--quick", action="store_true", help="100 samples, for a smoke run")
     parser.add_argument("--scale", type=float, default=1.0,
                         help="fraction of the TOD3Cap-val sample count (e.g. 0.25 on a loaded machine)")
@@ -336,6 +362,8 @@ def main() -> None:
         bench_detection(*detection_scenes(args.samples, args.boxes_per_sample, args.max_gt_per_sample))
     if "dense" in sections:
         bench_dense(args.samples, args.captions_per_sample)
+    if "dense_update" in sections:
+        bench_dense_update(args.samples, args.captions_per_sample)
     load = os.getloadavg()
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the end")
     _print_table()
