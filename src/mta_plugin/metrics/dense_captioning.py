@@ -10,7 +10,7 @@ import torch
 
 from mta_plugin.metrics._sync import TypedListStateMetric
 from mta_plugin.metrics._text_state import decode_texts, encode_texts
-from mta_plugin.metrics.functional._parallel import resolve_workers
+from mta_plugin.metrics.functional._parallel import paused_gc, resolve_workers
 from mta_plugin.metrics.functional.dense_captioning import (
     SCORERS,
     CaptionItems,
@@ -94,9 +94,15 @@ class DenseCaptioning(TypedListStateMetric):
     def items(self) -> CaptionItems:
         """The (synced, when called inside ``compute``) caption items."""
         iou = self._state_tensor("item_iou").numpy()
-        candidates = decode_texts(self._state_tensor("candidate_text"))
-        flat = iter(decode_texts(self._state_tensor("reference_text")))
-        references = [list(islice(flat, count)) for count in self._state_tensor("reference_count").tolist()]
+        counts = self._state_tensor("reference_count")
+        with paused_gc():  # hundreds of thousands of short lists: no cycles, but each burst would scan them all
+            candidates = decode_texts(self._state_tensor("candidate_text"))
+            flat = decode_texts(self._state_tensor("reference_text"))
+            if bool((counts == 1).all()):  # one reference per item, as in TOD3Cap
+                references = [[r] for r in flat]
+            else:
+                rest = iter(flat)
+                references = [list(islice(rest, count)) for count in counts.tolist()]
         return CaptionItems(iou, candidates, references)
 
     def compute(self) -> dict[str, torch.Tensor]:
