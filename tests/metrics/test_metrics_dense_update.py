@@ -165,3 +165,12 @@ def test_text_state_round_trips_and_replaces_newlines():
     texts = ["a b", "", "c\nd", "é"]
     assert decode_texts(encode_texts(texts)) == ["a b", "", "c d", "é"]
     assert decode_texts(torch.cat([encode_texts(["x"]), encode_texts([])])) == ["x"]
+
+
+def test_boxes_that_require_grad_are_matched_like_detached_ones():
+    boxes = torch.tensor([[0.0, 0, 0, 1, 2, 1, 0, 0, 0], [0.3, 0, 0, 1, 2, 1, 0, 0, 0]], dtype=torch.float64)
+    preds = [_sample(boxes.clone().requires_grad_(True), ["a car", "a van"])]
+    targets = [_sample(boxes[:1], ["a car"])]
+    with_grad = dc.match_dense_captions(preds, targets)
+    plain = dc.match_dense_captions([_sample(boxes, ["a car", "a van"])], targets)
+    assert with_grad.iou.tolist() == plain.iou.tolist() == [1.0] and with_grad.candidates == ["a car"]
