@@ -174,3 +174,10 @@ def test_boxes_that_require_grad_are_matched_like_detached_ones():
     with_grad = dc.match_dense_captions(preds, targets)
     plain = dc.match_dense_captions([_sample(boxes, ["a car", "a van"])], targets)
     assert with_grad.iou.tolist() == plain.iou.tolist() == [1.0] and with_grad.candidates == ["a car"]
+
+
+def test_samples_with_7_and_9_box_columns_are_matched_together():
+    box9 = torch.tensor([[0.0, 0, 0, 1, 2, 1, 0, 0, 0]], dtype=torch.float64)
+    preds = [_sample(box9[:, :7], ["a car"]), _sample(box9, ["a van"])]
+    items = dc.match_dense_captions(preds, [_sample(box9, ["a car"]), _sample(box9[:, :7], ["a van"])])
+    assert items.iou.tolist() == [1.0, 1.0] and items.candidates == ["a car", "a van"]

@@ -31,7 +31,9 @@ pred q      -0.4       2/3 = 0.667          1/9 = 0.111
 p is A's best prediction, but p->A, q->B sums to 0.929 and p->B, q->A to 1.0: A is
 scored with q's caption (IoU 0.667) and B with p's (IoU 0.333, so B counts at k = 0.25
 and scores 0 at k = 0.5). "Each GT takes its best-IoU prediction" would give A and B the
-same prediction p; it is not offered. A pair with IoU 0 is never a match.
+same prediction p; it is not offered. A pair with IoU 0 is never a match. Where no
+prediction and no GT of a sample has more than one positive IoU, every positive pair is
+in every optimal assignment, and scipy is not called (same pairs, ties included).
 
 In paper mode CIDEr-D's document frequencies come from the references of all N ground
 truth objects of the evaluated set (unmatched ones included), whatever ``k``. Values are
