@@ -29,13 +29,6 @@ def _scipy_positive(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows[kept], cols[kept]
 
 
-def _matches(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``_positive_matches`` of one matrix (a grid of one sample)."""
-    sample, rows, cols = dc._positive_matches(iou[None], np.array([iou.shape[0]]), np.array([iou.shape[1]]))
-    assert (sample == 0).all()
-    return rows, cols
-
-
 def _sparse_matrix(rng: np.random.Generator, n: int, m: int, tied: bool) -> np.ndarray:
     """At most one positive entry per row and column; equal values when ``tied``."""
     iou = np.zeros((n, m))
@@ -56,7 +49,7 @@ def test_no_scipy_matching_equals_scipy_on_one_positive_per_row_and_column(tied,
 
     monkeypatch.setattr(dc, "_hungarian", no_scipy)
     for iou, (rows, cols) in zip(matrices, expected):
-        got_rows, got_cols = _matches(iou)
+        got_rows, got_cols = dc._positive_matches(iou)
         np.testing.assert_array_equal(got_rows, rows)
         np.testing.assert_array_equal(got_cols, cols)
 
@@ -71,30 +64,12 @@ def test_matching_with_competing_predictions_is_scipys_including_ties():
             iou = np.round(iou * 2) / 2  # many equal values: scipy's tie-breaking decides
         if trial % 3 == 1:
             iou[1] = iou[0]  # two identical predictions
-        rows, cols = _matches(iou)
+        rows, cols = dc._positive_matches(iou)
         ref_rows, ref_cols = _scipy_positive(iou)
         np.testing.assert_array_equal(rows, ref_rows)
         np.testing.assert_array_equal(cols, ref_cols)
         calls.append((iou > 0).sum(axis=0).max() > 1 or (iou > 0).sum(axis=1).max() > 1)
     assert sum(calls) > 200  # most cases really go through scipy
-
-
-def test_matching_a_padded_grid_of_samples_equals_scipy_sample_by_sample():
-    rng = np.random.default_rng(11)
-    matrices = []
-    for trial in range(60):
-        n, m = int(rng.integers(0, 7)), int(rng.integers(0, 7))
-        matrices.append(_sparse_matrix(rng, n, m, trial % 2 == 0) if trial % 3 == 0 and n and m
-                        else np.where(rng.random((n, m)) < 0.4, np.round(rng.uniform(0, 1, (n, m)), 1), 0.0))
-    n_pred, n_gt = np.array([a.shape[0] for a in matrices]), np.array([a.shape[1] for a in matrices])
-    grid = np.zeros((len(matrices), n_pred.max(), n_gt.max()))
-    for s, iou in enumerate(matrices):
-        grid[s, :iou.shape[0], :iou.shape[1]] = iou
-    sample, rows, cols = dc._positive_matches(grid, n_pred, n_gt)
-    for s, iou in enumerate(matrices):
-        got = sorted(zip(rows[sample == s].tolist(), cols[sample == s].tolist()))
-        expected = sorted(zip(*(a.tolist() for a in _scipy_positive(iou)))) if iou.size else []
-        assert got == expected, s
 
 
 def _padded_scene(rng: np.random.Generator, samples: int) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -44,7 +44,7 @@ Range filtering by class, which TOD3Cap applies first, is up to the caller.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import chain
 
@@ -268,14 +268,15 @@ def _near_pairs(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return sample[near], rows[near], cols[near]
 
 
-def _iou_grids(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> Iterator[tuple[int, np.ndarray]]:
-    """``(first sample, grid)`` per group of samples (:func:`_sample_groups`).
+def _paired_iou(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> list[np.ndarray]:
+    """Rotated IoU ``[N, M]`` of each sample's predictions x ground truth (pairs that cannot overlap: 0).
 
-    ``grid[s, i, j]`` is the rotated IoU of prediction ``i`` and GT ``j`` of sample
-    ``first + s`` (0 for pairs that cannot overlap and for padding).
+    Samples are handled in groups (:func:`_sample_groups`), each in one padded
+    ``[S, N, M]`` grid: the returned matrices are views into it.
     """
     n_pred = np.array([len(p) for p in pred_boxes], dtype=np.int64)
     n_gt = np.array([len(g) for g in gt_boxes], dtype=np.int64)
+    out = []
     for lo, hi in _sample_groups(n_pred, n_gt):
         width_p, width_g = int(n_pred[lo:hi].max(initial=0)), int(n_gt[lo:hi].max(initial=0))
         grid = np.zeros((hi - lo, width_p, width_g))
@@ -285,14 +286,7 @@ def _iou_grids(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> Iter
             for i in range(0, len(sample), 65536):  # bounds the kernel's memory
                 s, r, c = sample[i:i + 65536], rows[i:i + 65536], cols[i:i + 65536]
                 grid[s, r, c] = pair_iou_numpy(pred[:, s, r].T, gt[:, s, c].T)
-        yield lo, grid
-
-
-def _paired_iou(pred_boxes: list[np.ndarray], gt_boxes: list[np.ndarray]) -> list[np.ndarray]:
-    """Rotated IoU ``[N, M]`` of each sample's predictions x ground truth (views into :func:`_iou_grids`)."""
-    out = []
-    for lo, grid in _iou_grids(pred_boxes, gt_boxes):
-        out += [grid[s, :len(pred_boxes[lo + s]), :len(gt_boxes[lo + s])] for s in range(len(grid))]
+        out += [grid[s, :n_pred[lo + s], :n_gt[lo + s]] for s in range(hi - lo)]
     return out
 
 
@@ -304,46 +298,36 @@ def _hungarian(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return linear_sum_assignment(iou, maximize=True)
 
 
-def _positive_matches(grid: np.ndarray, n_pred: np.ndarray,
-                      n_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(sample, pred row, GT col) of the pairs with IoU > 0 in each sample's maximum-summed-IoU assignment.
+def _positive_matches(iou: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pred rows, GT cols) of the pairs with IoU > 0 in a maximum-summed-IoU one-to-one assignment.
 
-    Args:
-        grid: ``[S, N, M]`` IoU of each sample's predictions x GT, zero-padded.
-        n_pred: ``[S]`` real predictions per sample; ``n_gt``: real GT per sample.
-
-    In a sample where no prediction and no GT has more than one positive IoU, every
-    positive pair is in *every* optimal assignment (leaving one out loses its IoU, and its
-    row and column can only be given zeros instead), so those pairs are the answer and
-    scipy is not called: the same as keeping the positive pairs of
-    ``linear_sum_assignment(iou, maximize=True)``, ties included. The other samples go to
-    scipy one by one, on their unpadded matrix.
+    When no row and no column holds more than one positive IoU, every positive pair is in
+    *every* optimal assignment (leaving one out loses its IoU, and its row and column can
+    only be given zeros instead), so those pairs are the answer and scipy is not called:
+    the result is the same as keeping the positive pairs of
+    ``linear_sum_assignment(iou, maximize=True)``, ties included. Otherwise scipy decides.
     """
-    positive = grid > 0
-    tangled = (positive.sum(axis=1).max(axis=1, initial=0) > 1) | (positive.sum(axis=2).max(axis=1, initial=0) > 1)
-    flat = np.flatnonzero(positive & ~tangled[:, None, None])
-    sample, rest = np.divmod(flat, grid.shape[1] * grid.shape[2])
-    parts = [(sample, *np.divmod(rest, grid.shape[2]))]
-    for s in np.flatnonzero(tangled).tolist():
-        rows, cols = _hungarian(grid[s, :n_pred[s], :n_gt[s]])
-        kept = grid[s, rows, cols] > 0
-        parts.append((np.full(int(kept.sum()), s), rows[kept], cols[kept]))
-    return tuple(np.concatenate(arrays) for arrays in zip(*parts))
+    positive = iou > 0
+    if positive.sum(axis=0).max() <= 1 and positive.sum(axis=1).max() <= 1:
+        return np.nonzero(positive)  # rows ascending, as scipy returns them
+    rows, cols = _hungarian(iou)
+    kept = iou[rows, cols] > 0
+    return rows[kept], cols[kept]
 
 
 def _paper_items(batch: _Batch) -> tuple[np.ndarray, list[str], list[list[str]]]:
     """Per GT object: its match IoU (0 if none), the matched raw caption ("" if none), its references."""
-    n_pred = np.array([len(p) for p in batch.pred_boxes], dtype=np.int64)
-    n_gt = np.array([len(g) for g in batch.gt_boxes], dtype=np.int64)
-    gt_start = np.cumsum(n_gt) - n_gt
-    best = np.zeros(int(n_gt.sum()))
+    n_gt = [len(g) for g in batch.gt_captions]
+    best = np.zeros(sum(n_gt))
     cands = [""] * len(best)
-    for lo, grid in _iou_grids(batch.pred_boxes, batch.gt_boxes):
-        sample, rows, cols = _positive_matches(grid, n_pred[lo:lo + len(grid)], n_gt[lo:lo + len(grid)])
-        item = gt_start[lo + sample] + cols
-        best[item] = grid[sample, rows, cols]
-        for s, r, i in zip((lo + sample).tolist(), rows.tolist(), item.tolist()):
-            cands[i] = batch.pred_captions[s][r]
+    start = 0
+    for iou, p_cap, m in zip(_paired_iou(batch.pred_boxes, batch.gt_boxes), batch.pred_captions, n_gt):
+        if iou.size:
+            rows, cols = _positive_matches(iou)
+            best[start + cols] = iou[rows, cols]
+            for r, c in zip(rows.tolist(), cols.tolist()):
+                cands[start + c] = p_cap[r]
+        start += m
     return best, cands, [r for g in batch.gt_captions for r in g]
 
 
