@@ -195,7 +195,7 @@ def _collect(preds: Sequence[Mapping], targets: Sequence[Mapping], check_values:
                                                  f"preds[{i}]['captions']", nested=False))
             batch.gt_captions.append(_captions(_field(target, "captions", f"targets[{i}]"), len(batch.gt_boxes[-1]),
                                                f"targets[{i}]['captions']", nested=True))
-    except Exception:  # noqa: BLE001 - any failure: find the first one in sample order
+    except Exception:  # any failure: check again sample by sample to raise the first one in order
         if check_values:
             raise
         return _collect(preds, targets, check_values=True)
