@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from itertools import chain, islice
 from typing import Any, ClassVar
 
 import torch
 
 from mta_plugin.metrics._sync import TypedListStateMetric
 from mta_plugin.metrics._text_state import decode_texts, encode_texts
-from mta_plugin.metrics.functional._parallel import resolve_workers
+from mta_plugin.metrics.functional._parallel import paused_gc, resolve_workers
 from mta_plugin.metrics.functional.dense_captioning import (
     SCORERS,
     CaptionItems,
@@ -86,19 +87,22 @@ class DenseCaptioning(TypedListStateMetric):
         items = match_dense_captions(preds, targets, self.mode)
         self.item_iou.append(torch.from_numpy(items.iou).to(self.device))
         self.candidate_text.append(encode_texts(items.candidates).to(self.device))
-        self.reference_text.append(encode_texts([r for rs in items.references for r in rs]).to(self.device))
+        self.reference_text.append(encode_texts(list(chain.from_iterable(items.references))).to(self.device))
         self.reference_count.append(torch.tensor([len(r) for r in items.references], dtype=torch.int64,
                                                  device=self.device))
 
     def items(self) -> CaptionItems:
         """The (synced, when called inside ``compute``) caption items."""
         iou = self._state_tensor("item_iou").numpy()
-        candidates = decode_texts(self._state_tensor("candidate_text"))
-        flat = decode_texts(self._state_tensor("reference_text"))
-        references, pos = [], 0
-        for count in self._state_tensor("reference_count").tolist():
-            references.append(flat[pos:pos + count])
-            pos += count
+        counts = self._state_tensor("reference_count")
+        with paused_gc():  # hundreds of thousands of short lists: no cycles, but each burst would scan them all
+            candidates = decode_texts(self._state_tensor("candidate_text"))
+            flat = decode_texts(self._state_tensor("reference_text"))
+            if bool((counts == 1).all()):  # one reference per item, as in TOD3Cap
+                references = [[r] for r in flat]
+            else:
+                rest = iter(flat)
+                references = [list(islice(rest, count)) for count in counts.tolist()]
         return CaptionItems(iou, candidates, references)
 
     def compute(self) -> dict[str, torch.Tensor]:
