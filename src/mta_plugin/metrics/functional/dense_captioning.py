@@ -446,7 +446,11 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
     out: dict[str, float] = {}
     if mode == "paper":
         on = items.iou >= min(iou_thresholds)
-        per = _sentence_scores(items, scorers, on, meteor, workers) if total else {}
+        # an item below every threshold scores 0 whatever its caption: score it as empty (its
+        # references still count in CIDEr-D's document frequencies, and every value stays the same)
+        scored = CaptionItems(items.iou, [c if keep else "" for c, keep in zip(items.candidates, on.tolist())],
+                              items.references)
+        per = _sentence_scores(scored, scorers, on, meteor, workers) if total else {}
         for k in iou_thresholds:
             mask = items.iou >= k
             for name in names:
