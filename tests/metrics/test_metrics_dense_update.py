@@ -151,7 +151,12 @@ def test_batched_value_check_names_the_first_bad_sample_and_field():
     assert items.iou.tolist() == [1.0] and items.candidates == ["a car"] and items.references == [["a car"]]
 
 
-def test_batched_ptb_tokenization_equals_caption_by_caption():
+@pytest.mark.parametrize("block", [None, 1, 3])
+def test_batched_ptb_tokenization_equals_caption_by_caption(block, monkeypatch):
+    from mta_plugin.metrics.functional import tokenize
+
+    if block is not None:  # blocks of 1 and 3 captions: the separator fallback stays within its block
+        monkeypatch.setattr(tokenize, "_BLOCK", block)
     lines = ["A car.", "", "  ", " , . ", "J. Smith", "It ends in b.", "no. 5 a. The", "x \x01 y", "\x01",
              "a\x00b", "two  spaces\tand\ttabs ", "line\nbreak", "(A van) isn't moving, it's 10.5 m away."]
     expected = [ptb_tokenize(line) for line in lines]

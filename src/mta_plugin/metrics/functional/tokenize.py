@@ -257,14 +257,26 @@ _SEPARATOR = "\x01"
 as one token, so it marks the caption boundaries in the tokenized batch."""
 
 
+_BLOCK = 2048
+"""Captions tokenized per block by :func:`_ptb_tokenize_many` (small enough to stay in the CPU cache)."""
+
+
 def _ptb_tokenize_many(texts: list[str]) -> list[str]:
     """:func:`ptb_tokenize` of many captions through the chunk cache (same result).
 
-    The whole list is split into chunks, looked up and joined as one string, with
-    :data:`_SEPARATOR` between captions: a few C-level passes instead of a split, a join
-    and four checks per caption (issue 11, item 2). Captions that hold the separator
-    themselves take :func:`_ptb_tokenize_each`.
+    Each block of :data:`_BLOCK` captions is split into chunks, looked up and joined as
+    one string, with :data:`_SEPARATOR` between captions: a few C-level passes instead of
+    a split, a join and four checks per caption (issue 11, item 2). Captions that hold the
+    separator themselves take :func:`_ptb_tokenize_each`.
     """
+    out: list[str] = []
+    for start in range(0, len(texts), _BLOCK):
+        out += _ptb_tokenize_block(texts[start:start + _BLOCK])
+    return out
+
+
+def _ptb_tokenize_block(texts: list[str]) -> list[str]:
+    """:func:`_ptb_tokenize_many` of one block of captions."""
     if not texts:
         return []
     joined = f" {_SEPARATOR} ".join(texts)
