@@ -119,9 +119,9 @@ def test_ngram_ids_follow_the_token_order_on_both_relabel_paths(monkeypatch):
     assert len(bigram_ids) == len(grams) and bigram_ids == sorted(bigram_ids)
 
 
-def test_large_vocabulary_uses_the_exact_dense_keys():
+def test_large_vocabulary_takes_the_sort_relabelling_and_stays_exact():
     rng = random.Random(9)
-    vocab = [f"w{i}" for i in range(60000)]  # 60001**4 > 2**62: n-grams cannot be packed
+    vocab = [f"w{i}" for i in range(60000)]  # bigram space 60000 * 60001 > the lookup-table limit
     preds = [short_sentence(rng, vocab[:50], 10, 1) for _ in range(60)] + [" ".join(vocab[:30000])]
     targets = [[short_sentence(rng, vocab[:50], 10, 1)] for _ in range(60)] + [[" ".join(vocab[30000:])]]
     ref = coco_caption_scores(preds, targets, ("bleu", "cider"))
