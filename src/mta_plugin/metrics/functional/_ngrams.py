@@ -25,7 +25,7 @@ from itertools import chain, repeat
 import numpy as np
 
 from mta_plugin.metrics.functional._arrays import expand_ranges, run_starts
-from mta_plugin.metrics.functional._parallel import paused_gc, thread_map
+from mta_plugin.metrics.functional._parallel import paused_gc, thread_map, thread_run
 
 ENTRY_CHUNK = 1 << 18
 """Entries (or token positions) handled per chunk by the passes over all n-grams."""
@@ -104,20 +104,6 @@ class CorpusNgrams:
     def num_ngrams(self) -> int:
         """Number of distinct n-grams (at least 1, so it can scale keys)."""
         return max(len(self.ngram_order), 1)
-
-    def order_of(self, ngram_ids: np.ndarray) -> np.ndarray:
-        """Order (1..max_n) of n-gram ids (ids are sorted by order: a few comparisons, no gather)."""
-        if "order_starts" not in self._cache:
-            self._cache["order_starts"] = np.searchsorted(self.ngram_order, np.arange(2, self.max_n + 1))
-        order = np.ones(len(ngram_ids), dtype=np.int64)
-        for start in self._cache["order_starts"].tolist():
-            order += ngram_ids >= start
-        return order
-
-    @property
-    def entry_order(self) -> np.ndarray:
-        """``[E]`` n-gram order of each entry."""
-        return self.order_of(self.entry_ngram)
 
     def expand(self, sentences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Entries of a list of (possibly repeated) sentences.
@@ -228,8 +214,7 @@ class CorpusNgrams:
                 sq[lo * n:hi * n] = np.bincount(sentence * n + order[gid], weights=values * values,
                                                 minlength=(hi - lo) * n)
 
-            for _ in thread_map(norms_chunk, _chunks(self.entry_offsets, ENTRY_CHUNK), self.threads):
-                pass
+            thread_run(norms_chunk, _chunks(self.entry_offsets, ENTRY_CHUNK), self.threads)
             self._cache["norms"] = np.sqrt(sq).reshape(len(self.lengths), n)
         return self._cache["norms"]
 
@@ -245,14 +230,13 @@ class CorpusNgrams:
             return self._cache["match"]
         n, items = self.max_n, self.num_items
         table, weight = self.refset_table(), self.cider_weights()
-        order_of = self.ngram_order.astype(np.int64)
         width = int(np.diff(self.refset_offsets).max()) if len(self.refset_items) else 1
         clipped, dots = np.zeros((items, n)), np.zeros((items, width, n))
 
         def match_chunk(chunk: np.ndarray) -> None:
             local, entry, pos = self._hyp_matches(chunk)
             gid = self.entry_ngram[entry]
-            order = order_of[gid]
+            order = self.ngram_order[gid]
             count = self.entry_count[entry]
             clipped[chunk] = np.bincount(local * n + order - 1, weights=np.minimum(count, table.max_count[pos]),
                                          minlength=len(chunk) * n).reshape(len(chunk), n)
@@ -263,8 +247,7 @@ class CorpusNgrams:
                                       weights=np.minimum(vh, vr) * vr,
                                       minlength=len(chunk) * width * n).reshape(len(chunk), width, n)
 
-        for _ in thread_map(match_chunk, self._item_chunks(), self.threads):
-            pass
+        thread_run(match_chunk, self._item_chunks(), self.threads)
         self._cache["match"] = (clipped, dots)
         return self._cache["match"]
 
@@ -404,8 +387,7 @@ def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: in
             def mark(span: tuple[int, int], pairs=pairs, seen=seen) -> None:
                 seen[pairs(span)] = True
 
-            for _ in thread_map(mark, spans, threads):
-                pass
+            thread_run(mark, spans, threads)
             seen[space] = False
             table = np.cumsum(seen, dtype=np.int32)
 
@@ -413,8 +395,7 @@ def _count_ngrams(tokens: np.ndarray, lengths: np.ndarray, max_n: int, vocab: in
                 pair = pairs(span)
                 ids[k, span[0]:span[0] + len(pair)] = table[pair] - 1
 
-            for _ in thread_map(look_up, spans, threads):
-                pass
+            thread_run(look_up, spans, threads)
             sizes.append(int(table[-1]))
         else:
             m = max(num_tokens - k, 0)

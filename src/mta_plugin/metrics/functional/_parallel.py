@@ -91,6 +91,12 @@ def thread_map(fn: Callable[[Any], Any], items: Sequence[Any], threads: int) -> 
         yield from pool.map(fn, items)
 
 
+def thread_run(fn: Callable[[Any], None], items: Sequence[Any], threads: int) -> None:
+    """``fn`` of every item for its side effects (writes into disjoint slices), as :func:`thread_map`."""
+    for _ in thread_map(fn, items, threads):
+        pass
+
+
 def _child(send: Any, fn: Callable[..., Any], args: tuple) -> None:
     try:
         send.send((True, fn(*args)))

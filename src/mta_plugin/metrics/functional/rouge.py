@@ -18,7 +18,7 @@ from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
 from mta_plugin.metrics.functional._inputs import caption_inputs
 from mta_plugin.metrics.functional._ngrams import CorpusNgrams
-from mta_plugin.metrics.functional._parallel import paused_gc, thread_map
+from mta_plugin.metrics.functional._parallel import paused_gc, thread_run
 
 
 def _match_masks(tokens: list[str]) -> dict[str, int]:
@@ -113,8 +113,7 @@ def _lcs_vectorised(ids: np.ndarray, offsets: np.ndarray, pair_hyp: np.ndarray, 
             lanes = x & ((x - ((lanes << one) | one)) ^ x)
         out[sel] = _popcount(lanes)
 
-    for _ in thread_map(lcs_chunk, range(0, len(pair_hyp), chunk), threads):
-        pass
+    thread_run(lcs_chunk, range(0, len(pair_hyp), chunk), threads)
     return out
 
 
