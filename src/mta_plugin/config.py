@@ -110,6 +110,8 @@ class MTAConfig:
     # of these are left out of BLA and DCA, counted and logged; compared after strip, casefold and a final "."
     exclude_captions: list[str] = field(default_factory=lambda: list(TOD3CAP_FALLBACK_CAPTIONS))
     attribute: str = "mta"
+    # the heads initialise from their own CPU stream seeded with this, never from the global one (issue 15)
+    seed: int = 0
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
@@ -140,6 +142,8 @@ class MTAConfig:
             raise MTAConfigError(
                 f"Expected `mta.exclude_captions` to be a list of strings, got {self.exclude_captions!r}"
             )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise MTAConfigError(f"Expected `mta.seed` to be an int, got {self.seed!r}")
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         check_objective(self.bla.objective, "mta.bla.objective")

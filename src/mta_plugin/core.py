@@ -41,6 +41,7 @@ import torch
 from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
+from mta_plugin._isolation import preserved_buffers, preserved_rng, seeded_cpu_rng
 from mta_plugin.config import MTAConfig
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError, ShapeError, TapError
 from mta_plugin.heads import BLAHead, DCAHead, masked_mean_over_tokens
@@ -173,10 +174,13 @@ class MTA:
             )
         self.taps = TapSet(model, specs)  # resolves every path; raises before any hook exists
         if cfg.bla.enabled:
-            encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
+            with preserved_rng():  # a text encoder may initialise modules before loading weights
+                encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
             self.text = TextTargets(encoder, cfg.text_cache_dir)
         dims = self._dimensions(probe)
-        self.heads = self._build_heads(dims)
+        # the heads' own stream (mta.seed), on the CPU: the user's data order and initialisation stay theirs
+        with seeded_cpu_rng(cfg.seed), torch.device("cpu"):
+            self.heads = self._build_heads(dims)
         try:
             self._place_heads()
             self.taps.attach()
@@ -223,9 +227,10 @@ class MTA:
         return {k: int(v) for k, v in dims.items() if v is not None}
 
     def _probe(self, probe: Callable[[], Any]) -> dict[str, int]:
+        """Run ``probe`` once with the hooks on and read the widths; RNG streams and buffers are restored after."""
         self.taps.attach()
         try:
-            with self.taps.step(), torch.enable_grad():
+            with preserved_rng(), preserved_buffers(self.model), self.taps.step(), torch.enable_grad():
                 probe()
                 got = {}
                 if "bla" in self.taps.taps:
@@ -264,7 +269,7 @@ class MTA:
                 caption_rank=d.caption_rank,
                 caption_norm=d.caption_norm,
             )
-        heads = MTAHeads(bla, dca)
+        heads = MTAHeads(bla, dca)  # built on the CPU (see seeded_cpu_rng), then moved
         param = next((p for p in self.model.parameters()), None)
         if param is not None:
             heads.to(device=param.device)
@@ -335,6 +340,29 @@ class MTA:
     def parameters(self) -> Iterator[nn.Parameter]:
         """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""
         return self.heads.parameters()
+
+    def clip_grad_norm_(
+        self, max_norm: float, parameters: Iterable[nn.Parameter] | None = None, norm_type: float = 2.0
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clip the model's gradients and the heads' gradients by norm, each on its own.
+
+        ``torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)`` after attach would take one
+        norm over the stack *and* the heads: the heads' gradient then changes how hard the stack is
+        clipped, and even with ``λ1 = λ2 = 0`` the stack would not train as it does without MTA
+        (the norm is summed over a longer list). Here the stack's parameters (``parameters``, default
+        every parameter of the model, heads left out) are clipped exactly as the bare model's
+        would be, then the heads alone, with the same ``max_norm``.
+
+        Returns:
+            The total norms before clipping: (stack, heads).
+        """
+        head_ids = {id(p) for p in self.heads.parameters()}
+        source = self.model.parameters() if parameters is None else parameters
+        stack = [p for p in source if id(p) not in head_ids]
+        heads = [p for p in self.heads.parameters()]
+        stack_norm = torch.nn.utils.clip_grad_norm_(stack, max_norm, norm_type=norm_type)
+        heads_norm = torch.nn.utils.clip_grad_norm_(heads, max_norm, norm_type=norm_type)
+        return stack_norm, heads_norm
 
     # ------------------------------------------------------ optimizer watch
     def _watch_optimizer(self) -> None:

@@ -15,7 +15,8 @@ an exact zero and the run is the baseline.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,33 @@ class MTAMixin:
         )
         return out.loss
 
+    def clip_gradients(
+        self,
+        optimizer: torch.optim.Optimizer,
+        gradient_clip_val: float | None = None,
+        gradient_clip_algorithm: str | None = None,
+    ) -> None:
+        """Lightning's gradient clipping, with the MTA heads clipped apart from the model.
+
+        Lightning clips by one norm over every parameter of the optimizer. With the heads in the
+        optimizer that norm includes their gradient, so MTA would change how hard the stack is
+        clipped — even with ``λ1 = λ2 = 0`` the stack would not train bitwise as without MTA. Here
+        the optimizer's groups without the heads are clipped first (the very list, in the very
+        order, that the run without MTA clips), then the heads alone, with the same value and
+        algorithm. A ``configure_gradient_clipping`` of yours that calls ``self.clip_gradients``
+        gets the same behaviour.
+        """
+        mta = self.mta_controller
+        if mta is None or not mta.attached:
+            super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
+            return
+        head_ids = {id(p) for p in mta.parameters()}
+        with _param_groups_only(optimizer, lambda p: id(p) not in head_ids):
+            super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
+        with _param_groups_only(optimizer, lambda p: id(p) in head_ids) as kept:
+            if kept:
+                super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
+
     def mta_parameters(self) -> list[torch.nn.Parameter]:
         """The heads' parameters (empty when MTA is off)."""
         mta = self.mta_controller
@@ -105,3 +133,24 @@ class MTAMixin:
         """Lightning's ``to_onnx`` on the bare model: MTA is detached for the export, then restored."""
         with detached(self):  # type: ignore[arg-type]
             return super().to_onnx(file_path, input_sample, **kwargs)  # type: ignore[misc]
+
+
+@contextmanager
+def _param_groups_only(optimizer: Any, keep: Any) -> Iterator[int]:
+    """Show ``optimizer.param_groups`` with only the parameters ``keep(p)`` accepts, for the block's duration.
+
+    The list is edited in place (a ``LightningOptimizer`` shares it with the optimizer it wraps) and put
+    back whole afterwards, also on error. Yields how many parameters are shown.
+    """
+    groups = optimizer.param_groups
+    saved = list(groups)
+    shown = []
+    for group in saved:
+        params = [p for p in group["params"] if keep(p)]
+        if params:
+            shown.append({**group, "params": params})
+    groups[:] = shown
+    try:
+        yield sum(len(g["params"]) for g in shown)
+    finally:
+        groups[:] = saved

@@ -7,6 +7,9 @@ on_nonfinite: raise       # raise | skip (skipped steps are counted and logged)
 lr: null                  # own learning rate for the heads (null: the model's)
 weight_decay: null
 log_prefix: train/mta
+# the heads initialise from their own CPU stream seeded with this (the run's seed by default), never from the
+# global torch stream, so attaching MTA leaves the data order, the stack's initialisation and dropout as they were
+seed: ${oc.select:seed,0}
 # GT captions that describe nothing (TOD3Cap's fallback for objects without a caption): such objects are left
 # out of BLA and DCA, counted and logged as train/mta/excluded_captions; [] aligns every object
 exclude_captions: ["The object is ignored"]
