@@ -32,6 +32,10 @@ class BLAConfig:
     hidden_dim: int | None = None
     num_layers: int = 2
     temperature_init: float = 0.07
+    # choices the paper leaves open, set by the mechanism (see mta_plugin.heads.bla): a parameter-free layer norm
+    # of q_ℓ before Φ^Q, and Φ^Q's last layer zero-initialised for mse (first L_BLA = ||T||², no early gradient)
+    input_norm: str = "layernorm"
+    init: str = "auto"
 
     def tap_spec(self) -> TapSpec:
         if self.tap is None:
@@ -147,6 +151,17 @@ class MTAConfig:
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         check_objective(self.bla.objective, "mta.bla.objective")
+        from mta_plugin.heads.bla import INITS, INPUT_NORMS
+
+        if self.bla.input_norm not in INPUT_NORMS:
+            raise MTAConfigError(
+                f"Expected `mta.bla.input_norm` to be one of {INPUT_NORMS}, got {self.bla.input_norm!r}"
+            )
+        if self.bla.init not in INITS or (self.bla.init == "zero_last" and self.bla.objective != "mse"):
+            raise MTAConfigError(
+                f"Expected `mta.bla.init` to be one of {INITS} (zero_last only with objective mse), got "
+                f"{self.bla.init!r} with objective {self.bla.objective!r}"
+            )
         check_objective(self.dca.objective, "mta.dca.objective")
         for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):
             if not isinstance(value, int | float) or value < 0:

@@ -249,7 +249,8 @@ class MTA:
         if cfg.bla.enabled:
             assert self.text is not None
             b = cfg.bla
-            bla = BLAHead(dims["bla_in"], self.text.dim, b.hidden_dim, b.num_layers, b.objective, b.temperature_init)
+            bla = BLAHead(dims["bla_in"], self.text.dim, b.hidden_dim, b.num_layers, b.objective, b.temperature_init,
+                          input_norm=b.input_norm, init=b.init)
         if cfg.dca.enabled:
             d = cfg.dca
             dca = DCAHead(

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from mta_plugin.config import MTAConfig
 from mta_plugin.errors import MTAConfigError, ShapeError
 from mta_plugin.heads import BLAHead, DCAHead, PromptPool, masked_mean_over_tokens
 from mta_plugin.losses import ClipContrastiveLoss, clip_contrastive_loss, negative_cosine_loss, squared_l2_loss
@@ -83,7 +84,7 @@ def test_masked_mean_equals_loop_and_makes_no_mtv_temporary():
 
 
 def test_bla_mse_is_summed_over_dim_and_averaged_over_objects():
-    head = BLAHead(in_dim=3, text_dim=2, num_layers=1)
+    head = BLAHead(in_dim=3, text_dim=2, num_layers=1, input_norm="none")
     with torch.no_grad():
         head.proj.weight.copy_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
         head.proj.bias.zero_()
@@ -93,6 +94,37 @@ def test_bla_mse_is_summed_over_dim_and_averaged_over_objects():
     assert out.loss.item() == pytest.approx(((1 + 4) + (9 + 16)) / 2)
     with pytest.raises(ShapeError, match=r"\[M, 3\]"):
         head(torch.randn(2, 4), t)
+
+
+def test_bla_default_normalises_q_and_starts_at_the_target_norm():
+    """Default BLA: parameter-free layer norm of q_ℓ, zero last layer: first loss = mean ||T||², no stack gradient."""
+    torch.manual_seed(0)
+    head = BLAHead(in_dim=6, text_dim=4)
+    q = (torch.randn(5, 6) * 40 + 7).requires_grad_()
+    t = torch.randn(5, 4)
+    out = head(q, t)
+    assert out.loss.item() == pytest.approx(t.pow(2).sum(1).mean().item(), rel=1e-6)
+    out.loss.backward()
+    assert torch.count_nonzero(q.grad) == 0  # the last layer is zero: no gradient into the stack at step 0
+    assert float(head.proj[-1].weight.grad.norm()) > 0  # but Φ^Q learns
+    # the layer norm, by hand: over the width, biased variance, eps 1e-5, no affine; scale-free in q
+    with torch.no_grad():
+        head.proj[-1].weight.normal_()
+    normed = (q - q.mean(1, keepdim=True)) / torch.sqrt(q.var(1, unbiased=False, keepdim=True) + 1e-5)
+    want = (head.proj(normed) - t).pow(2).sum(1).mean()
+    assert head(q, t).loss.item() == pytest.approx(want.item(), rel=1e-5)
+    assert head(q * 100, t).loss.item() == pytest.approx(want.item(), rel=1e-4)
+
+
+def test_bla_init_and_input_norm_choices():
+    assert BLAHead(4, 3, objective="clip").proj[-1].weight.abs().sum() > 0  # auto: default init for clip
+    assert BLAHead(4, 3, init="default").proj[-1].weight.abs().sum() > 0
+    with pytest.raises(MTAConfigError, match="zero_last"):
+        BLAHead(4, 3, objective="cosine", init="zero_last")
+    with pytest.raises(MTAConfigError, match="input_norm"):
+        BLAHead(4, 3, input_norm="batchnorm")
+    with pytest.raises(MTAConfigError, match="mta.bla.init"):
+        MTAConfig.from_dict({"bla": {"tap": "q", "init": "zeros"}, "dca": {"enabled": False}})
 
 
 @pytest.mark.parametrize("objective", ["mse", "cosine", "clip"])

@@ -77,7 +77,8 @@ def test_dca_gradients_reach_detector_and_captioner(stack_cls):
 
 @pytest.mark.parametrize("layer", [1, 2, 4])
 def test_bla_gradients_reach_qformer_blocks_up_to_layer_only(layer):
-    model, _, mta = _attach(DictStack, layer=layer, dca={"enabled": False})
+    # init=default: the default zero last layer of Φ^Q sends no gradient into the stack at step 0 (by design)
+    model, _, mta = _attach(DictStack, layer=layer, dca={"enabled": False}, bla__init="default")
     out = _step(model, mta)
     out.bla.backward()
     for i, block in enumerate(model.caption_head.visual_blocks):
@@ -95,7 +96,7 @@ def test_weights_and_total():
 
 
 def test_valid_mask_drops_rows():
-    model, _, mta = _attach(DictStack)
+    model, _, mta = _attach(DictStack, bla__init="default")  # a zero Φ^Q gives mean ||T||² = 1 on any rows
     full = _step(model, mta)
     valid = torch.tensor([True, True, False, True])
     part = _step(model, mta, valid=valid)

@@ -143,10 +143,14 @@ def test_training_step_at_llama3_vocabulary_trains_every_head_and_the_stack() ->
     mta = attach(stack, vocab)
     query_index, tokens, mask, captions = step_inputs(vocab)
     opt = torch.optim.AdamW(stack.parameters(), lr=1e-3)
-    with mta.step():
-        _, lm = stack(1, query_index, tokens)
-        out = mta.compute(captions=captions, query_index=query_index, caption_mask=mask)
-    out.loss.backward()
+    for step in range(2):  # two steps: Φ^Q's zero last layer (the default) passes no gradient back on the first
+        opt.zero_grad()
+        with mta.step():
+            _, lm = stack(1, query_index, tokens)
+            out = mta.compute(captions=captions, query_index=query_index, caption_mask=mask)
+        out.loss.backward()
+        if step == 0:
+            opt.step()
     assert torch.isfinite(out.loss) and out.dca is not None and out.num_objects == OBJECTS
     for name, p in mta.heads.named_parameters():
         assert p.grad is not None and bool(p.grad.abs().sum() > 0), name

@@ -196,7 +196,7 @@ def test_lightning_clipping_clips_the_stack_and_the_heads_each_by_its_own_norm(t
     trainer.fit(model, _loader())
     heads = {n: g for n, g in model.pre.items() if n.startswith("mta.")}
     stack = {n: g for n, g in model.pre.items() if not n.startswith("mta.")}
-    assert heads and stack and all(float(g.norm()) > 0 for g in (next(iter(heads.values())),))
+    assert heads and stack and float(torch.cat([g.flatten() for g in heads.values()]).norm()) > 0.05
     for part in (stack, heads):
         want = _clipped(part, 0.05)
         for name, grad in want.items():

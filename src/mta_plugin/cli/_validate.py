@@ -22,8 +22,9 @@ from mta_plugin.errors import MTAConfigError
 
 # The top-level keys of each command's config (what its yaml and its defaults list compose to).
 KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
-    "train": frozenset({"task_name", "seed", "ckpt_path", "loss_weights", "optimizer", "warm_text_cache",
-                        "evaluate", "export", "mta", "model", "data", "trainer", "logger", "callbacks", "paths"}),
+    "train": frozenset({"task_name", "seed", "torch_threads", "ckpt_path", "loss_weights", "optimizer",
+                        "warm_text_cache", "evaluate", "export", "mta", "model", "data", "trainer", "logger",
+                        "callbacks", "paths"}),
     "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "allow_pickle", "data",
                        "paths"}),
     "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),
@@ -34,7 +35,8 @@ KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
 
 # Values the commands themselves read: dotted key -> accepted type (a type hint).
 SCALARS: dict[str, dict[str, Any]] = {
-    "train": {"seed": int, "ckpt_path": str | None, "warm_text_cache": bool, "evaluate.after_fit": bool,
+    "train": {"seed": int, "torch_threads": int | None, "ckpt_path": str | None, "warm_text_cache": bool,
+              "evaluate.after_fit": bool,
               "evaluate.split": typing.Literal["val", "test"], "evaluate.bev_samples": int,
               "export.enabled": bool, "export.onnx": bool, "export.torch_export": bool},
     "eval": {"checkpoint": str, "split": typing.Literal["val", "test"], "meteor": bool,

@@ -30,6 +30,7 @@ import csv
 import io
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from mta_plugin._fileio import atomic_open
-from mta_plugin.errors import DataFormatError, MTAError
+from mta_plugin.errors import DataFormatError, MTAError, MTAWarning
 
 METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare")
 RESAMPLES = 10_000
@@ -54,6 +55,7 @@ class Run:
     overrides: dict[str, str]
     metrics: dict[str, float]
     mta_enabled: bool | None
+    torch_threads: int | None = None
 
 
 @dataclass
@@ -103,7 +105,9 @@ def _read_run(run_dir: Path) -> Run:
     metrics = {k: float(v) for k, v in raw.items() if isinstance(v, int | float) and not isinstance(v, bool)}
     mta = results.get("mta")
     enabled = mta.get("enabled") if isinstance(mta, dict) else None
-    return Run(run_dir, _read_overrides(run_dir, results), metrics, enabled if isinstance(enabled, bool) else None)
+    threads = results.get("torch_threads")
+    return Run(run_dir, _read_overrides(run_dir, results), metrics, enabled if isinstance(enabled, bool) else None,
+               threads if isinstance(threads, int) and not isinstance(threads, bool) else None)
 
 
 def _is_run_dir(path: Path) -> bool:
@@ -245,17 +249,39 @@ def summarise(arms: Sequence[Arm], baseline: Arm, metrics: Sequence[str], resamp
                       if metric in run.metrics]
             mean, std = mean_std(values)
             row: dict[str, Any] = {"arm": arm.label, "baseline": arm is baseline, "metric": metric,
-                                   "n": len(values), "mean": mean, "std": std}
+                                   "n": len(values), "mean": mean, "std": std,
+                                   "min": min(values) if values else math.nan,
+                                   "max": max(values) if values else math.nan}
             if arm is not baseline:
                 diffs = paired_diffs(arm, baseline, metric, allow_unpaired)
                 low, high = bootstrap_ci(diffs, resamples, seed)
-                row.update(n_pairs=len(diffs), diff_mean=mean_std(diffs)[0], ci_low=low, ci_high=high)
+                noise = noise_floor(baseline, metric)
+                diff = mean_std(diffs)[0]
+                row.update(n_pairs=len(diffs), diff_mean=diff, ci_low=low, ci_high=high,
+                           effect_over_noise=diff / noise if noise and not math.isnan(noise) else math.nan)
             rows.append(row)
     return rows
 
 
+def noise_floor(baseline: Arm, metric: str) -> float:
+    """The baseline's own spread over seeds for ``metric``: its sample standard deviation (NaN below 2 runs).
+
+    An effect smaller than this is what reseeding the baseline alone moves the metric by.
+    """
+    return mean_std([run.metrics[metric] for run in baseline.runs.values() if metric in run.metrics])[1]
+
+
+def thread_counts(runs: Sequence[Run]) -> dict[int | None, int]:
+    """How many runs ran at each ``torch_threads`` (None: not recorded, runs of an older mta-train)."""
+    counts: dict[int | None, int] = {}
+    for run in runs:
+        counts[run.torch_threads] = counts.get(run.torch_threads, 0) + 1
+    return counts
+
+
 # ------------------------------------------------------------------------------------------ writing
-CSV_FIELDS = ("arm", "baseline", "metric", "n", "mean", "std", "n_pairs", "diff_mean", "ci_low", "ci_high")
+CSV_FIELDS = ("arm", "baseline", "metric", "n", "mean", "std", "min", "max", "n_pairs", "diff_mean", "ci_low",
+              "ci_high", "effect_over_noise")
 
 
 def _fmt(value: Any, digits: int = 4) -> str:
@@ -276,6 +302,11 @@ def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     return path
 
 
+def _star(row: dict[str, Any]) -> str:
+    low, high = row["ci_low"], row["ci_high"]
+    return "*" if not (math.isnan(low) or math.isnan(high)) and (low > 0 or high < 0) else ""
+
+
 def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
     """The per-arm table (mean ± std) and the paired-difference table (mean, 95 % bootstrap interval)."""
     metrics = list(dict.fromkeys(row["metric"] for row in rows))
@@ -288,15 +319,22 @@ def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
         values = [cell[(arm, m)] for m in metrics]
         lines.append(f"| {arm}{tag} | " + " | ".join(
             f"{_fmt(r['mean'])} ± {_fmt(r['std'])} (n={r['n']})" for r in values) + " |")
+    base = next(arm for arm in arms if cell[(arm, metrics[0])]["baseline"])
+    lines += ["", "## Noise floor: the baseline over seeds", "",
+              "| | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics),
+              "| std (ddof = 1) | " + " | ".join(_fmt(cell[(base, m)]["std"]) for m in metrics) + " |",
+              "| range (max − min) | " + " | ".join(
+                  _fmt(cell[(base, m)]["max"] - cell[(base, m)]["min"]) for m in metrics) + " |"]
     lines += ["", "## Paired difference arm − baseline (by seed): mean [95 % bootstrap interval] (pairs)", "",
-              "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+              "`*`: the interval excludes 0. `/σ`: the mean difference in units of the baseline's std over seeds.",
+              "", "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
     for arm in arms:
         values = [cell[(arm, m)] for m in metrics]
         if values[0]["baseline"]:
             continue
         lines.append(f"| {arm} | " + " | ".join(
-            f"{_fmt(r['diff_mean'], 4)} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] ({r['n_pairs']})"
-            for r in values) + " |")
+            f"{_fmt(r['diff_mean'], 4)} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]{_star(r)} ({r['n_pairs']}; "
+            f"{_fmt(r['effect_over_noise'], 2)} σ)" for r in values) + " |")
     return "\n".join(lines + [""] + [f"- {note}" for note in notes]) + "\n"
 
 
@@ -354,6 +392,14 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
              f"Interval: percentile bootstrap of the mean paired difference, {resamples} resamples, "
              f"numpy default_rng({bootstrap_seed}).",
              "std: sample standard deviation (ddof = 1)."]
+    threads = thread_counts(runs)
+    if len(threads) > 1:
+        spread = ", ".join(f"{n} at {'unrecorded' if t is None else t}" for t, n in threads.items())
+        notes.append(f"WARNING: the runs ran at different torch thread counts ({spread}): the thread count alone "
+                     "changes how reductions round and moves the metrics; rerun at one `torch_threads`.")
+        warnings.warn(f"mta-compare: runs at different torch thread counts ({spread})", MTAWarning, stacklevel=2)
+    elif None not in threads:
+        notes.append(f"Every run at torch_threads = {next(iter(threads))}.")
     if missing:
         notes.append(f"{len(missing)} run(s) without results.json left out: {', '.join(p.name for p in missing)}.")
     absent = [m for m in metrics if m not in reported]
@@ -366,6 +412,12 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
     paths = {"md": out / "summary.md", "csv": write_csv(rows, out / "summary.csv"),
              "png": plot(arms, rows, reported, out / "summary.png")}
     return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing]}
+
+
+def noise_floor_line(rows: Sequence[dict[str, Any]]) -> str:
+    """One line: the baseline's std over seeds per metric (what reseeding alone moves it by)."""
+    parts = [f"{row['metric']} ±{_fmt(row['std'])}" for row in rows if row["baseline"]]
+    return "noise floor (baseline std over seeds): " + ", ".join(parts)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -389,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     result = compare(args.sweep_dir, args.out, args.metrics, args.pair_key, args.baseline, args.resamples,
                      args.bootstrap_seed, args.allow_missing, args.allow_unpaired)
     print(result["paths"]["md"].read_text(encoding="utf-8"))
+    print(noise_floor_line(result["rows"]))
     print("\n".join(f"wrote {path}" for path in result["paths"].values()))
 
 

@@ -35,6 +35,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     resume = _resume_checkpoint(cfg.get("ckpt_path"))
     with atomic_open(out / "config.yaml") as handle:
         handle.write(OmegaConf.to_yaml(cfg, resolve=True))
+    threads = _set_threads(cfg.get("torch_threads"))
     pl.seed_everything(cfg.seed, workers=True)
     dm = build_datamodule(cfg, "fit")
     model = build_model(cfg, dm, out)
@@ -47,6 +48,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     mta_callback = find_callback(callbacks, MTACallback)
     results: dict[str, Any] = {
         "global_step": trainer.global_step,
+        "torch_threads": threads,
         "resumed_from": str(resume[0]) if resume is not None else None,
         "mta": {"enabled": bool(cfg.mta.get("enabled", True)),
                 "stats": mta_callback.state_dict()["stats"] if mta_callback is not None else None},
@@ -65,6 +67,15 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     write_json_atomic(out / "results.json", results)
     _print_summary(results, out)
     return results
+
+
+def _set_threads(threads: int | None) -> int:
+    """Apply ``torch_threads`` (an int, checked by validate_config, or None for torch's default); return the count."""
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(max(int(threads), 1))
+    return torch.get_num_threads()
 
 
 def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, out: Path,

@@ -18,6 +18,12 @@ defaults:
 
 task_name: train
 seed: 0
+# torch's intra-op threads for this run (null: torch's default, the core count). The thread count changes how
+# reductions round, and 800 steps amplify that: compare runs only at one thread count (experiment=compare fixes
+# it; results.json records it and mta-compare checks it)
+torch_threads: null
+mta:
+  seed: ${seed}   # the heads' own stream follows the run's seed (it never draws from the global one)
 # a Lightning checkpoint (last.ckpt) to resume from: global step, optimizer, schedulers, MTA heads and counters
 ckpt_path: null
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)

@@ -4,6 +4,21 @@
 output of block ℓ, projected by a trainable MLP Φ^Q, regressed onto the frozen
 text encoder's embedding of the object's ground-truth caption. The ``cosine``
 and ``clip`` objectives are the paper's ablations.
+
+Two choices the paper leaves open decide whether BLA helps or starves the captioner
+(issue 15, measured on the reference stack):
+
+* **the scale of q_ℓ.** A Q-Former token carrying a box code in metres has a norm of
+  ~50 (TOD3Cap's ``bbox_query = Linear(10, 768)`` alike); Φ^Q's output then starts at
+  ~24 against a unit-norm text target, the first ``L_BLA`` is ~600 against an LM loss
+  of ~5, and BLA's gradient fills Adam's second moment in the Q-Former 40-70× above
+  the LM's. ``input_norm="layernorm"`` (default) normalises q_ℓ over its width with a
+  parameter-free layer norm before Φ^Q, so the head sees the same scale on any stack.
+* **Φ^Q's initialisation.** ``init="auto"`` (default) zero-initialises Φ^Q's last
+  layer for the ``mse`` objective: the first ``L_BLA`` is exactly ``mean ||T||²``
+  (1 for a unit-norm encoder) and the gradient into the stack starts at zero and grows
+  only as Φ^Q learns a map worth following. The ``cosine`` and ``clip`` objectives
+  normalise Φ^Q's output, which has no gradient at zero: they keep the default init.
 """
 
 from __future__ import annotations
@@ -14,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mta_plugin.errors import ShapeError
+from mta_plugin.errors import MTAConfigError, ShapeError
 from mta_plugin.heads._mlp import projection_mlp
 from mta_plugin.heads._precision import no_autocast
 from mta_plugin.losses import (
@@ -23,6 +38,9 @@ from mta_plugin.losses import (
     negative_cosine_loss,
     squared_l2_loss,
 )
+
+INPUT_NORMS = ("layernorm", "none")
+INITS = ("auto", "zero_last", "default")
 
 
 @dataclass
@@ -44,6 +62,9 @@ class BLAHead(nn.Module):
         num_layers: number of linear layers in Φ^Q.
         objective: ``"mse"`` (paper), ``"cosine"`` or ``"clip"``.
         temperature_init: initial CLIP temperature for the ``clip`` objective.
+        input_norm: ``"layernorm"`` (default: parameter-free layer norm of q_ℓ before Φ^Q) or ``"none"``.
+        init: ``"auto"`` (zero last layer for ``mse``, PyTorch's default otherwise), ``"zero_last"`` or
+            ``"default"``.
 
     Example:
         >>> head = BLAHead(in_dim=8, text_dim=4)
@@ -60,11 +81,27 @@ class BLAHead(nn.Module):
         num_layers: int = 2,
         objective: str = "mse",
         temperature_init: float = 0.07,
+        input_norm: str = "layernorm",
+        init: str = "auto",
     ) -> None:
         super().__init__()
         self.objective = check_objective(objective, "bla.objective")
+        if input_norm not in INPUT_NORMS:
+            raise MTAConfigError(f"Expected `bla.input_norm` to be one of {INPUT_NORMS}, got {input_norm!r}")
+        if init not in INITS:
+            raise MTAConfigError(f"Expected `bla.init` to be one of {INITS}, got {init!r}")
+        if init == "zero_last" and objective != "mse":
+            raise MTAConfigError(
+                f"Expected `bla.init: zero_last` only with `bla.objective: mse`, got objective {objective!r}: the "
+                "cosine and clip objectives normalise Φ^Q's output, which has no gradient at zero. HINT: `init: auto`."
+            )
         self.in_dim, self.text_dim = in_dim, text_dim
+        self.input_norm = input_norm
         self.proj = projection_mlp(in_dim, text_dim, hidden_dim, num_layers, "bla.proj")
+        if init == "zero_last" or (init == "auto" and objective == "mse"):
+            last = [m for m in self.proj.modules() if isinstance(m, nn.Linear)][-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
         self.clip = ClipContrastiveLoss(temperature_init) if objective == "clip" else None
 
     def forward(self, object_tokens: torch.Tensor, text_embeddings: torch.Tensor) -> BLAOutput:
@@ -86,7 +123,10 @@ class BLAHead(nn.Module):
             return self._forward(object_tokens, text_embeddings)
 
     def _forward(self, object_tokens: torch.Tensor, text_embeddings: torch.Tensor) -> BLAOutput:
-        projected = self.proj(object_tokens.to(self.proj_dtype))
+        tokens = object_tokens.to(self.proj_dtype)
+        if self.input_norm == "layernorm":
+            tokens = F.layer_norm(tokens, tokens.shape[-1:])
+        projected = self.proj(tokens)
         target = text_embeddings.to(device=projected.device, dtype=projected.dtype).detach()
         if self.objective == "mse":
             loss = squared_l2_loss(projected, target)

@@ -7,9 +7,10 @@ on_nonfinite: raise       # raise | skip (skipped steps are counted and logged)
 lr: null                  # own learning rate for the heads (null: the model's)
 weight_decay: null
 log_prefix: train/mta
-# the heads initialise from their own CPU stream seeded with this (the run's seed by default), never from the
-# global torch stream, so attaching MTA leaves the data order, the stack's initialisation and dropout as they were
-seed: ${oc.select:seed,0}
+# the heads initialise from their own CPU stream seeded with this, never from the global torch stream, so
+# attaching MTA leaves the data order, the stack's initialisation and dropout as they were (mta-train sets it to
+# the run's `seed`)
+seed: 0
 # GT captions that describe nothing (TOD3Cap's fallback for objects without a caption): such objects are left
 # out of BLA and DCA, counted and logged as train/mta/excluded_captions; [] aligns every object
 exclude_captions: ["The object is ignored"]
@@ -28,6 +29,11 @@ bla:
   hidden_dim: null
   num_layers: 2
   temperature_init: 0.07
+  # Not in the paper, chosen by the mechanism (README "Balanced by construction"): q_ℓ layer-normed (no
+  # parameters) before Φ^Q, so a metre-scale box token cannot blow BLA up; Φ^Q's last layer zero-initialised
+  # for mse, so the first L_BLA is ||T||² = 1 and BLA's gradient into the stack grows from zero
+  input_norm: layernorm   # layernorm | none
+  init: auto              # auto (zero_last for mse) | zero_last | default
 dca:
   enabled: true
   weight: 0.01            # λ2
