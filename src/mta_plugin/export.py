@@ -113,25 +113,41 @@ class ExportReport:
     output_difference: str | None = None
     num_graph_nodes: int = 0
     num_output_tensors: int = 0
+    # "export": the exported graphs compared node by node; "eager": torch.export could not trace the model, so the
+    # proof is the module tree, the state_dict values and the eager outputs (see compare_to_bare)
+    proof: str = "export"
+    export_error: str | None = None
+    module_tree_clean: bool = True
+    module_tree_difference: str | None = None
+    # exported program vs the bare model run eagerly, same inputs (None where no export exists)
+    export_vs_eager_max_abs_diff: float | None = None
 
     @property
     def ok(self) -> bool:
-        return (
-            self.graph_identical
-            and self.state_dict_identical
+        same = (
+            self.state_dict_identical
             and self.num_parameters == self.bare_num_parameters
             and self.outputs_bitwise_equal
+            and self.module_tree_clean
         )
+        return same and (self.graph_identical or self.proof == "eager")
 
     @property
     def summary(self) -> str:
         """One line: what is identical, or each part that differs with its first difference."""
+        if self.ok and self.proof == "eager":
+            return (
+                f"identical to the bare model (eager proof; torch.export failed: {self.export_error}): no MTA module "
+                f"or hook left, state_dict keys, shapes and values, {self.num_parameters:,} parameters, "
+                f"{self.num_output_tensors} eager output tensor(s) bitwise equal"
+            )
         if self.ok:
             return (
                 f"identical to the bare model: {self.num_graph_nodes} graph nodes, state_dict keys and shapes, "
                 f"{self.num_parameters:,} parameters, {self.num_output_tensors} output tensor(s) bitwise equal"
             )
-        parts = [d for d in (self.graph_difference, self.state_dict_difference, self.output_difference) if d]
+        parts = [d for d in (self.graph_difference, self.state_dict_difference, self.output_difference,
+                             self.module_tree_difference) if d]
         if self.num_parameters != self.bare_num_parameters:
             parts.append(f"{self.num_parameters:,} parameters vs {self.bare_num_parameters:,} in the bare model")
         return "differs from the bare model: " + "; ".join(parts)
@@ -301,6 +317,16 @@ def compare_to_bare(
     be any pytree (tensors in tuples, lists, dicts, dataclasses, NamedTuples, Hugging
     Face ``ModelOutput``s, nested); the report names the first difference of each part.
 
+    Many BEV stacks cannot be traced by ``torch.export`` (a grid sized from a tensor's
+    values, Python control flow on data). Then the report holds the **eager proof**
+    (``proof == "eager"``, ``export_error`` = the first line of torch's error, never
+    raised): the detached model's module tree holds no MTA module and no more forward
+    hooks than the bare model's; state_dict keys, shapes *and values* are equal; the
+    eager outputs (eval mode, no grad) are bitwise equal. Where the export works,
+    ``export_vs_eager_max_abs_diff`` says how far the exported program's outputs are
+    from the bare model run eagerly (a compiled graph may round differently; the
+    bitwise claim is between the two exports).
+
     Args:
         model: the model with MTA attached (or not).
         bare: the model built without MTA, same weights.
@@ -309,16 +335,22 @@ def compare_to_bare(
         program: ``export_program(model, args)`` if already made (it is not exported again).
     """
     args = _normalise_args(args)
-    if program is None:
-        program = export_program(model, args, strict=strict)
-    bare_program = export_program(bare, args, strict=strict)
+    try:
+        if program is None:
+            program = export_program(model, args, strict=strict)
+        bare_program = export_program(bare, args, strict=strict)
+    except Exception as err:  # torch.export's errors have many types (UserError, GuardOnDataDependentSymNode, ...)
+        return _eager_proof(model, bare, args, _first_line(err))
     with detached(model):
         sd, bare_sd = model.state_dict(), bare.state_dict()
         n_params = sum(p.numel() for p in model.parameters())
+        tree_diff = _module_tree_difference(model, bare)
     with torch.no_grad():
-        bitwise, max_diff, output_diff, num_tensors = compare_outputs(
-            program.module()(*args), bare_program.module()(*args)
-        )
+        exported = program.module()(*args)
+        bitwise, max_diff, output_diff, num_tensors = compare_outputs(exported, bare_program.module()(*args))
+        with _eval_mode(bare):
+            eager = bare(*args)
+        _, eager_diff, _, _ = compare_outputs(exported, eager)
     graph_diff = _graph_difference(program, bare_program)
     sd_diff = _state_dict_difference(sd, bare_sd)
     return ExportReport(
@@ -333,4 +365,60 @@ def compare_to_bare(
         output_difference=output_diff,
         num_graph_nodes=len(program.graph.nodes),
         num_output_tensors=num_tensors,
+        module_tree_clean=tree_diff is None,
+        module_tree_difference=tree_diff,
+        export_vs_eager_max_abs_diff=eager_diff,
     )
+
+
+def _eager_proof(model: nn.Module, bare: nn.Module, args: tuple, error: str) -> ExportReport:
+    """The report when ``torch.export`` cannot trace: module tree, state_dict values, eager outputs."""
+    with detached(model):
+        sd, bare_sd = model.state_dict(), bare.state_dict()
+        n_params = sum(p.numel() for p in model.parameters())
+        tree_diff = _module_tree_difference(model, bare)
+        sd_diff = _state_dict_difference(sd, bare_sd) or _state_dict_value_difference(sd, bare_sd)
+        with torch.no_grad(), _eval_mode(model), _eval_mode(bare):
+            bitwise, max_diff, output_diff, num_tensors = compare_outputs(model(*args), bare(*args))
+    return ExportReport(
+        graph_identical=False,
+        state_dict_identical=sd_diff is None,
+        num_parameters=n_params,
+        bare_num_parameters=sum(p.numel() for p in bare.parameters()),
+        max_abs_diff=max_diff,
+        outputs_bitwise_equal=bitwise,
+        graph_difference=f"not compared: torch.export failed ({error})",
+        state_dict_difference=sd_diff,
+        output_difference=output_diff,
+        num_output_tensors=num_tensors,
+        proof="eager",
+        export_error=error,
+        module_tree_clean=tree_diff is None,
+        module_tree_difference=tree_diff,
+    )
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def _module_tree_difference(model: nn.Module, bare: nn.Module) -> str | None:
+    """None when the (detached) model holds no MTA module and no MTA forward hook; else where the first one is."""
+    from mta_plugin.core import MTAHeads
+    from mta_plugin.taps import Tap
+
+    for name, module in model.named_modules():
+        if isinstance(module, MTAHeads):
+            return f"MTA heads left in the module tree at `{name or '<root>'}`"
+        hooks = [*module._forward_hooks.values(), *module._forward_pre_hooks.values()]
+        if any(isinstance(getattr(hook, "__self__", None), Tap) for hook in hooks):
+            return f"an MTA forward hook left on `{name or '<root>'}`"
+    return None
+
+
+def _state_dict_value_difference(sd: Mapping[str, torch.Tensor], bare_sd: Mapping[str, torch.Tensor]) -> str | None:
+    for key, value in sd.items():
+        if not torch.equal(value, bare_sd[key]):
+            return f"state_dict `{key}`: values differ from the bare model's"
+    return None

@@ -176,3 +176,61 @@ def test_plain_torch_export_of_an_attached_model_ships_the_heads():
     report = compare_to_bare(model, bare, (x,), program=plain)
     assert not report.graph_identical and "`placeholder p_mta_" in report.graph_difference
     assert report.outputs_bitwise_equal  # the hooks are not armed: the computation itself is the bare one
+
+
+class GridFromParameter(nn.Module):
+    """Sizes its BEV grid from a parameter's value, as lift-splat-shoot does: torch.export cannot trace it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cells = nn.Parameter(torch.tensor(3.0), requires_grad=False)
+        self.qformer = nn.Sequential(nn.Linear(4, 6), nn.Linear(6, 6))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        grid = torch.zeros(int(self.cells.item()), 4)  # data-dependent size
+        return self.qformer(x + grid.sum())
+
+
+def _attached_grid() -> tuple[nn.Module, nn.Module, MTA]:
+    torch.manual_seed(0)
+    model = GridFromParameter()
+    bare = copy.deepcopy(model)
+    cfg = {"bla": {"tap": "qformer.{layer_index}", "layer": 1, "in_dim": 6}, "dca": {"enabled": False}}
+    return model, bare, MTA.attach(model, cfg, text_encoder=HashingTextEncoder(dim=4))
+
+
+def test_an_untraceable_stack_gets_an_eager_proof_not_torchs_error():
+    model, bare, mta = _attached_grid()
+    x = torch.randn(2, 4)
+    with pytest.raises(Exception):  # the premise: torch.export cannot trace this stack
+        torch.export.export(bare, (x,))
+    report = compare_to_bare(model, bare, (x,))
+    assert report.proof == "eager" and report.ok, report.summary
+    assert report.export_error and "\n" not in report.export_error
+    assert report.outputs_bitwise_equal and report.max_abs_diff == 0.0 and report.num_output_tensors == 1
+    assert "eager proof" in report.summary and report.export_vs_eager_max_abs_diff is None
+    assert mta.attached  # restored after the proof
+    # the eager proof can fail: a bare model with other weights differs in state_dict values and outputs
+    with torch.no_grad():
+        bare.qformer[1].bias.add_(1.0)
+    report = compare_to_bare(model, bare, (x,))
+    assert report.proof == "eager" and not report.ok
+    assert "qformer.1.bias" in report.state_dict_difference and not report.outputs_bitwise_equal
+
+
+def test_an_mta_hook_left_behind_fails_the_eager_proof(monkeypatch):
+    model, bare, mta = _attached_grid()
+    monkeypatch.setattr(type(mta.taps), "detach", lambda self: None)  # a broken detach leaves the hooks on
+    report = compare_to_bare(model, bare, (torch.randn(2, 4),))
+    assert not report.ok and "MTA forward hook left on `qformer.0`" in report.module_tree_difference
+
+
+def test_a_traceable_stack_reports_export_against_eager():
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(4, 6), nn.Linear(6, 6))
+    bare = copy.deepcopy(model)
+    MTA.attach(model, {"bla": {"tap": "{layer_index}", "layer": 1, "in_dim": 6}, "dca": {"enabled": False}},
+               text_encoder=HashingTextEncoder(dim=4))
+    report = compare_to_bare(model, bare, (torch.randn(3, 4),))
+    assert report.ok and report.proof == "export" and report.export_error is None
+    assert report.export_vs_eager_max_abs_diff is not None and report.export_vs_eager_max_abs_diff < 1e-5
