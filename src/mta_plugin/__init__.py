@@ -7,6 +7,7 @@ The public API, imported lazily so that ``import mta_plugin`` stays cheap:
 * :class:`MTACallback`, :class:`MTAMixin` — the Lightning integration.
 * :func:`detached`, :func:`inference_state_dict`, :func:`export_program`,
   :func:`export_onnx`, :func:`compare_to_bare` — bare-model export.
+* :func:`caption_mask_from_labels` — the DCA caption mask from Hugging Face ``labels``.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ _EXPORTS = {
     "export_program": "mta_plugin.export",
     "export_onnx": "mta_plugin.export",
     "compare_to_bare": "mta_plugin.export",
+    "caption_mask_from_labels": "mta_plugin.step_inputs",
 }
 
 __all__ = sorted(_EXPORTS)

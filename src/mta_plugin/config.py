@@ -80,6 +80,8 @@ class DCAConfig:
     caption_rank: int | None = 64
     caption_hidden_dim: int | None = None
     caption_norm: str = "layernorm"
+    # warn once when caption_mask covers the last logits position of every row (the usual off-by-one)
+    check_caption_mask: bool = True
 
     def tap_specs(self) -> dict[str, TapSpec]:
         specs = {}

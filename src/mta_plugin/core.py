@@ -116,6 +116,7 @@ class MTA:
         self.input_stats = {"dca_empty_rows": 0, "dca_skipped_steps": 0, "excluded_captions": 0}
         self._warned_no_grad: set[str] = set()
         self._warned_empty_captions = False
+        self._warned_shifted_mask = False
         self._text_arg: Any = None
         self._watch: _OptimizerWatch | None = None
         self._watch_finished = False
@@ -429,6 +430,7 @@ class MTA:
             logits = self._tapped("dca_caption")
             _expect_rows(logits, rows, "dca_caption", self.taps["dca_caption"].spec, ndim=3)
             mask = _checked_caption_mask(caption_mask, logits).to(logits.device)
+            self._warn_if_shifted(mask)
             dca_keep, empty_rows, dca_skipped = self._dca_rows(keep, mask)
             with no_autocast(logits.device):  # the reduction keeps the logits' own dtype (no autocast downcast)
                 features = masked_mean_over_tokens(logits, mask)
@@ -477,6 +479,27 @@ class MTA:
                 stacklevel=3,
             )
         return dca_keep, empty, skipped
+
+    def _warn_if_shifted(self, mask: torch.Tensor) -> None:
+        """Warn once when the mask covers the last logits position of every row: the usual off-by-one.
+
+        The last position of a causal LM's logits predicts the token after the sequence, which no caption
+        has; a mask True there in every row most likely marks the positions *of* the caption tokens
+        (``labels != -100``) instead of the positions that predict them (see :mod:`mta_plugin.step_inputs`).
+        """
+        if self._warned_shifted_mask or not self.config.dca.check_caption_mask:
+            return
+        if mask.dim() == 2 and mask.shape[0] > 0 and mask.shape[1] > 1 and bool(mask[:, -1].all()):
+            self._warned_shifted_mask = True
+            warnings.warn(
+                "`caption_mask` is True at the last logits position of every row: that position predicts the token "
+                "after the sequence, so the mask likely marks the positions *of* the caption tokens (e.g. "
+                "`labels != -100`) rather than the positions whose logits predict them, one step too far right. "
+                "HINT: `mta_plugin.caption_mask_from_labels(labels)` for Hugging Face labels; if your logits are "
+                "already aligned to their targets, set `mta.dca.check_caption_mask: false`.",
+                MTAWarning,
+                stacklevel=4,
+            )
 
     def _tapped(self, name: str) -> Any:
         """This step's capture of tap ``name``; warns once per tap if the capture cannot carry a gradient."""

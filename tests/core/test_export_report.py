@@ -202,7 +202,7 @@ def _attached_grid() -> tuple[nn.Module, nn.Module, MTA]:
 def test_an_untraceable_stack_gets_an_eager_proof_not_torchs_error():
     model, bare, mta = _attached_grid()
     x = torch.randn(2, 4)
-    with pytest.raises(Exception):  # the premise: torch.export cannot trace this stack
+    with pytest.raises(RuntimeError):  # the premise: torch.export cannot trace it (GuardOnDataDependentSymNode)
         torch.export.export(bare, (x,))
     report = compare_to_bare(model, bare, (x,))
     assert report.proof == "eager" and report.ok, report.summary

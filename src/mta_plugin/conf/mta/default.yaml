@@ -43,6 +43,7 @@ dca:
   hidden_dim: null        # hidden width of Φ^cls / Φ^box (null: max(in, out))
   caption_rank: 64        # Φ^cap's first layer V → 64 (V = LM vocabulary: 8.2 M params at 128,256); null: V → hidden
   caption_hidden_dim: null  # hidden width of Φ^cap (null: hidden_dim, else D); never V-wide
+  check_caption_mask: true  # warn once if caption_mask covers the last logits position of every row (off by one)
   caption_norm: layernorm # normalise the token-mean logits over V before Φ^cap (none: raw logits)
   num_layers: 2
   temperature_init: 0.07
