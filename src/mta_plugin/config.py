@@ -88,6 +88,34 @@ class DCAConfig:
 
 
 @dataclass
+class MonitorConfig:
+    """Gradient monitor settings (``mta.monitor``): per-group norms of the task / BLA / DCA gradients.
+
+    ``every_n_steps: 0`` switches it off (default). ``groups: null`` monitors the tapped modules and the
+    parameter-name prefixes of ``depth`` components that an MTA term's gradient reaches; a list of module
+    paths (``stack.caption_head.visual_blocks.0``) monitors those instead. ``max_history`` bounds the
+    in-memory history (one dict per monitored step).
+    """
+
+    every_n_steps: int = 0
+    groups: list[str] | None = None
+    depth: int = 2
+    max_history: int = 10_000
+
+    def validate(self) -> None:
+        for name, value, low in (("every_n_steps", self.every_n_steps, 0), ("depth", self.depth, 1),
+                                 ("max_history", self.max_history, 1)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise MTAConfigError(f"Expected `mta.monitor.{name}` to be an int >= {low}, got {value!r}")
+        if self.groups is not None and (
+            not isinstance(self.groups, list | tuple) or not all(isinstance(g, str) for g in self.groups)
+        ):
+            raise MTAConfigError(
+                f"Expected `mta.monitor.groups` to be null or a list of module paths, got {self.groups!r}"
+            )
+
+
+@dataclass
 class MTAConfig:
     """Top-level MTA settings (the ``mta:`` block of a run config).
 
@@ -110,6 +138,7 @@ class MTAConfig:
     # of these are left out of BLA and DCA, counted and logged; compared after strip, casefold and a final "."
     exclude_captions: list[str] = field(default_factory=lambda: list(TOD3CAP_FALLBACK_CAPTIONS))
     attribute: str = "mta"
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
@@ -129,7 +158,8 @@ class MTAConfig:
         data = dict(data)
         bla = _build(BLAConfig, data.pop("bla", None) or {}, "mta.bla")
         dca = _build(DCAConfig, data.pop("dca", None) or {}, "mta.dca")
-        cfg = _build(cls, data, "mta", bla=bla, dca=dca)
+        monitor = _build(MonitorConfig, data.pop("monitor", None) or {}, "mta.monitor")
+        cfg = _build(cls, data, "mta", bla=bla, dca=dca, monitor=monitor)
         cfg.validate()
         return cfg
 
@@ -142,6 +172,7 @@ class MTAConfig:
             )
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
+        self.monitor.validate()
         check_objective(self.bla.objective, "mta.bla.objective")
         check_objective(self.dca.objective, "mta.dca.objective")
         for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):

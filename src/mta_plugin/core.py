@@ -118,6 +118,7 @@ class MTA:
         self._text_arg: Any = None
         self._watch: _OptimizerWatch | None = None
         self._watch_finished = False
+        self.last_output: AlignmentOutput | None = None  # the latest `compute` result (read by the gradient monitor)
 
     # ------------------------------------------------------------------ attach
     @classmethod
@@ -411,7 +412,8 @@ class MTA:
         total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
         result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics, empty_rows,
                                  dca_skipped, excluded)
-        return self._check_finite(result)
+        self.last_output = self._check_finite(result)
+        return self.last_output
 
     def _exclude_captions(self, keep: torch.Tensor, captions: Sequence[str] | None) -> tuple[torch.Tensor, int]:
         """Leave out the rows whose caption is one of ``mta.exclude_captions`` (not a description); count them."""

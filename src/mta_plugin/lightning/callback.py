@@ -16,6 +16,7 @@ from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, get_mta
 from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
+from mta_plugin.monitor import GradientMonitor
 
 # MTA.input_stats, saved apart from `stats`
 _INPUT_COUNTERS = ("dca_empty_rows", "dca_skipped_steps", "excluded_captions")
@@ -29,6 +30,10 @@ class MTACallback(pl.Callback):
       register the hooks. Idempotent: a second ``setup`` re-uses the controller.
     * ``on_fit_start``: check that the optimizers hold every head parameter.
     * ``on_train_batch_start`` / ``on_train_batch_end``: arm / clear the taps.
+    * with ``mta.monitor.every_n_steps > 0``: ``on_before_backward`` (graph intact) takes the gradient of
+      λ1·L_BLA and λ2·L_DCA, ``on_before_optimizer_step`` (after backward, before clipping) logs the
+      per-group norms and cosine as ``<log_prefix>/monitor/<group>/<stat>`` (see :mod:`mta_plugin.monitor`);
+      the history is ``callback.monitor.history``.
     * ``on_train_end``: optionally write an inference checkpoint without MTA keys.
 
     Args:
@@ -60,6 +65,7 @@ class MTACallback(pl.Callback):
         self._pending_state: dict[str, int] = {}
         self._pending_text: dict[str, Any] | None = None
         self._mta: MTA | None = None
+        self.monitor: GradientMonitor | None = None
 
     @property
     def state_key(self) -> str:
@@ -73,8 +79,10 @@ class MTACallback(pl.Callback):
         existing = get_mta(pl_module)
         if existing is not None:  # a later stage, or attached by hand: the same config, or an error naming keys
             self._mta = MTA.attach(pl_module, self.config, self.text_encoder)
+            self._setup_monitor(trainer)
             return
         self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
+        self._setup_monitor(trainer)
         self._mta.load_state_dict(self._pending_state)
         self._check_text_handle()
         self._warm_text_cache(trainer)
@@ -99,6 +107,7 @@ class MTACallback(pl.Callback):
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
     ) -> None:
         if self._mta is not None:
+            self._mta.last_output = None  # a step that does not call compute leaves no stale terms
             self._mta.begin_step()
 
     @override
@@ -107,6 +116,38 @@ class MTACallback(pl.Callback):
     ) -> None:
         if self._mta is not None:
             self._mta.end_step()
+            self._mta.last_output = None
+
+    @override
+    def on_before_backward(self, trainer: pl.Trainer, pl_module: pl.LightningModule, loss: torch.Tensor) -> None:
+        if self.monitor is not None and pl_module.training:
+            # Lightning divides the training_step loss by accumulate_grad_batches before this hook
+            self.monitor.before_backward(trainer.global_step, scale=1.0 / trainer.accumulate_grad_batches)
+
+    @override
+    def on_before_optimizer_step(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, optimizer: torch.optim.Optimizer
+    ) -> None:
+        if self.monitor is None:
+            return
+        record = self.monitor.after_backward(trainer.global_step, optimizer)
+        if record is None:
+            return
+        prefix = f"{self.config.log_prefix}/monitor"
+        values = {f"{prefix}/{k}": v for k, v in record.items() if k != "step"}
+        pl_module.log_dict(values, on_step=True, on_epoch=False, batch_size=1, sync_dist=False)
+
+    def _setup_monitor(self, trainer: pl.Trainer) -> None:
+        if self._mta is None or self.config.monitor.every_n_steps <= 0 or self.monitor is not None:
+            return
+        if trainer.world_size > 1:
+            rank_zero_warn(
+                "`mta.monitor` is single-process only (under DDP `.grad` is averaged across ranks, the MTA terms' "
+                "gradients are not): the gradient monitor is off for this run.",
+                category=MTAWarning,
+            )
+            return
+        self.monitor = GradientMonitor.from_controller(self._mta)
 
     @override
     def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:

@@ -10,6 +10,15 @@ log_prefix: train/mta
 # GT captions that describe nothing (TOD3Cap's fallback for objects without a caption): such objects are left
 # out of BLA and DCA, counted and logged as train/mta/excluded_captions; [] aligns every object
 exclude_captions: ["The object is ignored"]
+# Gradient monitor ("is BLA starving my LM?"): on every n-th optimizer step, the norm of the task gradient
+# (your det + LM loss), of λ1·L_BLA's and λ2·L_DCA's gradients and their cosine, per parameter group, Adam's
+# mean sqrt(v) there, and the pre-clip total gradient norm, logged as train/mta/monitor/<group>/<stat>.
+# Costs one extra partial backward per MTA term on a monitored step; training is bitwise unchanged.
+monitor:
+  every_n_steps: 0        # 0: off; 1: every step (e.g. `mta.monitor.every_n_steps=1` for the first steps)
+  groups: null            # null: the tapped modules + the prefixes at `depth` an MTA gradient reaches; or paths
+  depth: 2                # e.g. stack.caption_head, stack.pts_bbox_head, stack.img_backbone
+  max_history: 10000      # monitored steps kept in memory (MTACallback.monitor.history)
 text_cache_dir: ${oc.env:MTA_TEXT_CACHE,.cache/mta_text}
 text_encoder:
   kind: minilm            # the embedded all-MiniLM-L6-v2 (offline); hf_clip | precomputed also available
