@@ -28,11 +28,13 @@ parameters it reaches. Single process only: under DDP ``.grad`` is averaged acro
 
 from __future__ import annotations
 
+import csv
 import difflib
 import math
 import re
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -335,3 +337,48 @@ def _optimizer_states(optimizer: Any) -> dict[int, Mapping[str, Any]]:
         for p, s in getattr(opt, "state", {}).items():
             states[id(p)] = s
     return states
+
+
+def find_metrics_csv(path: str | Path) -> Path:
+    """The CSV logger's ``metrics.csv`` for ``path``: the file itself, or the newest one under a run folder."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    found = sorted(path.rglob("metrics.csv"), key=lambda p: p.stat().st_mtime) if path.is_dir() else []
+    if not found:
+        raise MTAError(f"Expected a metrics.csv (CSV logger) at or under `{path}`, found none")
+    return found[-1]
+
+
+def read_monitor_csv(path: str | Path, prefix: str | None = None) -> list[dict[str, float]]:
+    """The monitor's records from a CSV logger file (or a run folder holding ``logs/.../metrics.csv``).
+
+    Args:
+        path: ``metrics.csv`` or a folder above it (the newest file under it is read).
+        prefix: the logged prefix (``train/mta/monitor``); found from the ``grad_total_preclip`` column if None.
+
+    Returns:
+        Records as in :attr:`GradientMonitor.history`, one per logged step, in step order.
+    """
+    file = find_metrics_csv(path)
+    with open(file, newline="") as handle:
+        reader = csv.DictReader(handle)
+        columns = list(reader.fieldnames or [])
+        rows = list(reader)
+    if prefix is None:
+        found = [c for c in columns if c.removesuffix("_step").endswith("/grad_total_preclip")]
+        if not found:
+            raise MTAError(f"Expected monitor columns (`.../monitor/grad_total_preclip`) in `{file}`, found none. "
+                           "HINT: train with `mta.monitor.every_n_steps=1`")
+        prefix = found[0].removesuffix("_step").removesuffix("/grad_total_preclip")
+    start = prefix.rstrip("/") + "/"
+    by_step: dict[int, dict[str, float]] = {}
+    for row in rows:
+        values = {c.removesuffix("_step")[len(start):]: row[c] for c in columns
+                  if c.startswith(start) and row.get(c) not in (None, "")}
+        if not values or not row.get("step"):
+            continue
+        step = int(float(row["step"]))
+        record = by_step.setdefault(step, {"step": float(step)})
+        record.update({k: float(v) for k, v in values.items()})
+    return [by_step[s] for s in sorted(by_step)]

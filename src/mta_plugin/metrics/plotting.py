@@ -150,3 +150,121 @@ def save_detection_plots(evaluation: DetectionEvaluation, directory: str | Path)
         out.append(save_figure(fig, Path(directory) / name))
         plt.close(fig)
     return out
+
+
+def _monitor_runs(runs: Any) -> dict[str, list[dict[str, float]]]:
+    """``{label: records}`` from a history, a CSV path / run folder, a monitor, or a mapping / list of those."""
+    from mta_plugin.monitor import GradientMonitor, read_monitor_csv
+
+    def records(source: Any) -> list[dict[str, float]]:
+        if isinstance(source, GradientMonitor):
+            return list(source.history)
+        if isinstance(source, str | Path):
+            return read_monitor_csv(source)
+        return [dict(r) for r in source]
+
+    if isinstance(runs, Mapping):
+        return {str(k): records(v) for k, v in runs.items()}
+    if isinstance(runs, str | Path | GradientMonitor):
+        return {"run": records(runs)}
+    runs = list(runs)
+    if runs and isinstance(runs[0], Mapping):  # one history
+        return {"run": records(runs)}
+    return {(str(Path(r).parent.name) if isinstance(r, str | Path) else f"run {i}"): records(r)
+            for i, r in enumerate(runs)}
+
+
+def plot_monitor(
+    history_or_csv: Any,
+    path: str | Path | None = None,
+    groups: list[str] | None = None,
+    title: str | None = None,
+) -> Any:
+    """Per-group task vs BLA vs DCA gradient norms (log scale), their cosine and Adam's √v, over steps.
+
+    One column of norms per run (one or two runs side by side, e.g. a λ = 0 run and the MTA run), then the
+    cosine between the summed MTA gradient and the task gradient, then Adam's mean √v, all runs overlaid;
+    one row per parameter group, the first row the pre-clip total gradient norms.
+
+    Args:
+        history_or_csv: a :class:`~mta_plugin.monitor.GradientMonitor` or its ``history``, a CSV logger
+            ``metrics.csv`` (or a run folder above it), or ``{label: any of those}`` for several runs.
+        path: PNG to write (optional).
+        groups: the groups to draw (default: every group of the first run).
+        title: figure title.
+
+    Returns:
+        The matplotlib figure.
+    """
+    plt = _pyplot()
+    runs = _monitor_runs(history_or_csv)
+    if not runs or not any(runs.values()):
+        raise ValueError("Expected at least one monitored step to plot, got none")
+    if groups is None:
+        groups = []
+        for recs in runs.values():
+            for r in recs:
+                groups += [k.rsplit("/", 1)[0] for k in r if k.endswith("/grad_task")]
+        groups = list(dict.fromkeys(groups))
+    labels = list(runs)
+    ncols = len(labels) + 2
+    fig, axes = plt.subplots(len(groups) + 1, ncols, figsize=(4.2 * ncols, 2.4 * (len(groups) + 1)),
+                             squeeze=False, sharex=True)
+    styles = {"grad_task": ("task (det + LM)", "tab:blue"), "grad_bla": ("λ1·BLA", "tab:red"),
+              "grad_dca": ("λ2·DCA", "tab:green")}
+    dashes = ["-", "--", ":", "-."]
+
+    def series(recs: list[dict[str, float]], key: str, positive: bool = False) -> tuple[list[float], list[float]]:
+        xs, ys = [], []
+        for r in recs:
+            if key in r:
+                y = r[key]
+                xs.append(r["step"])
+                ys.append(y if not (positive and not y > 0) else math.nan)
+        return xs, ys
+
+    top = axes[0]
+    for j, key in enumerate(("grad_total_preclip", "grad_stack_preclip")):
+        for k, label in enumerate(labels):
+            top[j].plot(*series(runs[label], key, True), dashes[k % 4], color="black", label=label)
+        top[j].set_yscale("log")
+        top[j].set_title(key.replace("_", " ").replace("preclip", "(before clipping)")
+                         .replace("grad stack", "grad, model without heads"), fontsize=9)
+        top[j].legend(fontsize=7)
+    for ax in top[2:]:
+        ax.axis("off")
+    for i, group in enumerate(groups, start=1):
+        row = axes[i]
+        for j, label in enumerate(labels):
+            ax = row[j]
+            for stat, (name, color) in styles.items():
+                xs, ys = series(runs[label], f"{group}/{stat}", True)
+                if xs and any(y == y for y in ys):
+                    ax.plot(xs, ys, color=color, label=name)
+            ax.set_yscale("log")
+            ax.set_title(f"{group} — {label}", fontsize=8)
+            if i == 1:
+                ax.legend(fontsize=7)
+            ax.set_ylabel("‖grad‖", fontsize=8)
+        for k, label in enumerate(labels):
+            row[-2].plot(*series(runs[label], f"{group}/cos_mta_task"), dashes[k % 4], color="tab:purple",
+                         label=label)
+            xs, ys = series(runs[label], f"{group}/adam_sqrt_v", True)
+            if xs:
+                row[-1].plot(xs, ys, dashes[k % 4], color="tab:orange", label=label)
+        row[-2].axhline(0.0, color="grey", lw=0.5)
+        row[-2].set_ylim(-1.05, 1.05)
+        row[-2].set_title(f"{group} — cos(MTA, task)", fontsize=8)
+        row[-1].set_yscale("log")
+        row[-1].set_title(f"{group} — Adam mean √v", fontsize=8)
+        if i == 1:
+            row[-2].legend(fontsize=7)
+            row[-1].legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("step", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    if path is not None:
+        save_figure(fig, path)
+    return fig
