@@ -192,3 +192,27 @@ def test_lightning_monitor_off_and_on_train_bitwise_alike_and_log(tmp_path):
     # logged before clipping: the clip value is far below the logged norm
     assert all(float(r["train/mta/monitor/grad_total_preclip"]) > 0.05 for r in rows)
     assert all(-1 <= h["model/cos_mta_task"] <= 1 for h in history)
+    # the CSV logger's file reads back as the history, and plots
+    from mta_plugin.metrics.plotting import plot_monitor
+    from mta_plugin.monitor import read_monitor_csv
+
+    back = read_monitor_csv(metrics.parent.parent)  # a folder above metrics.csv works too
+    assert [r["step"] for r in back] == [r["step"] for r in history]
+    for got, want in zip(back, history):
+        assert set(got) == set(want)
+        for key, value in want.items():
+            assert got[key] == pytest.approx(value, rel=1e-5, nan_ok=True), key
+    png = tmp_path / "monitor.png"
+    fig = plot_monitor({"a": metrics, "b": history}, png, groups=["model", "stack.caption_head"])
+    assert png.stat().st_size > 10_000 and len(fig.axes) == 3 * 4
+
+
+def test_monitored_steps_reach_the_logger_whatever_log_every_n_steps(tmp_path):
+    model = LitStack()
+    cb = MTACallback(_cfg(monitor={"every_n_steps": 3}), text_encoder=HashingTextEncoder(12))
+    trainer = _trainer(tmp_path, [cb], steps=7)
+    trainer.log_every_n_steps = 3  # Lightning writes steps 2 and 5 only; the monitor runs at 0, 3, 6
+    trainer.fit(model, _loader())
+    with open(Path(trainer.logger.log_dir) / "metrics.csv") as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f) if r.get("train/mta/monitor/grad_total_preclip")]
+    assert steps == [0, 3, 6] == [int(r["step"]) for r in cb.monitor.history]

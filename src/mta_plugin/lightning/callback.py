@@ -135,7 +135,14 @@ class MTACallback(pl.Callback):
             return
         prefix = f"{self.config.log_prefix}/monitor"
         values = {f"{prefix}/{k}": v for k, v in record.items() if k != "step"}
-        pl_module.log_dict(values, on_step=True, on_epoch=False, batch_size=1, sync_dist=False)
+        connector = getattr(trainer, "_logger_connector", None)
+        if connector is None or connector.should_update_logs:
+            pl_module.log_dict(values, on_step=True, on_epoch=False, batch_size=1, sync_dist=False)
+        else:
+            # Lightning writes step metrics only every `log_every_n_steps` (on steps g with (g + 1) % n == 0):
+            # monitored steps 0, k, 2k, ... would never reach the logger with k a multiple of n; write them now
+            for logger in trainer.loggers:
+                logger.log_metrics(values, step=trainer.global_step)
 
     def _setup_monitor(self, trainer: pl.Trainer) -> None:
         if self._mta is None or self.config.monitor.every_n_steps <= 0 or self.monitor is not None:

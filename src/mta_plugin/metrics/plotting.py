@@ -243,7 +243,7 @@ def plot_monitor(
                     ax.plot(xs, ys, color=color, label=name)
             ax.set_yscale("log")
             ax.set_title(f"{group} — {label}", fontsize=8)
-            if i == 1:
+            if i == 1 and ax.get_lines():
                 ax.legend(fontsize=7)
             ax.set_ylabel("‖grad‖", fontsize=8)
         for k, label in enumerate(labels):
@@ -257,9 +257,9 @@ def plot_monitor(
         row[-2].set_title(f"{group} — cos(MTA, task)", fontsize=8)
         row[-1].set_yscale("log")
         row[-1].set_title(f"{group} — Adam mean √v", fontsize=8)
-        if i == 1:
-            row[-2].legend(fontsize=7)
-            row[-1].legend(fontsize=7)
+        for ax in row[-2:]:
+            if i == 1 and ax.get_lines():
+                ax.legend(fontsize=7)
     for ax in axes[-1]:
         ax.set_xlabel("step", fontsize=8)
     if title:
