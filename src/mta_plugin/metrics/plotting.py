@@ -246,6 +246,12 @@ def plot_monitor(
             if i == 1 and ax.get_lines():
                 ax.legend(fontsize=7)
             ax.set_ylabel("‖grad‖", fontsize=8)
+        drawn = [ax for ax in row[: len(labels)] if ax.get_lines()]
+        if len(drawn) > 1:  # one y range across the runs of a group, so their norms compare at a glance
+            low = min(ax.get_ylim()[0] for ax in drawn)
+            high = max(ax.get_ylim()[1] for ax in drawn)
+            for ax in drawn:
+                ax.set_ylim(low, high)
         for k, label in enumerate(labels):
             row[-2].plot(*series(runs[label], f"{group}/cos_mta_task"), dashes[k % 4], color="tab:purple",
                          label=label)
@@ -264,7 +270,7 @@ def plot_monitor(
         ax.set_xlabel("step", fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.98) if title else None)
     if path is not None:
         save_figure(fig, path)
     return fig
