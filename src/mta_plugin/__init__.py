@@ -5,6 +5,7 @@ The public API, imported lazily so that ``import mta_plugin`` stays cheap:
 * :class:`MTA` — attach taps and heads to any ``nn.Module`` (no Lightning needed).
 * :class:`MTAConfig` — the typed ``mta`` config.
 * :class:`MTACallback`, :class:`MTAMixin` — the Lightning integration.
+* :class:`GradientMonitor` — per-group task / BLA / DCA gradient norms and cosine (``mta.monitor``).
 * :func:`detached`, :func:`inference_state_dict`, :func:`export_program`,
   :func:`export_onnx`, :func:`compare_to_bare` — bare-model export.
 """
@@ -25,6 +26,7 @@ _EXPORTS = {
     "TapSet": "mta_plugin.taps",
     "BLAHead": "mta_plugin.heads",
     "DCAHead": "mta_plugin.heads",
+    "GradientMonitor": "mta_plugin.monitor",
     "MTACallback": "mta_plugin.lightning",
     "MTAMixin": "mta_plugin.lightning",
     "detached": "mta_plugin.export",
