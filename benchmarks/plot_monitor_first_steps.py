@@ -1,10 +1,11 @@
-"""The gradient monitor on the first steps of the demo: a λ = 0 run beside the default MTA run, as one PNG.
+"""The gradient monitor on the first steps of the demo: λ = 0, MTA as 0.1 shipped it, MTA default, as one PNG.
 
-Runs ``mta-train`` (the reference demo stack, synthetic data) twice for ``--steps`` optimizer steps with
-``mta.monitor.every_n_steps=1`` — once with ``mta.bla.weight=0 mta.dca.weight=0`` (heads attached, nothing
-added: the baseline's gradients) and once with the default MTA weights — then reads both runs' CSV logger
-``metrics.csv`` and draws :func:`mta_plugin.metrics.plotting.plot_monitor`. The same data order, initialisation
-and seed in both runs; only the MTA loss differs.
+Runs ``mta-train`` (the reference demo stack, synthetic data) three times for ``--steps`` optimizer steps with
+``mta.monitor.every_n_steps=1`` — with ``mta.bla.weight=0 mta.dca.weight=0`` (heads attached, nothing added:
+bitwise the baseline's training), with the default MTA weights but BLA's open choices as 0.1 had them
+(``mta.bla.input_norm=none mta.bla.init=default``: raw q_ℓ, PyTorch's init), and with the defaults — then reads
+the runs' CSV logger ``metrics.csv`` and draws :func:`mta_plugin.metrics.plotting.plot_monitor`. The same data
+order, initialisation and seed in every run; only the MTA loss differs.
 
     python benchmarks/plot_monitor_first_steps.py                      # 40 steps, outputs/monitor_first_steps/
     python benchmarks/plot_monitor_first_steps.py --steps 20 --num-scenes 10 --out /tmp/monitor.png
@@ -78,6 +79,7 @@ def _mean(values: list[float]) -> float:
 
 
 def summarise(runs: dict[str, list[dict[str, float]]], base: str, mta: str) -> None:
+    print(f"--- {mta} against {base}")
     for label, recs in runs.items():
         first = recs[:20]
         print(f"{label}: mean pre-clip total grad norm over steps 0-{len(first) - 1}: "
@@ -108,17 +110,19 @@ def main() -> None:
     args = parser.parse_args()
     workdir = args.workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
-    base, mta = "lambda0", "mta_default"
+    base, old, mta = "lambda0", "mta_0.1_bla", "mta_default"
     dirs = {base: run_arm(base, ["mta.bla.weight=0", "mta.dca.weight=0"], args, workdir),
+            old: run_arm(old, ["mta.bla.input_norm=none", "mta.bla.init=default"], args, workdir),
             mta: run_arm(mta, [], args, workdir)}
     runs = {label: read_monitor_csv(d) for label, d in dirs.items()}
     out = args.out or workdir / "monitor_first_steps.png"
     title = f"Gradient monitor, first {args.steps} steps of the demo (seed {args.seed})"
-    fig = plot_monitor({"λ1 = λ2 = 0": runs[base], "MTA default (λ1 = 1, λ2 = 0.01)": runs[mta]}, out,
-                       groups=GROUPS, title=title)
+    fig = plot_monitor({"λ1 = λ2 = 0 (= baseline)": runs[base], "MTA, 0.1's BLA (raw q, default init)": runs[old],
+                        "MTA default (q layer-normed, zero last layer)": runs[mta]}, out, groups=GROUPS, title=title)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+    summarise(runs, base, old)
     summarise(runs, base, mta)
     print(f"wrote {out}")
 

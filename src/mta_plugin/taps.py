@@ -49,7 +49,13 @@ class TapSpec:
             (``"caption_head.visual_blocks.3"``); ``""`` is the root itself.
         select: an output selector, see :mod:`mta_plugin.selectors`.
         call: which call of the module in a training step the tap keeps:
-            ``"first"``, ``"last"`` or an index (``0`` = first, ``-1`` = last).
+            ``"first"``, ``"last"`` or an index (``0`` = first, ``-1`` = last), or
+            ``"all"``: the selected output of every call of the step concatenated
+            along dim 0 in call order (a captioner called once per sample, as
+            TOD3Cap's LLaMA adapter is: the step's rows are sample 0's objects, then
+            sample 1's, ...; tensors whose other dims differ between calls, e.g.
+            caption logits of different lengths ``[n_i, T_i, V]``, are right-padded
+            with zeros to the largest size, where the caption mask must be False).
             ``None`` (the default) expects exactly one call per step and refuses
             a second one, so that a decoy call can never be aligned silently.
     """
@@ -84,12 +90,12 @@ class TapSpec:
 
 
 def check_call_policy(call: Any, name: str) -> None:
-    """Refuse a call policy that is not ``None``, ``"first"``, ``"last"`` or an int."""
-    if call is None or call in ("first", "last"):
+    """Refuse a call policy that is not ``None``, ``"first"``, ``"last"``, ``"all"`` or an int."""
+    if call is None or call in ("first", "last", "all"):
         return
     if isinstance(call, int) and not isinstance(call, bool):
         return
-    raise TapError(f"Expected `{name}` to be 'first', 'last' or an int call index, got {call!r}")
+    raise TapError(f"Expected `{name}` to be 'first', 'last', 'all' or an int call index, got {call!r}")
 
 
 def _parse_call(text: str, name: str) -> CallPolicy:
@@ -137,6 +143,7 @@ class Tap:
         self.recomputed = 0  # of those, calls during backward (activation-checkpoint recomputation)
         self.fired_without_grad = 0
         self._recent: deque[Any] = deque(maxlen=_keep_last(spec.call))
+        self._every: list[Any] = []  # call: all
 
     @property
     def attached(self) -> bool:
@@ -158,6 +165,7 @@ class Tap:
         self.recomputed = 0
         self.fired_without_grad = 0
         self._recent.clear()
+        self._every.clear()
 
     def _hook(self, module: nn.Module, args: Any, output: Any) -> None:
         if not self._owner.armed:
@@ -173,7 +181,9 @@ class Tap:
         index = self.calls
         self.calls += 1
         call = self.spec.call
-        if _keep_last(call):
+        if call == "all":
+            self._every.append(self.selector(output, where=self.spec.module or "<root>"))
+        elif _keep_last(call):
             self._recent.append(self.selector(output, where=self.spec.module or "<root>"))
         elif index == (0 if call in (None, "first") else call):
             self.value = self.selector(output, where=self.spec.module or "<root>")
@@ -208,6 +218,8 @@ class Tap:
                 "`call: first`, `call: last` or `call: <index>` in the tap spec, e.g. "
                 f"{{module: '{self.spec.module}', select: '{self.spec.select}', call: last}}."
             )
+        if call == "all":
+            return _concat_calls(self._every, where)
         if _keep_last(call):
             if len(self._recent) < _keep_last(call):
                 raise TapError(self._too_few(where))
@@ -221,6 +233,28 @@ class Tap:
             f"Expected module {where} to run at least {_calls_needed(self.spec.call)} times this training step "
             f"(`call: {self.spec.call}`), but it ran {self.calls} times."
         )
+
+
+def _concat_calls(values: list[Any], where: str) -> torch.Tensor:
+    """The rows of every call in call order: ``torch.cat`` along dim 0, right-padding other dims with zeros."""
+    if not all(isinstance(v, torch.Tensor) for v in values):
+        kinds = sorted({type(v).__name__ for v in values})
+        raise TapError(f"Expected every call of {where} to select a tensor for `call: all`, got {kinds}")
+    if len({v.dim() for v in values}) != 1 or values[0].dim() == 0:
+        raise TapError(
+            f"Expected every call of {where} to select a tensor with the same number of dims (>= 1) for `call: all`, "
+            f"got shapes {[tuple(v.shape) for v in values]}"
+        )
+    if len(values) == 1:
+        return values[0]
+    widest = [max(v.shape[d] for v in values) for d in range(1, values[0].dim())]
+    padded = []
+    for v in values:
+        pad: list[int] = []
+        for d in reversed(range(1, v.dim())):
+            pad += [0, widest[d - 1] - v.shape[d]]
+        padded.append(torch.nn.functional.pad(v, pad) if any(pad) else v)
+    return torch.cat(padded, dim=0)
 
 
 def _keep_last(call: CallPolicy) -> int:
