@@ -24,8 +24,8 @@ from mta_plugin.errors import MTAConfigError
 KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
     "train": frozenset({"task_name", "seed", "ckpt_path", "loss_weights", "optimizer", "warm_text_cache",
                         "evaluate", "export", "mta", "model", "data", "trainer", "logger", "callbacks", "paths"}),
-    "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "allow_pickle", "data",
-                       "paths"}),
+    "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "gt_box_captions",
+                       "gt_box_max_objects", "allow_pickle", "data", "paths"}),
     "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),
     "inspect": frozenset({"task_name", "depth", "filter", "loss_weights", "optimizer", "model", "data", "paths"}),
     "cache_text": frozenset({"task_name", "splits", "batch_size", "chunk_size", "exact", "progress", "mta", "data",
@@ -36,13 +36,18 @@ KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
 SCALARS: dict[str, dict[str, Any]] = {
     "train": {"seed": int, "ckpt_path": str | None, "warm_text_cache": bool, "evaluate.after_fit": bool,
               "evaluate.split": typing.Literal["val", "test"], "evaluate.bev_samples": int,
+              "evaluate.gt_box_captions": bool, "evaluate.gt_box_max_objects": int | None,
               "export.enabled": bool, "export.onnx": bool, "export.torch_export": bool},
     "eval": {"checkpoint": str, "split": typing.Literal["val", "test"], "meteor": bool,
-             "mode": typing.Literal["paper", "tod3cap_compat"] | None, "bev_samples": int, "allow_pickle": bool},
+             "mode": typing.Literal["paper", "tod3cap_compat"] | None, "bev_samples": int, "gt_box_captions": bool,
+             "gt_box_max_objects": int | None, "allow_pickle": bool},
     "export": {"checkpoint": str, "onnx": bool, "torch_export": bool, "allow_pickle": bool},
     "inspect": {"depth": int | None, "filter": str | None},
     "cache_text": {"splits": list[str], "batch_size": int, "chunk_size": int, "exact": bool, "progress": bool},
 }
+
+# Integer values that must be positive when set (a 0 would only fail at the evaluation after training).
+POSITIVE_OR_NULL = {"train": ("evaluate.gt_box_max_objects",), "eval": ("gt_box_max_objects",)}
 
 # Blocks whose sub-keys are all listed in SCALARS (an added sub-key is a typo).
 CLOSED_BLOCKS = {"train": ("evaluate", "export")}
@@ -75,6 +80,11 @@ def validate_config(cfg: DictConfig, name: str) -> dict[str, Any]:
         found, value = _select(plain, key)
         if found:
             _check_value(key, value, hint)
+    for key in POSITIVE_OR_NULL.get(name, ()):
+        found, value = _select(plain, key)
+        if found and value is not None and value < 1:
+            raise MTAConfigError(f"Expected `{key}` to be a positive int or null, got {value!r}. HINT: {key}=null "
+                                 "takes every object")
     for key in TARGET_NODES.get(name, ()):
         node = plain.get(key)
         if isinstance(node, Mapping) and "_target_" in node:

@@ -40,7 +40,8 @@ import numpy as np
 from mta_plugin._fileio import atomic_open
 from mta_plugin.errors import DataFormatError, MTAError
 
-METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare")
+METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare", "GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L",
+           "GT-NLL")
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 PAIR_KEY = "seed"

@@ -38,6 +38,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     pl.seed_everything(cfg.seed, workers=True)
     dm = build_datamodule(cfg, "fit")
     model = build_model(cfg, dm, out)
+    _set_gt_box_evaluation(model, cfg.evaluate)
     if resume is not None:
         _check_resume_fits(model, resume, cfg)
     callbacks = build_callbacks(cfg, _train_captions(dm) if cfg.get("warm_text_cache", True) else None)
@@ -86,6 +87,14 @@ def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, 
         batch = next(iter(dm.val_dataloader()))
         results["export"] = export_artifacts(model, batch, out / "export", onnx=cfg.export.onnx,
                                              program=cfg.export.torch_export, run_dir=out)
+
+
+def _set_gt_box_evaluation(model: Any, evaluate: DictConfig) -> None:
+    """Apply ``evaluate.gt_box_captions`` / ``gt_box_max_objects`` to the module's metrics (fit's validation too)."""
+    metrics_cfg = getattr(model, "metrics_cfg", None)
+    if isinstance(metrics_cfg, dict):
+        metrics_cfg["gt_box_captions"] = bool(evaluate.get("gt_box_captions", True))
+        metrics_cfg["gt_box_max_objects"] = evaluate.get("gt_box_max_objects")
 
 
 def _resume_checkpoint(ckpt_path: Any) -> tuple[Path, dict[str, Any]] | None:
@@ -159,7 +168,7 @@ def _print_summary(results: dict[str, Any], out: Path) -> None:
 
     metrics = results.get("metrics", {})
     keys = ["mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5",
-            "ROUGE-L@0.5", "CIDEr@0.25", "BLEU-4@0.25"]
+            "ROUGE-L@0.5", "CIDEr@0.25", "BLEU-4@0.25", "GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L", "GT-NLL"]
     lines = [f"{k:>12}: {metrics[k]:.4f}" for k in keys if isinstance(metrics.get(k), float)]
     export = results.get("export", {})
     if export:

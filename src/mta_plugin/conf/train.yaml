@@ -29,6 +29,11 @@ evaluate:
   after_fit: true
   split: val
   bev_samples: 4        # BEV pictures written (and logged) after the run
+  # also caption every GT object with a caption from its GT box (GT-CIDEr, GT-BLEU-4, GT-ROUGE-L) and score
+  # the GT captions teacher-forced (GT-NLL, nats per caption token; GT-PPL): the captioner's own quality,
+  # which m@IoU (≈ recall@k × caption quality) cannot show at a low mAP; applies to validation during fit too
+  gt_box_captions: true
+  gt_box_max_objects: null   # at most this many GT objects per sample (lowest GT index first); null: all
 export:
   enabled: true
   onnx: true

@@ -31,7 +31,8 @@ from mta_plugin.reference.factory import build_reference_stack
 DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
 DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
 DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
-DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True}
+DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True,
+                   "gt_box_captions": True, "gt_box_max_objects": None}
 
 
 def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
@@ -69,7 +70,11 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         optimizer: ``lr``, ``weight_decay``, ``scheduler`` (``cosine`` | ``none``), ``warmup_steps``.
         generation: ``max_new_tokens``, ``top_p`` (None = greedy), ``temperature`` for captions at eval.
         metrics: ``iou_thresholds``, ``meteor`` (needs Java), ``mode`` (``paper`` | ``tod3cap_compat``),
-            ``detection`` (compute nuScenes detection metrics at validation).
+            ``detection`` (compute nuScenes detection metrics at validation), ``gt_box_captions``
+            (also caption every captioned GT object from its GT box and score the GT captions
+            teacher-forced: :class:`~mta_plugin.metrics.GTBoxCaptioning`'s ``GT-CIDEr``, ``GT-NLL``, ...)
+            and ``gt_box_max_objects`` (at most this many GT objects per sample for it; None: all).
+            ``mta-train`` / ``mta-eval`` set the last two from ``evaluate.*`` / their own keys.
         class_frequencies: training-set object count per class (rare/common/frequent breakdown).
         init_from: checkpoint whose weights start this run (TOD3Cap's stage 2 from stage 1); see
             :func:`mta_plugin.init_from.init_from_checkpoint`. The report is ``self.init_from_report``.
@@ -143,7 +148,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
 
     # ------------------------------------------------------------ evaluation
     def build_metrics(self) -> dict[str, Any]:
-        from mta_plugin.metrics import DenseCaptioning
+        from mta_plugin.metrics import DenseCaptioning, GTBoxCaptioning
         from mta_plugin.reference.detection_metric import ReferenceDetection
 
         cfg = self.metrics_cfg
@@ -155,12 +160,16 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         if cfg["detection"]:
             # scores the NMS-free `det_*` boxes of predict (top 300 pairs), not the captioned ones
             metrics["detection"] = ReferenceDetection(class_frequencies=self.class_frequencies)
+        if cfg["gt_box_captions"]:
+            # what the captioner makes of GT boxes: m@IoU above is mostly the detector's recall at a low mAP
+            metrics["gt_box_captioning"] = GTBoxCaptioning(scorers=scorers)
         return metrics
 
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
-        g = self.generation
+        g, m = self.generation, self.metrics_cfg
         return self.stack.predict(dict(batch), max_new_tokens=g["max_new_tokens"], top_p=g["top_p"],
-                                  temperature=g["temperature"])
+                                  temperature=g["temperature"], gt_box_captions=bool(m["gt_box_captions"]),
+                                  gt_box_max_objects=m["gt_box_max_objects"])
 
     def on_validation_epoch_start(self) -> None:
         self._val_metrics = self.build_metrics()
@@ -180,7 +189,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         for metric in self._val_metrics.values():
             values.update({k: float(v) for k, v in metric.compute().items()})  # 0-d tensors
         keep = {k: v for k, v in values.items() if isinstance(v, float | int) and math.isfinite(float(v))}
-        main = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5", "CIDEr@0.25")
+        main = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5", "CIDEr@0.25", "GT-CIDEr", "GT-NLL")
         shown = {f"val/{k}": float(v) for k, v in keep.items() if k in main}
         self.log_dict({f"val/{k}": float(v) for k, v in keep.items() if k not in main}, sync_dist=False)
         self.log_dict(shown, prog_bar=True, sync_dist=False)

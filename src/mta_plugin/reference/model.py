@@ -82,6 +82,35 @@ class CaptionRows:
     captions: list[str]
 
 
+@dataclass
+class GTBoxCaptions:
+    """Captions of the ground-truth objects, captioned from their GT boxes (:meth:`TOD3CapLite.caption_gt_boxes`).
+
+    One entry per captioned object: every GT object with a non-empty caption, at most ``max_objects`` per
+    sample (the lowest GT indices), in batch order.
+
+    Attributes:
+        sample_index: int64 ``[R]``, the batch sample of each object.
+        gt_index: int64 ``[R]``, its index among the sample's GT objects.
+        captions: the ``R`` generated captions (empty when generation was not asked for).
+        references: the ``R`` GT captions.
+        nll: float64 ``[R]``, the summed teacher-forced cross-entropy of each GT caption's tokens (the
+            tokens the LM loss supervises: the caption, truncated to ``max_caption_tokens``, and ``</s>``).
+        num_tokens: int64 ``[R]``, how many tokens each ``nll`` sums over.
+    """
+
+    sample_index: torch.Tensor
+    gt_index: torch.Tensor
+    captions: list[str]
+    references: list[str]
+    nll: torch.Tensor
+    num_tokens: torch.Tensor
+
+
+GT_BOX_ROWS_PER_CALL = 64
+"""Objects per caption-head call in :meth:`TOD3CapLite.caption_gt_boxes` (bounds the ``[R, T, V]`` logits)."""
+
+
 def decode_detections(
     cls_scores: torch.Tensor, bbox_preds: torch.Tensor, num_boxes: int
 ) -> list[dict[str, torch.Tensor]]:
@@ -325,6 +354,8 @@ class TOD3CapLite(nn.Module):
         top_p: float | None = None,
         temperature: float = 1.0,
         num_boxes: int | None = None,
+        gt_box_captions: bool = False,
+        gt_box_max_objects: int | None = None,
     ) -> list[dict[str, Any]]:
         """Detect and caption, as BEVFormer evaluates and TOD3Cap captions.
 
@@ -339,13 +370,21 @@ class TOD3CapLite(nn.Module):
             top_p: ``None`` for greedy decoding, else nucleus sampling with this mass.
             temperature: sampling temperature (only with ``top_p``).
             num_boxes: K (default ``num_predictions``).
+            gt_box_captions: also caption the GT objects from their GT boxes and score their GT
+                captions teacher-forced, on the same BEV (:meth:`caption_gt_boxes`; reads
+                ``gt_boxes`` and ``gt_captions`` too).
+            gt_box_max_objects: at most this many GT objects per sample for ``gt_box_captions``
+                (``None``: all with a caption).
 
         Returns:
             Per sample the captioned pairs ``{"boxes": [K, 9], "scores": [K], "labels": [K],
             "query_index": [K], "captions": list[str]}`` and the detections ``"det_boxes"``
             ``[N, 9]``, ``"det_scores"`` ``[N]``, ``"det_labels"`` ``[N]``, ``"det_query_index"``
             ``[N]`` (what :class:`~mta_plugin.reference.detection_metric.ReferenceDetection`
-            scores).
+            scores). With ``gt_box_captions``, also ``"gt_box_index"`` ``[G]`` (the captioned GT
+            objects), ``"gt_box_captions"`` (G generated captions), ``"gt_box_nll"`` ``[G]`` float64
+            and ``"gt_box_tokens"`` ``[G]`` (what
+            :class:`~mta_plugin.metrics.GTBoxCaptioning` scores).
         """
         _check_generation(max_new_tokens, top_p, temperature)
         was_training = self.training
@@ -357,13 +396,19 @@ class TOD3CapLite(nn.Module):
             results = decode_detections(cls_scores, bbox_preds, k)
             detections = self.detection_coder.decode(cls_scores, bbox_preds)
             texts = self._caption_detections(det["bev_embed"], results, max_new_tokens, top_p, temperature)
+            from_gt = None
+            if gt_box_captions:
+                from_gt = self.caption_gt_boxes(batch, gt_box_max_objects, max_new_tokens, top_p, temperature,
+                                                bev_embed=det["bev_embed"])
         finally:
             self.train(was_training)
-        for result, found in zip(results, detections):
+        for b, (result, found) in enumerate(zip(results, detections)):
             n = result["scores"].shape[0]
             result["captions"], texts = texts[:n], texts[n:]
             del result["box_codes"]
             result.update({f"det_{key}": found[key] for key in ("boxes", "scores", "labels", "query_index")})
+            if from_gt is not None:
+                result.update(_gt_box_fields(from_gt, b))
         return results
 
     def _caption_detections(
@@ -380,10 +425,22 @@ class TOD3CapLite(nn.Module):
         ).to(codes.device)
         if codes.shape[0] == 0:
             return []
+        return self._generate_texts(self.bev_map(bev_embed), codes, sample_index, max_new_tokens, top_p, temperature)
+
+    def _generate_texts(
+        self,
+        bev: torch.Tensor,
+        codes: torch.Tensor,
+        sample_index: torch.Tensor,
+        max_new_tokens: int,
+        top_p: float | None,
+        temperature: float,
+    ) -> list[str]:
+        """Generated captions (up to ``</s>``, special tokens dropped) of the objects ``codes`` ``[R, 10]``."""
         tok = self.tokenizer
         generated = self.caption_head.generate(
-            self.bev_map(bev_embed), codes, sample_index, tok.bos_token_id, tok.eos_token_id,
-            tok.pad_token_id, max_new_tokens, top_p, temperature,
+            bev, codes, sample_index, tok.bos_token_id, tok.eos_token_id, tok.pad_token_id, max_new_tokens,
+            top_p, temperature,
         )
         texts = []
         for ids in generated.tolist():
@@ -391,6 +448,112 @@ class TOD3CapLite(nn.Module):
                 ids = ids[: ids.index(tok.eos_token_id)]
             texts.append(tok.decode(ids, skip_special_tokens=True).strip())
         return texts
+
+    @torch.no_grad()
+    def caption_gt_boxes(
+        self,
+        batch: dict[str, Any],
+        max_objects: int | None = None,
+        max_new_tokens: int = 32,
+        top_p: float | None = None,
+        temperature: float = 1.0,
+        generate: bool = True,
+        bev_embed: torch.Tensor | None = None,
+    ) -> GTBoxCaptions:
+        """Caption the GT objects from their GT boxes, and score their GT captions teacher-forced.
+
+        What the captioner makes of a perfectly localised object, apart from the detector's recall:
+        every GT object with a non-empty caption (at most ``max_objects`` per sample, lowest GT index
+        first) gets the box token of its GT box (:func:`~mta_plugin.boxes.encode_boxes`, as
+        ``box_input="gt"`` trains) and the sample's BEV, i.e. the visual prefix of training. The
+        captions are generated as :meth:`predict` generates them; the NLL is the LM loss's
+        cross-entropy (same tokens, same positions) summed per object.
+
+        Args:
+            batch: a batch dict (``images``, ``intrinsics``, ``cam2ego``, ``gt_boxes``, ``gt_captions``).
+            max_objects: objects per sample (``None``: all with a caption).
+            max_new_tokens: longest generated caption.
+            top_p: ``None`` for greedy decoding, else nucleus sampling with this mass.
+            temperature: sampling temperature (only with ``top_p``).
+            generate: generate captions (``False``: only the NLL; ``captions`` is empty).
+            bev_embed: the detector's ``bev_embed`` of this batch, if already computed (no second pass).
+
+        Returns:
+            A :class:`GTBoxCaptions`.
+
+        Raises:
+            MTAConfigError: if ``max_objects`` is not ``None`` or a positive int.
+        """
+        if max_objects is not None and (isinstance(max_objects, bool) or int(max_objects) != max_objects
+                                        or max_objects < 1):
+            raise MTAConfigError(f"Expected `max_objects` to be None or a positive int, got {max_objects!r}")
+        _check_generation(max_new_tokens, top_p, temperature)
+        _check_targets(batch)
+        was_training = self.training
+        self.eval()
+        try:
+            if bev_embed is None:
+                bev_embed = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"])["bev_embed"]
+            return self._caption_gt_rows(batch, self.bev_map(bev_embed), max_objects, generate,
+                                         (max_new_tokens, top_p, temperature))
+        finally:
+            self.train(was_training)
+
+    def _caption_gt_rows(
+        self, batch: dict[str, Any], bev: torch.Tensor, max_objects: int | None, generate: bool,
+        generation: tuple[int, float | None, float],
+    ) -> GTBoxCaptions:
+        device = bev.device
+        sample, gt, refs = [], [], []
+        for b, caps in enumerate(batch["gt_captions"]):
+            keep = [g for g, c in enumerate(caps) if c.strip()][:max_objects]
+            sample += [b] * len(keep)
+            gt += keep
+            refs += [caps[g] for g in keep]
+        sample_index = torch.tensor(sample, dtype=torch.long, device=device)
+        gt_index = torch.tensor(gt, dtype=torch.long, device=device)
+        boxes = [boxes.to(device=device, dtype=bev.dtype) for boxes in batch["gt_boxes"]]
+        codes = bev.new_zeros(len(gt), BOX_CODE_SIZE)
+        for r, (b, g) in enumerate(zip(sample, gt)):
+            codes[r] = encode_boxes(boxes[b][g])
+        codes = torch.nan_to_num(codes, nan=0.0)  # as _box_tokens: nuScenes GT may lack a velocity
+        texts: list[str] = []
+        nll, tokens = [], []
+        for lo in range(0, len(gt), GT_BOX_ROWS_PER_CALL):
+            rows = slice(lo, lo + GT_BOX_ROWS_PER_CALL)
+            chunk = (bev, codes[rows], sample_index[rows])
+            if generate:
+                texts += self._generate_texts(*chunk, *generation)
+            row_nll, row_tokens = self._teacher_forced_nll(*chunk, refs[rows])
+            nll.append(row_nll)
+            tokens.append(row_tokens)
+        nll_t = torch.cat(nll) if nll else torch.zeros(0, dtype=torch.float64, device=device)
+        tokens_t = torch.cat(tokens) if tokens else torch.zeros(0, dtype=torch.long, device=device)
+        return GTBoxCaptions(sample_index, gt_index, texts, refs, nll_t, tokens_t)
+
+    def _teacher_forced_nll(
+        self, bev: torch.Tensor, codes: torch.Tensor, sample_index: torch.Tensor, captions: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Summed cross-entropy ``[R]`` (float64) and token count ``[R]`` of each caption given its object."""
+        has_caption = torch.ones(len(captions), dtype=torch.bool, device=codes.device)
+        input_ids, text_mask, lengths = self.tokenize_captions(captions, has_caption)
+        logits = self.caption_head(bev, codes, sample_index, input_ids, text_mask).logits
+        mask, target_ids = self._caption_positions(input_ids, lengths)
+        ce = F.cross_entropy(logits.float().flatten(0, 1), target_ids.flatten(), ignore_index=IGNORE_INDEX,
+                             reduction="none").view(target_ids.shape)
+        return ce.sum(dim=1, dtype=torch.float64), mask.sum(dim=1)
+
+
+def _gt_box_fields(found: GTBoxCaptions, sample: int) -> dict[str, Any]:
+    """Sample ``sample``'s part of ``found``, under the keys :meth:`TOD3CapLite.predict` returns."""
+    rows = (found.sample_index == sample).nonzero().flatten()
+    picked = rows.tolist()
+    return {
+        "gt_box_index": found.gt_index[rows],
+        "gt_box_captions": [found.captions[r] for r in picked] if found.captions else [],
+        "gt_box_nll": found.nll[rows],
+        "gt_box_tokens": found.num_tokens[rows],
+    }
 
 
 def _lm_loss(logits: torch.Tensor, target_ids: torch.Tensor, select: torch.Tensor) -> torch.Tensor:
