@@ -89,3 +89,31 @@ def test_group_files_instantiate(group, tmp_path):
                 cfg.data.data_root = str(tmp_path / "data")
         obj = instantiate(cfg[group])
         assert obj is not None, path
+
+
+@pytest.mark.parametrize(("name", "prefix"), [("train", "evaluate."), ("eval", "")])
+def test_gt_box_evaluation_is_on_by_default_and_its_overrides_validate(name, prefix):
+    from mta_plugin.cli._validate import validate_config
+
+    extra = ["checkpoint=x.ckpt"] if name == "eval" else []
+    plain = validate_config(_compose(extra, name), name)
+    block = plain["evaluate"] if name == "train" else plain
+    assert block["gt_box_captions"] is True and block["gt_box_max_objects"] is None
+    plain = validate_config(_compose([*extra, f"{prefix}gt_box_captions=false", f"{prefix}gt_box_max_objects=3"],
+                                     name), name)
+    block = plain["evaluate"] if name == "train" else plain
+    assert block["gt_box_captions"] is False and block["gt_box_max_objects"] == 3
+
+
+def test_evaluate_block_reaches_the_module_metrics():
+    from mta_plugin.cli.train import _set_gt_box_evaluation
+    from mta_plugin.reference.lit import DEFAULT_METRICS
+
+    class Module:
+        metrics_cfg = dict(DEFAULT_METRICS)
+
+    module = Module()
+    assert module.metrics_cfg["gt_box_captions"] is True
+    cfg = _compose(["evaluate.gt_box_captions=false", "evaluate.gt_box_max_objects=2"])
+    _set_gt_box_evaluation(module, cfg.evaluate)
+    assert (module.metrics_cfg["gt_box_captions"], module.metrics_cfg["gt_box_max_objects"]) == (False, 2)

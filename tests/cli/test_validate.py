@@ -36,6 +36,10 @@ def test_packaged_configs_pass(name):
     ("train", "+callbacks.mine._target_=no.such.Callback", r"`callbacks.mine._target_` to name an importable"),
     ("train", "mta.bla.layer=zero", r"layer"),
     ("eval", "meteor=yes please", r"`meteor` to be bool"),
+    ("train", "evaluate.gt_box_captions=maybe", r"`evaluate.gt_box_captions` to be bool"),
+    ("train", "evaluate.gt_box_max_objects=0", r"`evaluate.gt_box_max_objects` to be a positive int or null"),
+    ("eval", "gt_box_max_objects=-2", r"`gt_box_max_objects` to be a positive int or null"),
+    ("eval", "+gt_box_caption=false", r"`gt_box_caption`.*did you mean `gt_box_captions`"),
     ("export", "+onx=false", r"`onx`.*did you mean `onnx`"),
 ])
 def test_bad_values_name_their_key(name, override, pattern):
