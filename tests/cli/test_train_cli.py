@@ -55,8 +55,9 @@ def test_train_leaves_every_artifact(trained):
     assert on_disk["export"]["graph_identical"] is True
     assert on_disk["export"]["max_abs_diff"] == 0.0 and on_disk["export"]["ok"] is True
     for key in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "CIDEr@0.5", "BLEU-4@0.5", "ROUGE-L@0.5",
-                "CIDEr@0.25"):
+                "CIDEr@0.25", "GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L", "GT-NLL", "GT-PPL", "GT-objects"):
         assert key in on_disk["metrics"], key
+    assert on_disk["metrics"]["GT-objects"] > 0 and on_disk["metrics"]["GT-NLL"] > 0
     assert on_disk["mta"]["enabled"] and on_disk["mta"]["stats"]["steps"] == 4
     for rel in ("checkpoints/last.ckpt", "checkpoints/inference.ckpt", "export/model.pt2", "config.yaml",
                 "bev/bev_00.png", "plots/pr_curves.png", "tokenizer/tokenizer.json"):
@@ -73,13 +74,18 @@ def test_train_leaves_every_artifact(trained):
 def test_eval_and_export_commands_on_both_checkpoints(trained):
     tmp, results = trained
     out = Path(results["output_dir"])
-    for ckpt in ("last.ckpt", "inference.ckpt"):
+    for ckpt, gt_box in (("last.ckpt", True), ("inference.ckpt", False)):
         # the command's own data defaults (100 scenes, other folder) are not used: the checkpoint's data is
-        cfg = _cfg(tmp / ckpt, "eval", [f"checkpoint={out / 'checkpoints' / ckpt}"])
+        cfg = _cfg(tmp / ckpt, "eval", [f"checkpoint={out / 'checkpoints' / ckpt}", f"gt_box_captions={gt_box}"])
         payload = run_eval(cfg, overrides=[])
         assert payload["data"]["data_root"] == str(tmp.parent / "data")
         assert payload["metrics"]["NDS"] == pytest.approx(results["metrics"]["NDS"], abs=1e-9)
         assert payload["metrics"]["CIDEr@0.5"] == pytest.approx(results["metrics"]["CIDEr@0.5"], abs=1e-9)
+        if gt_box:
+            for key in ("GT-CIDEr", "GT-NLL", "GT-objects"):
+                assert payload["metrics"][key] == pytest.approx(results["metrics"][key], abs=1e-9), key
+        else:  # gt_box_captions=false: left out of results.json
+            assert not [k for k in payload["metrics"] if k.startswith("GT-")]
     report = run_export(_cfg(tmp, "export", [f"checkpoint={out / 'checkpoints/last.ckpt'}"]), overrides=[])
     assert report["ok"] and report["graph_identical"]
     assert not (tmp / "data").exists()  # the commands' own data_root: nothing was generated there
@@ -151,7 +157,7 @@ def test_the_after_fit_evaluation_reaches_the_csv_logger(trained):
     rows = list(csv.DictReader((out / "logs" / "version_0" / "metrics.csv").open()))
     final = [r for r in rows if r.get("val/NDS")]
     assert len(final) == 1 and int(final[0]["step"]) == results["global_step"] == 4
-    for key in ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "CIDEr@0.25"):
+    for key in ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "CIDEr@0.25", "GT-CIDEr", "GT-NLL"):
         assert float(final[0][f"val/{key}"]) == pytest.approx(results["metrics"][key], abs=1e-6), key
 
 
