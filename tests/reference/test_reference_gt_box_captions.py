@@ -154,3 +154,12 @@ def test_evaluate_module_reports_them_only_when_enabled(batch, enabled):
         assert math.isfinite(metrics["GT-NLL"]) and metrics["GT-NLL"] > 0
     else:
         assert not gt_keys
+
+
+def test_the_metric_doctest_runs():
+    import doctest
+
+    from mta_plugin.metrics import gt_box_captioning
+
+    result = doctest.testmod(gt_box_captioning)
+    assert result.failed == 0 and result.attempted > 0

@@ -63,11 +63,11 @@ class GTBoxCaptioning(TypedListStateMetric):
 
     Example:
         >>> metric = GTBoxCaptioning(scorers=("bleu", "rouge"))
-        >>> metric.update([{"gt_box_index": torch.tensor([1]), "gt_box_captions": ["a red car"],
-        ...                 "gt_box_nll": torch.tensor([2.0]), "gt_box_tokens": torch.tensor([4])}],
-        ...               [{"captions": ["", "a red car"]}])
+        >>> metric.update([{"gt_box_index": torch.tensor([1]), "gt_box_captions": ["a red car on the left"],
+        ...                 "gt_box_nll": torch.tensor([3.0]), "gt_box_tokens": torch.tensor([6])}],
+        ...               [{"captions": ["", "a red car on the left."]}])
         >>> {k: round(float(v), 4) for k, v in metric.compute().items()}
-        {'GT-BLEU-4': 0.0, 'GT-ROUGE-L': 1.0, 'GT-NLL': 0.5, 'GT-PPL': 1.6487, 'GT-objects': 1.0}
+        {'GT-BLEU-4': 1.0, 'GT-ROUGE-L': 1.0, 'GT-NLL': 0.5, 'GT-PPL': 1.6487, 'GT-objects': 1.0}
     """
 
     is_differentiable = False
