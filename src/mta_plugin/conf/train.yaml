@@ -33,7 +33,8 @@ evaluate:
   # the GT captions teacher-forced (GT-NLL, nats per caption token; GT-PPL): the captioner's own quality,
   # which m@IoU (≈ recall@k × caption quality) cannot show at a low mAP; applies to validation during fit too
   gt_box_captions: true
-  gt_box_max_objects: null   # at most this many GT objects per sample (lowest GT index first); null: all
+  # at most this many GT objects per sample (lowest GT index first); null: all (demo: +46 % evaluation CPU time)
+  gt_box_max_objects: null
 export:
   enabled: true
   onnx: true
