@@ -87,6 +87,13 @@ def test_predict_attaches_the_same_rows_and_caps_them_per_sample(stack, batch):
     assert sum((p["gt_box_captions"] for p in preds), []) == alone.captions  # the same BEV, the same rows
     torch.testing.assert_close(torch.cat([p["gt_box_nll"] for p in preds]), alone.nll)
     assert "gt_box_index" not in stack.predict(batch, max_new_tokens=4)[0]
+    # with sampling, the GT-box pass leaves the RNG as it found it: the next batch's captions do not move
+    following = []
+    for gt_box in (False, True):
+        torch.manual_seed(1)
+        stack.predict(batch, max_new_tokens=4, top_p=0.9, gt_box_captions=gt_box)
+        following.append([p["captions"] for p in stack.predict(batch, max_new_tokens=4, top_p=0.9)])
+    assert following[0] == following[1]
     with pytest.raises(MTAConfigError, match="max_objects"):
         stack.caption_gt_boxes(batch, max_objects=0)
 

@@ -398,8 +398,12 @@ class TOD3CapLite(nn.Module):
             texts = self._caption_detections(det["bev_embed"], results, max_new_tokens, top_p, temperature)
             from_gt = None
             if gt_box_captions:
-                from_gt = self.caption_gt_boxes(batch, gt_box_max_objects, max_new_tokens, top_p, temperature,
-                                                bev_embed=det["bev_embed"])
+                # its own RNG stream: with top_p sampling, the detections' captions of later batches stay
+                # the same whether GT-box captions are on or off
+                device = det["bev_embed"].device
+                with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                    from_gt = self.caption_gt_boxes(batch, gt_box_max_objects, max_new_tokens, top_p, temperature,
+                                                    bev_embed=det["bev_embed"])
         finally:
             self.train(was_training)
         for b, (result, found) in enumerate(zip(results, detections)):
