@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mta_plugin.cli.compare import RESAMPLES, bootstrap_ci, compare, main
+from mta_plugin.cli.compare import METRICS, RESAMPLES, bootstrap_ci, compare, main
 from mta_plugin.errors import DataFormatError, MTAError
 
 # (arm, seed) -> (mAP, CIDEr@0.5); NDS = mAP + 0.1 everywhere
@@ -136,7 +136,7 @@ def test_overrides_come_from_hydra_when_results_lack_them(tmp_path):
 @pytest.mark.slow
 def test_a_real_tiny_compare_multirun(tmp_path):
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "mta_plugin.cli.train", "-m", "experiment=compare", "seed=0,1",
+    cmd = [sys.executable, "-m", "mta_plugin.cli.train", "-m", "experiment=compare", "mta=disabled,default", "seed=0,1",
            f"hydra.sweep.dir={sweep}", f"data.data_root={tmp_path / 'data'}", f"mta.text_cache_dir={tmp_path / 'c'}",
            "data.generate_if_missing.num_scenes=4", "data.generate_if_missing.samples_per_scene=2",
            "data.image_size=[96,54]", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
@@ -149,5 +149,10 @@ def test_a_real_tiny_compare_multirun(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     table = list(csv.DictReader((sweep / "summary.csv").open()))
     assert {r["arm"] for r in table} == {"mta=disabled", "mta=default"}
-    assert {r["metric"] for r in table} == {"mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare"}
+    assert {r["metric"] for r in table} == set(METRICS)
     assert all(r["n"] == "2" for r in table) and all(r["n_pairs"] == "2" for r in table if r["baseline"] == "False")
+    summary = (sweep / "summary.md").read_text()
+    assert "## Noise floor" in summary and "Every run at torch_threads = 1." in summary
+    assert "noise floor (baseline std over seeds):" in done.stdout
+    assert sorted(p.name for p in sweep.iterdir() if p.is_dir()) == [  # run folders named by their overrides
+        "mta=default,seed=0", "mta=default,seed=1", "mta=disabled,seed=0", "mta=disabled,seed=1"]
