@@ -1,26 +1,24 @@
-# MTA recipe for the real TOD3Cap code base (mmdet3d BEVFormer + LLaMA_adapter captioner).
-# Copy to conf/mta/tod3cap_real.yaml of your project (or pass as `mta:` to MTACallback).
+# MTA recipe for the real TOD3Cap code base (jxbbb/TOD3Cap, tod3cap_camera/: mmdet3d 0.17 BEVFormer +
+# LLaMA_adapter captioner). How to wire it into the detector: docs/recipes/tod3cap_mmcv.md.
+# In an mmcv config, pass this mapping as `mta=dict(...)` of the `model` dict (stage 3 only).
 #
-# Module names come from TOD3Cap's code (DESIGN.md section 3):
-#   detector  BEVFormer(MVXTwoStageDetector) -> `pts_bbox_head` returns a dict with
-#             `all_cls_scores` (6, B, 900, 10) and `all_bbox_preds` (6, B, 900, 10)
-#   captioner LLaMA_adapter -> `visual_blocks` (8 blocks, 768-d) over [box token; 100 BEV tokens],
-#             LLaMA `llama`, whose final projection `llama.output` returns the logits [R, T, V]
-# CAPTIONER below is the attribute path under which your build holds the LLaMA_adapter
-# (print(model) or `mta-inspect` tells; replace it before use).
-# Targets to pass to `mta_loss` / `MTA.compute` each step:
-#   captions      the `final_caption` of the 8 matched positives per sample (TOD3Cap repeats when fewer:
-#                 pass valid=False for the repeats so they are not negatives of themselves)
-#   query_index   [R, 2] (sample, query) from the head's Hungarian assignment (`pos_inds`)
-#   caption_mask  [R, T] True at the logits positions that predict caption tokens (labels != 0)
+# Module paths, read from TOD3Cap's code (relative to the `BEVFormer` detector):
+#   pts_bbox_head                       BEVFormerHead; forward returns a dict with `all_cls_scores` and
+#                                       `all_bbox_preds` (6, B, 900, 10). Also called under torch.no_grad() by
+#                                       `obtain_history_bev` (only_bev=True): MTA ignores calls without grad.
+#   llama_adapter.visual_blocks.<i>     8 timm Blocks (768-d) over [box token; 100 BEV tokens]; token 0 = the box.
+#   llama_adapter.llama.output          LLaMA's final Linear: logits [8, 512, 32000] of one sample's 8 captions.
+# `BEVFormer.caption_head` calls `llama_adapter` once per sample (8 rows each), so both adapter taps use
+# `call: all`: the step's rows are sample 0's 8, then sample 1's, ... (the order `query_index` must follow).
 enabled: true
 text_encoder: {kind: hf_clip, name_or_path: /models/clip-vit-base-patch32}  # the paper's CLIP text tower
 text_cache_dir: /data/mta_text_cache
+# exclude_captions defaults to TOD3Cap's fallback "The object is ignored" (objects without a caption)
 bla:
   weight: 1.0
   layer: 4
   objective: mse
-  tap: {module: "CAPTIONER.visual_blocks.{layer_index}", select: "[:, 0]"}
+  tap: {module: "llama_adapter.visual_blocks.{layer_index}", select: "[:, 0]", call: all}
   in_dim: 768
 dca:
   weight: 0.01
@@ -29,7 +27,7 @@ dca:
   dim: 256
   cls_tap: {module: pts_bbox_head, select: "['all_cls_scores'][-1]"}
   box_tap: {module: pts_bbox_head, select: "['all_bbox_preds'][-1]"}
-  caption_tap: {module: CAPTIONER.llama.output, select: ""}
+  caption_tap: {module: llama_adapter.llama.output, select: "", call: all}
   num_classes: 10
   box_dim: 10
-  caption_dim: 32000          # LLaMA-2 vocabulary; 128256 for Llama 3.x
+  caption_dim: 32000          # TOD3Cap's LLaMA-7B tokenizer (its adapter asserts vocab_size == 32000)
