@@ -33,7 +33,6 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
-import pytest
 import torch
 import torch.multiprocessing as mp
 import yaml
@@ -130,12 +129,14 @@ class TinyBEVFormerHead(nn.Module):
         losses: dict[str, torch.Tensor] = {}
         sampling_results = []
         layers = len(preds_dicts["all_cls_scores"])
-        for lvl, (cls_scores, bbox_preds) in enumerate(zip(preds_dicts["all_cls_scores"], preds_dicts["all_bbox_preds"])):
+        layer_outputs = zip(preds_dicts["all_cls_scores"], preds_dicts["all_bbox_preds"])
+        for lvl, (cls_scores, bbox_preds) in enumerate(layer_outputs):
             results, loss_cls, loss_bbox = [], 0.0, 0.0
-            for cls_score, bbox_pred, gt_bboxes, gt_labels in zip(cls_scores, bbox_preds, gt_bboxes_list, gt_labels_list):
+            samples = zip(cls_scores, bbox_preds, gt_bboxes_list, gt_labels_list)
+            for cls_score, bbox_pred, gt_bboxes, gt_labels in samples:
                 cost = -cls_score.sigmoid()[:, gt_labels] + torch.cdist(bbox_pred[:, :8], gt_bboxes[:, :8], p=1)
                 rows, cols = linear_sum_assignment(cost.detach().numpy())  # rows ascending, as mmdet's pos_inds
-                result = SamplingResult(torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long))
+                result = SamplingResult(torch.as_tensor(rows).long(), torch.as_tensor(cols).long())
                 target = torch.zeros_like(cls_score)
                 target[result.pos_inds, gt_labels[result.pos_assigned_gt_inds]] = 1.0
                 loss_cls = loss_cls + F.binary_cross_entropy_with_logits(cls_score, target)
@@ -428,12 +429,17 @@ def _code(line: str) -> str:
     return line.split("# MTA")[0].strip()
 
 
+def _tagged(text: str) -> list[str]:
+    """The code of the lines that end with ``# MTA`` (the recipe's added lines)."""
+    return [_code(line) for line in text.splitlines() if line.rstrip().endswith("  # MTA")]
+
+
 # ------------------------------------------------------------------------------------------------------- tests
 def test_the_recipe_lines_are_the_lines_tested_here():
     doc = DOC.read_text()
     source = Path(__file__).read_text()
-    ours = {_code(line) for line in source.splitlines() if "# MTA" in line}
-    tagged = [_code(line) for line in doc.splitlines() if "# MTA" in line]
+    ours = set(_tagged(source))
+    tagged = _tagged(doc)
     assert len(tagged) >= 8
     assert [t for t in tagged if t not in ours] == []
     for helper in (first_occurrences, mta_step_inputs, mta_loss_dict):
