@@ -33,6 +33,7 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 import yaml
@@ -446,6 +447,15 @@ def test_the_recipe_lines_are_the_lines_tested_here():
         assert inspect.getsource(helper) in doc, f"{helper.__name__} differs from the doc's"
     for path in ("llama_adapter.visual_blocks.{layer_index}", "llama_adapter.llama.output", "pts_bbox_head"):
         assert path in RECIPE.read_text() and path in doc
+
+
+def test_attach_takes_the_config_dict_of_a_registry_build():
+    """mmcv passes `mta=dict(...)` of the model config as a ConfigDict (addict-based; mmengine's is its successor)."""
+    config_dict = pytest.importorskip("mmengine.config").ConfigDict
+    torch.manual_seed(0)
+    model = TinyBEVFormer(mta=config_dict(recipe_config()), mta_text_encoder=HashingTextEncoder(dim=12))
+    assert model.mta_controller.taps["bla"].spec.module == "llama_adapter.visual_blocks.3"
+    assert model.mta_controller.taps["dca_caption"].spec.call == "all"
 
 
 def test_train_batch_2_with_call_all_losses_finite_heads_change():
