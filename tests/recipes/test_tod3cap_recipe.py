@@ -473,6 +473,20 @@ def test_train_batch_2_with_call_all_losses_finite_heads_change():
     assert model.mta_controller.last_output.num_objects <= 2 * K - 2
 
 
+def test_step_inputs_follow_the_loop_order_repeats_invalid_mask_shifted_and_padded():
+    labels_0 = torch.tensor([[0, 0, 7, 8, 2], [0, 0, 9, 2, 0]])  # prompt 0, caption tokens, </s>, padding 0
+    labels_1 = torch.tensor([[0, 0, 6, 2], [0, 0, 6, 2], [0, 0, 5, 2]])
+    rows = [(0, torch.tensor([11, 4]), torch.tensor([1, 0]), labels_0),
+            (1, torch.tensor([3, 3, 8]), torch.tensor([0, 0, 1]), labels_1)]  # sample 1: query 3 repeated
+    got = mta_step_inputs(rows, [["car", "bus"], ["cone", "van"]])
+    assert got["query_index"].tolist() == [[0, 11], [0, 4], [1, 3], [1, 3], [1, 8]]
+    assert got["captions"] == ["bus", "car", "cone", "cone", "van"]
+    assert got["valid"].tolist() == [True, True, True, False, True]
+    assert got["caption_mask"].tolist() == [  # logits[t] predicts labels[t + 1]; sample 1 padded to width 5
+        [False, True, True, True, False], [False, True, True, False, False],
+        [False, True, True, False, False], [False, True, True, False, False], [False, True, True, False, False]]
+
+
 def _mta_loss(batched: bool) -> tuple[torch.Tensor, int]:
     model = build(call_all=not batched, batched_caption=batched)
     model.llama_adapter.downsample.eval()  # BatchNorm's batch statistics differ between K rows and 2K rows
