@@ -74,6 +74,27 @@ class AlignmentOutput:
     dca_empty_rows: int = 0
     dca_skipped: bool = False
     excluded_captions: int = 0
+    weights: dict[str, float] = field(default_factory=dict)  # λ1, λ2 of the parts in `loss` ("bla", "dca")
+
+    def loss_dict(self, prefix: str = "loss_mta") -> dict[str, torch.Tensor]:
+        """The weighted loss terms by name, with gradient: their sum is :attr:`loss`.
+
+        ``{f"{prefix}_bla": λ1·L_BLA, f"{prefix}_dca": λ2·L_DCA}``, a key only for a part
+        that was computed. A step skipped as non-finite gives the connected zero under
+        ``prefix`` alone (every head parameter still takes part in the graph, as DDP needs).
+        Frameworks that sum every key containing ``loss`` (mmengine's ``parse_losses``) take
+        this dict as it is.
+
+        Example:
+            >>> out = AlignmentOutput(torch.tensor(2.5), torch.tensor(2.0), torch.tensor(50.0),
+            ...                       weights={"bla": 1.0, "dca": 0.01})
+            >>> {k: round(float(v), 4) for k, v in out.loss_dict().items()}
+            {'loss_mta_bla': 2.0, 'loss_mta_dca': 0.5}
+        """
+        if self.skipped:
+            return {prefix: self.loss}
+        parts = (("bla", self.bla), ("dca", self.dca))
+        return {f"{prefix}_{name}": self.weights.get(name, 1.0) * value for name, value in parts if value is not None}
 
 
 def _is_compiled(model: nn.Module) -> bool:
@@ -442,7 +463,7 @@ class MTA:
             self.stats["empty_steps"] += 1
         total = sum(getattr(cfg, k).weight * v for k, v in parts.items())
         result = AlignmentOutput(total, parts.get("bla"), parts.get("dca"), num, False, metrics, empty_rows,
-                                 dca_skipped, excluded)
+                                 dca_skipped, excluded, weights={k: getattr(cfg, k).weight for k in parts})
         self.last_output = self._check_finite(result)
         return self.last_output
 
@@ -599,6 +620,31 @@ class MTA:
         zero = sum(p.sum() for p in self.heads.parameters()) * 0.0
         excluded = result.excluded_captions
         return AlignmentOutput(zero, None, None, result.num_objects, True, {}, excluded_captions=excluded)
+
+    def diagnostics(self, out: AlignmentOutput) -> dict[str, torch.Tensor | float]:
+        """What to log beside the loss for one :meth:`compute` result: detached, no name contains ``loss``.
+
+        The unweighted parts (``bla``, ``dca``), the heads' metrics (``bla_cosine``,
+        ``dca_top1``), ``num_objects`` and the running counters (``skipped_nonfinite``;
+        ``excluded_captions`` when ``mta.exclude_captions`` is set; ``dca_empty_rows`` and
+        ``dca_skipped_steps`` with DCA on). Counts are floats. Every framework logs this
+        same dict: the Lightning mixin under ``mta.log_prefix``, the mmengine wrapper as
+        ``mta_<name>`` (names without ``loss``, so ``parse_losses`` logs them without summing).
+        """
+        values: dict[str, torch.Tensor | float] = {}
+        if out.bla is not None:
+            values["bla"] = out.bla.detach()
+        if out.dca is not None:
+            values["dca"] = out.dca.detach()
+        values.update({key: value.detach() for key, value in out.metrics.items()})
+        values["num_objects"] = float(out.num_objects)
+        values["skipped_nonfinite"] = float(self.stats["skipped_nonfinite"])
+        if self.config.exclude_captions:
+            values["excluded_captions"] = float(out.excluded_captions)
+        if self.config.dca.enabled:
+            values["dca_empty_rows"] = float(out.dca_empty_rows)
+            values["dca_skipped_steps"] = float(self.input_stats["dca_skipped_steps"])
+        return values
 
     def state_dict(self) -> dict[str, int]:
         """The controller's counters: ``stats`` (steps, empty, non-finite) and ``input_stats`` (empty caption rows)."""

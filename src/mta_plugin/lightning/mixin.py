@@ -56,20 +56,7 @@ class MTAMixin:
         out = mta.compute(captions, text_embeddings, query_index, caption_mask, valid)
         prefix = mta.config.log_prefix
         size = batch_size if batch_size is not None else max(out.num_objects, 1)
-        values: dict[str, Any] = {"loss": out.loss.detach()}
-        if out.bla is not None:
-            values["bla"] = out.bla.detach()
-        if out.dca is not None:
-            values["dca"] = out.dca.detach()
-        for key, value in out.metrics.items():
-            values[key] = value
-        values["num_objects"] = float(out.num_objects)
-        values["skipped_nonfinite"] = float(mta.stats["skipped_nonfinite"])
-        if mta.config.exclude_captions:
-            values["excluded_captions"] = float(out.excluded_captions)
-        if mta.config.dca.enabled:
-            values["dca_empty_rows"] = float(out.dca_empty_rows)
-            values["dca_skipped_steps"] = float(mta.input_stats["dca_skipped_steps"])
+        values: dict[str, Any] = {"loss": out.loss.detach(), **mta.diagnostics(out)}
         self.log_dict(  # type: ignore[attr-defined]
             {f"{prefix}/{k}": v for k, v in values.items()}, batch_size=size, on_step=True, on_epoch=True
         )
