@@ -1,0 +1,186 @@
+"""MTAModel and MTACheckpointHook with mmengine's real Runner, OptimWrapper and DDP wrapper (issue 16)."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("mmengine", reason="mmengine is not installed (pip install 'mta-plugin[mmengine]')")
+
+import _mmengine_stack as S  # noqa: E402
+from mmengine.optim import build_optim_wrapper  # noqa: E402
+from mmengine.registry import MODELS  # noqa: E402
+from mmengine.runner import Runner, load_checkpoint  # noqa: E402
+
+from mta_plugin.errors import MTAConfigError, MTAError  # noqa: E402
+from mta_plugin.integrations.mmengine import MTAModel  # noqa: E402
+
+LOSS_KEYS = ("loss_det", "loss_lm", "loss_mta_bla", "loss_mta_dca")
+
+
+def _train(work_dir: Path, name: str, model: dict, max_iters: int = 4, **extra) -> Runner:
+    runner = Runner(**S.runner_config(work_dir / name, model, max_iters=max_iters, name=name, **extra))
+    runner.train()
+    return runner
+
+
+def _state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model.state_dict().items() if isinstance(v, torch.Tensor)}
+
+
+def _assert_bitwise(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, f"differ: {different}"
+
+
+@pytest.fixture(scope="module")
+def work_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("mmengine")
+
+
+@pytest.fixture(scope="module")
+def straight(work_dir) -> Runner:
+    """Four iterations with MTA on, checkpoints every 2 and bare checkpoints beside them."""
+    return _train(work_dir, "straight", S.wrapper_config(), custom_hooks=[{"type": "MTACheckpointHook"}])
+
+
+def test_training_logs_the_alignment_terms_and_sums_only_the_losses(straight, work_dir):
+    scalars = {k: float(v.current()) for k, v in straight.message_hub.log_scalars.items()}
+    for key in (*LOSS_KEYS, "mta_bla", "mta_dca", "mta_bla_cosine", "mta_dca_top1", "mta_num_objects",
+                "mta_skipped_nonfinite"):
+        assert f"train/{key}" in scalars, sorted(scalars)
+    # parse_losses summed the four loss terms and left the diagnostics out
+    assert scalars["train/loss"] == pytest.approx(sum(scalars[f"train/{k}"] for k in LOSS_KEYS), rel=1e-6)
+    assert scalars["train/loss_mta_dca"] == pytest.approx(0.01 * scalars["train/mta_dca"], rel=1e-5)
+    # and the runner's visualizer wrote them to its scalars file
+    rows = [json.loads(line) for line in next((work_dir / "straight").rglob("scalars.json")).read_text().splitlines()]
+    assert [r["step"] for r in rows if "loss_mta_bla" in r] == [1, 2, 3, 4]
+
+
+def test_heads_are_in_the_optimizer_and_trained(straight):
+    model = straight.model
+    heads = list(model.mta.parameters())
+    in_optimizer = {id(p) for g in straight.optim_wrapper.optimizer.param_groups for p in g["params"]}
+    assert heads and all(id(p) in in_optimizer for p in heads)
+    assert any(name.startswith("model.mta.") for name, _ in model.named_parameters())
+    fresh = MODELS.build(S.wrapper_config())  # the heads initialise from `mta.seed`: what training started from
+    before = dict(fresh.model.mta.named_parameters())
+    moved = [n for n, p in model.model.mta.named_parameters() if not torch.equal(p.detach(), before[n])]
+    assert len(moved) == len(before)
+
+
+def test_resume_is_bitwise_equal_to_training_straight(straight, work_dir, monkeypatch):
+    # mmengine 0.10.7 resumes with a plain torch.load, which torch >= 2.6 makes weights_only: its own message hub
+    # (HistoryBuffer) then fails to load, with or without MTA. The bare checkpoints load weights_only.
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    _train(work_dir, "first_half", S.wrapper_config(), max_iters=2)
+    resumed = _train(work_dir, "resumed", S.wrapper_config(), load_from=str(work_dir / "first_half" / "iter_2.pth"),
+                     resume=True)
+    assert resumed.iter == 4
+    _assert_bitwise(_state(resumed.model), _state(straight.model))
+    assert resumed.model.mta.stats == straight.model.mta.stats  # the counters came back through _extra_state
+
+
+def test_disabled_mta_trains_bitwise_as_the_bare_model(work_dir):
+    bare = _train(work_dir, "bare", {"type": "MTATinyStack"})
+    off = _train(work_dir, "off", S.wrapper_config(S.mta_config(enabled=False)))
+    assert off.model.mta is None and not hasattr(off.model.model, "mta")
+    _assert_bitwise(_state(off.model.model), _state(bare.model))
+    assert float(off.message_hub.get_scalar("train/loss").current()) == float(
+        bare.message_hub.get_scalar("train/loss").current()
+    )
+
+
+def test_bare_checkpoint_loads_strictly_into_the_users_model(straight, work_dir):
+    folder = work_dir / "straight"
+    assert {p.name for p in folder.glob("bare_*.pth")} == {"bare_iter_2.pth", "bare_iter_4.pth", "bare_final.pth"}
+    expected = {k: v for k, v in straight.model.model.state_dict().items() if not k.startswith("mta.")}
+    for name in ("bare_iter_4.pth", "bare_final.pth"):
+        user = MODELS.build({"type": "MTATinyStack"})
+        load_checkpoint(user, str(folder / name), strict=True)
+        _assert_bitwise(user.state_dict(), expected)
+    keys = torch.load(folder / "bare_final.pth", weights_only=False)["state_dict"].keys()
+    assert not any(k.startswith(("mta.", "model.")) for k in keys)
+    # guard: the runner's own checkpoint carries the wrapper prefix and the heads, and does not load strictly
+    runner_keys = torch.load(folder / "iter_4.pth", weights_only=False)["state_dict"]
+    assert any(k.startswith("model.mta.") for k in runner_keys)
+    with pytest.raises(RuntimeError, match="Unexpected key"):
+        MODELS.build({"type": "MTATinyStack"}).load_state_dict(runner_keys, strict=True)
+
+
+def test_paramwise_custom_keys_set_the_heads_lr():
+    model = MODELS.build(S.wrapper_config())
+    wrapper = build_optim_wrapper(model, {"optimizer": {"type": "AdamW", "lr": 1e-3},
+                                          "paramwise_cfg": {"custom_keys": {"mta": {"lr_mult": 10.0}}}})
+    lr = {id(p): g["lr"] for g in wrapper.optimizer.param_groups for p in g["params"]}
+    heads = {id(p) for p in model.mta.parameters()}
+    assert [lr[i] for i in heads] == pytest.approx([1e-2] * len(heads))
+    assert {v for k, v in lr.items() if k not in heads} == {1e-3}
+
+
+def test_predict_and_tensor_modes_are_the_bare_models_and_preprocessing_runs_once():
+    torch.manual_seed(0)
+    user = MODELS.build({"type": "MTATinyStack"})
+    torch.manual_seed(0)
+    model = MODELS.build(S.wrapper_config())
+    _assert_bitwise(_state(user), {k: v for k, v in _state(model.model).items() if not k.startswith("mta.")})
+    batch = model.data_preprocessor({"inputs": torch.randn(2, S.QUERIES, S.IN)}, False)
+    for mode in ("tensor", "predict"):
+        out, ref = model(batch["inputs"], None, mode=mode), user(batch["inputs"], None, mode=mode)
+        flat = torch.utils._pytree.tree_leaves(out), torch.utils._pytree.tree_leaves(ref)
+        assert all(torch.equal(a, b) for a, b in zip(*flat)) and len(flat[0]) == len(flat[1])
+    assert model.data_preprocessor is model.model.data_preprocessor
+    calls = []
+    model.data_preprocessor.register_forward_hook(lambda *args: calls.append(1))
+    data = torch.utils.data.default_collate([S.TinyDataset()[i] for i in range(2)])
+    log_vars = model.train_step(data, build_optim_wrapper(model, {"optimizer": {"type": "SGD", "lr": 0.1}}))
+    assert len(calls) == 1 and "loss_mta_bla" in log_vars
+
+
+def test_bare_context_is_the_users_model_without_mta():
+    model = MODELS.build(S.wrapper_config())
+    with model.bare() as bare:
+        assert bare is model.model and not hasattr(bare, "mta")
+    assert model.model.mta is model.mta.heads
+
+
+def test_missing_dimensions_and_bad_targets_are_config_errors():
+    cfg = S.wrapper_config(S.mta_config(bla={"tap": {"module": "qformer.{layer_index}", "select": "[:, 0]"}}))
+    with pytest.raises(MTAConfigError, match=r"`mta.bla.in_dim`.*probe"):
+        MODELS.build(cfg)
+    with pytest.raises(MTAConfigError, match="package.module:function"):
+        MODELS.build({**S.wrapper_config(), "targets": "no_colon_here"})
+    with pytest.raises(MTAConfigError, match="importable"):
+        MODELS.build({**S.wrapper_config(), "targets": "_mmengine_stack:missing"})
+    bad = MTAModel(model={"type": "MTATinyStack"}, mta=S.mta_config(), targets=lambda *a: {"labels": 1},
+                   text_encoder={"kind": "hashing", "dim": 12})
+    data = bad.data_preprocessor(torch.utils.data.default_collate([S.TinyDataset()[0]]), True)
+    with pytest.raises(MTAError, match="keys among"):
+        bad(**data, mode="loss")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_ddp_on_gloo_keeps_every_rank_equal_and_trains_the_heads(work_dir):
+    """mmengine's Runner with launcher='pytorch', two CPU processes on gloo, different data per rank."""
+    folder = work_dir / "ddp"
+    folder.mkdir()
+    torch.multiprocessing.spawn(S.ddp_worker, args=(2, _free_port(), str(folder)), nprocs=2, join=True)
+    ranks = [torch.load(folder / f"rank{r}.pt", weights_only=False) for r in range(2)]
+    assert ranks[0]["wrapper"] == "MMDistributedDataParallel"
+    _assert_bitwise(ranks[0]["state"], ranks[1]["state"])  # gradients were all-reduced, heads included
+    assert "train/loss_mta_bla" in ranks[0]["scalars"] and "train/loss_mta_dca" in ranks[0]["scalars"]
+    # each rank saw other data: the local losses differ although the parameters agree
+    assert ranks[0]["scalars"]["train/loss"] != ranks[1]["scalars"]["train/loss"]
+    fresh = MODELS.build(S.wrapper_config())  # the heads' initial values (seeded by `mta.seed`)
+    heads = {n: p for n, p in fresh.named_parameters() if n.startswith("model.mta.")}
+    assert heads and all(not torch.equal(p.detach(), ranks[0]["state"][n]) for n, p in heads.items())
