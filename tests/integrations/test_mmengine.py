@@ -174,7 +174,9 @@ def test_ddp_on_gloo_keeps_every_rank_equal_and_trains_the_heads(work_dir):
     """mmengine's Runner with launcher='pytorch', two CPU processes on gloo, different data per rank."""
     folder = work_dir / "ddp"
     folder.mkdir()
-    torch.multiprocessing.spawn(S.ddp_worker, args=(2, _free_port(), str(folder)), nprocs=2, join=True)
+    # fork: the ranks inherit the imported torch + mmengine (spawn re-imports them: ~30 s more on 2 cores)
+    torch.multiprocessing.start_processes(S.ddp_worker, args=(2, _free_port(), str(folder)), nprocs=2, join=True,
+                                          start_method="fork")
     ranks = [torch.load(folder / f"rank{r}.pt", weights_only=False) for r in range(2)]
     assert ranks[0]["wrapper"] == "MMDistributedDataParallel"
     _assert_bitwise(ranks[0]["state"], ranks[1]["state"])  # gradients were all-reduced, heads included
