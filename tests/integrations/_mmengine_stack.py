@@ -47,8 +47,8 @@ class TinyLM(nn.Module):
 class TinyStack(BaseModel):
     """Detector (queries → class scores, boxes) + captioner (box token → Q-Former blocks → LM) of matched queries."""
 
-    def __init__(self, data_preprocessor: Any = None) -> None:
-        super().__init__(data_preprocessor=data_preprocessor)
+    def __init__(self, data_preprocessor: Any = None, init_cfg: Any = None) -> None:
+        super().__init__(data_preprocessor=data_preprocessor, init_cfg=init_cfg)
         self.encoder = nn.Linear(IN, DIM)
         self.cls_head = nn.Linear(DIM, CLASSES)
         self.box_head = nn.Linear(DIM, BOX)
@@ -133,9 +133,14 @@ def mta_config(**overrides: Any) -> dict:
     return cfg
 
 
-def wrapper_config(mta: dict | None = None) -> dict:
-    return {"type": "MTAModel", "model": {"type": "MTATinyStack"}, "mta": mta if mta is not None else mta_config(),
-            "targets": "_mmengine_stack:tiny_targets", "text_encoder": {"kind": "hashing", "dim": 12}}
+def wrapper_config(mta: dict | None = None, model: dict | None = None) -> dict:
+    return {
+        "type": "MTAModel",
+        "model": model if model is not None else {"type": "MTATinyStack"},
+        "mta": mta if mta is not None else mta_config(),
+        "targets": "_mmengine_stack:tiny_targets",
+        "text_encoder": {"kind": "hashing", "dim": 12},
+    }
 
 
 def runner_config(work_dir: Path, model: dict, max_iters: int = 4, name: str = "run", **extra: Any) -> dict:

@@ -113,10 +113,11 @@ def test_bare_checkpoint_loads_strictly_into_the_users_model(straight, work_dir)
         MODELS.build({"type": "MTATinyStack"}).load_state_dict(runner_keys, strict=True)
 
 
-def test_paramwise_custom_keys_set_the_heads_lr():
+@pytest.mark.parametrize("key", ["mta", "model.mta."])
+def test_paramwise_custom_keys_set_the_heads_lr(key):
     model = MODELS.build(S.wrapper_config())
     wrapper = build_optim_wrapper(model, {"optimizer": {"type": "AdamW", "lr": 1e-3},
-                                          "paramwise_cfg": {"custom_keys": {"mta": {"lr_mult": 10.0}}}})
+                                          "paramwise_cfg": {"custom_keys": {key: {"lr_mult": 10.0}}}})
     lr = {id(p): g["lr"] for g in wrapper.optimizer.param_groups for p in g["params"]}
     heads = {id(p) for p in model.mta.parameters()}
     assert [lr[i] for i in heads] == pytest.approx([1e-2] * len(heads))
@@ -142,8 +143,24 @@ def test_predict_and_tensor_modes_are_the_bare_models_and_preprocessing_runs_onc
     assert len(calls) == 1 and "loss_mta_bla" in log_vars
 
 
+def test_the_users_init_cfg_initialises_the_users_model_alone():
+    """An init_cfg such as Xavier on every Linear would otherwise reach the heads (the user's model holds them)."""
+    user_cfg = {"type": "MTATinyStack", "init_cfg": {"type": "Xavier", "layer": "Linear"}}
+    torch.manual_seed(0)
+    user = MODELS.build(user_cfg)
+    user.init_weights()
+    torch.manual_seed(0)
+    model = MODELS.build(S.wrapper_config(model=user_cfg))
+    heads = {k: v.clone() for k, v in model.model.mta.state_dict().items()}
+    model.init_weights()
+    _assert_bitwise(model.model.mta.state_dict(), heads)  # their own init (BLA's zero last layer) is kept
+    _assert_bitwise({k: v for k, v in model.model.state_dict().items() if not k.startswith("mta.")}, user.state_dict())
+    assert model.model.mta is model.mta.heads and model.mta.attached
+
+
 def test_bare_context_is_the_users_model_without_mta():
-    model = MODELS.build(S.wrapper_config())
+    model = MTAModel(model=S.TinyStack(), mta=S.mta_config(), targets=S.tiny_targets,
+                     text_encoder={"kind": "hashing", "dim": 12})
     with model.bare() as bare:
         assert bare is model.model and not hasattr(bare, "mta")
     assert model.model.mta is model.mta.heads

@@ -127,6 +127,18 @@ class MTAModel(BaseModel):
         with self._mta.detached() if self._mta is not None else nullcontext(self.model) as bare:
             yield bare
 
+    def init_weights(self) -> None:
+        """mmengine's weight initialisation of the user's model, with the heads out of its reach.
+
+        The heads sit inside the user's model, so an ``init_cfg`` such as ``dict(type="Xavier",
+        layer="Linear")`` (applied with ``module.apply``) would re-initialise them from the global
+        RNG: their own initialisation (``mta.seed``, BLA's zero last layer) would be lost and the
+        user's later random draws shifted. Detached for the call, the user's model initialises
+        exactly as it does without MTA.
+        """
+        with self.bare():
+            super().init_weights()
+
     def bare_state_dict(self) -> dict[str, torch.Tensor]:
         """The user's model's state_dict without MTA keys nor the wrapper's ``model.`` prefix, on the CPU.
 
