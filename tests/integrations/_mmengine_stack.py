@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 from mmengine.model import BaseModel
-from mmengine.registry import DATASETS, MODELS
+from mmengine.registry import DATASETS, MODELS, Registry
 from torch import nn
 from torch.nn import functional as F
 
@@ -76,6 +76,11 @@ class TinyStack(BaseModel):
         logits = self.lm(x[:, :1], tokens)
         loss_lm = F.cross_entropy(logits[:, :-1].reshape(-1, VOCAB), tokens.reshape(-1))
         return {"loss_det": loss_det, "loss_lm": loss_lm}
+
+
+# a downstream project's registry, as mmdet3d's: a child of mmengine's MODELS with its own scope
+SCOPED_MODELS = Registry("model", parent=MODELS, scope="mta_test_scope")
+SCOPED_MODELS.register_module(name="ScopedTinyStack", module=TinyStack, force=True)
 
 
 def query_index(data_samples: dict) -> torch.Tensor:

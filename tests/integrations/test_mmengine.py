@@ -13,7 +13,7 @@ pytest.importorskip("mmengine", reason="mmengine is not installed (pip install '
 
 import _mmengine_stack as S  # noqa: E402
 from mmengine.optim import build_optim_wrapper  # noqa: E402
-from mmengine.registry import MODELS  # noqa: E402
+from mmengine.registry import MODELS, DefaultScope  # noqa: E402
 from mmengine.runner import Runner, load_checkpoint  # noqa: E402
 
 from mta_plugin.errors import MTAConfigError, MTAError  # noqa: E402
@@ -156,6 +156,17 @@ def test_the_users_init_cfg_initialises_the_users_model_alone():
     _assert_bitwise(model.model.mta.state_dict(), heads)  # their own init (BLA's zero last layer) is kept
     _assert_bitwise({k: v for k, v in model.model.state_dict().items() if not k.startswith("mta.")}, user.state_dict())
     assert model.model.mta is model.mta.heads and model.mta.attached
+
+
+def test_a_downstream_scope_finds_the_wrapper_and_builds_its_own_model():
+    """As under mmdet3d (`default_scope='mmdet3d'`): MTAModel from the root registry, the user's model in scope."""
+    cfg = S.wrapper_config(model={"type": "ScopedTinyStack"})
+    with pytest.raises(KeyError, match="ScopedTinyStack"):
+        MODELS.build(cfg)  # no scope: the root registry alone does not know the downstream model
+    with DefaultScope.overwrite_default_scope("mta_test_scope"):
+        for registry in (MODELS, S.SCOPED_MODELS):
+            model = registry.build(cfg)
+            assert type(model) is MTAModel and type(model.model) is S.TinyStack and model.mta.attached
 
 
 def test_bare_context_is_the_users_model_without_mta():
