@@ -104,8 +104,10 @@ def test_bare_checkpoint_loads_strictly_into_the_users_model(straight, work_dir)
         user = MODELS.build({"type": "MTATinyStack"})
         load_checkpoint(user, str(folder / name), strict=True)
         _assert_bitwise(user.state_dict(), expected)
-    keys = torch.load(folder / "bare_final.pth", weights_only=False)["state_dict"].keys()
-    assert not any(k.startswith(("mta.", "model.")) for k in keys)
+    for name in ("bare_iter_2.pth", "bare_final.pth"):
+        payload = torch.load(folder / name, weights_only=True)  # plain tensors and numbers only
+        assert not any(k.startswith(("mta.", "model.")) for k in payload["state_dict"])
+        assert payload["meta"]["iter"] == (2 if name == "bare_iter_2.pth" else 4)
     # guard: the runner's own checkpoint carries the wrapper prefix and the heads, and does not load strictly
     runner_keys = torch.load(folder / "iter_4.pth", weights_only=False)["state_dict"]
     assert any(k.startswith("model.mta.") for k in runner_keys)

@@ -252,20 +252,21 @@ class MTACheckpointHook(Hook):
     def before_save_checkpoint(self, runner: Any, checkpoint: dict) -> None:
         """Write the bare checkpoint matching the one the runner is saving (the runner calls it on rank 0)."""
         meta = checkpoint.get("meta", {})
-        self._write(runner, self.filename_tmpl.format(meta.get("iter", runner.iter)))
+        epoch, iteration = meta.get("epoch", runner.epoch), meta.get("iter", runner.iter)
+        self._write(runner, self.filename_tmpl.format(iteration), epoch, iteration)
 
     def after_train(self, runner: Any) -> None:
         """Write the final bare checkpoint (rank 0 only)."""
         if self.final_filename is not None and is_main_process():
-            self._write(runner, self.final_filename)
+            self._write(runner, self.final_filename, runner.epoch, runner.iter)
 
-    def _write(self, runner: Any, filename: str) -> Path:
+    def _write(self, runner: Any, filename: str, epoch: int, iteration: int) -> Path:
         from mta_plugin._fileio import atomic_open, make_dirs
 
         model = _mta_model(runner)
         folder = make_dirs(self.out_dir if self.out_dir is not None else runner.work_dir)
         payload = {
-            "meta": {"epoch": runner.epoch, "iter": runner.iter, "model": type(model.model).__name__, "bare": True},
+            "meta": {"epoch": epoch, "iter": iteration, "model": type(model.model).__name__, "bare": True},
             "state_dict": model.bare_state_dict(),
         }
         path = folder / filename
