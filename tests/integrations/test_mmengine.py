@@ -49,6 +49,12 @@ def straight(work_dir) -> Runner:
     return _train(work_dir, "straight", S.wrapper_config(), custom_hooks=[{"type": "MTACheckpointHook"}])
 
 
+@pytest.fixture(scope="module")
+def bare_run(work_dir) -> Runner:
+    """The user's model alone, same Runner config: the baseline."""
+    return _train(work_dir, "bare", {"type": "MTATinyStack"})
+
+
 def test_training_logs_the_alignment_terms_and_sums_only_the_losses(straight, work_dir):
     scalars = {k: float(v.current()) for k, v in straight.message_hub.log_scalars.items()}
     for key in (*LOSS_KEYS, "mta_bla", "mta_dca", "mta_bla_cosine", "mta_dca_top1", "mta_num_objects",
@@ -86,14 +92,24 @@ def test_resume_is_bitwise_equal_to_training_straight(straight, work_dir, monkey
     assert resumed.model.mta.stats == straight.model.mta.stats  # the counters came back through _extra_state
 
 
-def test_disabled_mta_trains_bitwise_as_the_bare_model(work_dir):
-    bare = _train(work_dir, "bare", {"type": "MTATinyStack"})
+def test_disabled_mta_trains_bitwise_as_the_bare_model(work_dir, bare_run):
+    bare = bare_run
     off = _train(work_dir, "off", S.wrapper_config(S.mta_config(enabled=False)))
     assert off.model.mta is None and not hasattr(off.model.model, "mta")
     _assert_bitwise(_state(off.model.model), _state(bare.model))
     assert float(off.message_hub.get_scalar("train/loss").current()) == float(
         bare.message_hub.get_scalar("train/loss").current()
     )
+
+
+def test_zero_weights_train_the_users_model_bitwise_as_the_bare_model(work_dir, bare_run):
+    """λ1 = λ2 = 0 with the heads attached and optimised: the user's parameters follow the bare run exactly."""
+    bare = bare_run
+    zero = _train(work_dir, "zero", S.wrapper_config(S.mta_config(bla={**S.mta_config()["bla"], "weight": 0.0},
+                                                                  dca={**S.mta_config()["dca"], "weight": 0.0})))
+    assert float(zero.message_hub.get_scalar("train/loss_mta_bla").current()) == 0.0
+    user = {k: v for k, v in _state(zero.model.model).items() if not k.startswith("mta.")}
+    _assert_bitwise(user, _state(bare.model))
 
 
 def test_bare_checkpoint_loads_strictly_into_the_users_model(straight, work_dir):
