@@ -142,6 +142,38 @@ def test_paramwise_custom_keys_set_the_heads_lr(key):
     assert {v for k, v in lr.items() if k not in heads} == {1e-3}
 
 
+def test_clip_grad_clips_the_heads_apart_from_the_users_model():
+    model = MODELS.build(S.wrapper_config())
+    wrapper = build_optim_wrapper(model, {"constructor": "MTAOptimWrapperConstructor", "clip_grad": {"max_norm": 0.05},
+                                          "optimizer": {"type": "SGD", "lr": 0.1}})
+    data = model.data_preprocessor(torch.utils.data.default_collate([S.TinyDataset()[i] for i in range(2)]), True)
+    sum(v for k, v in model(**data, mode="loss").items() if "loss" in k).backward()
+    heads = [p for p in model.mta.parameters() if p.grad is not None]
+    stack = [p for p in model.parameters() if p.grad is not None and all(p is not h for h in heads)]
+    before = [torch.nn.utils.get_total_norm([p.grad for p in ps]) for ps in (stack, heads)]
+    assert min(before) > 0.05  # both get clipped
+    wrapper._clip_grad()
+    hub = wrapper.message_hub
+    assert float(hub.get_scalar("train/grad_norm").current()) == pytest.approx(float(before[0]), rel=1e-6)
+    assert float(hub.get_scalar("train/mta_grad_norm").current()) == pytest.approx(float(before[1]), rel=1e-6)
+    for params in (stack, heads):
+        assert float(torch.nn.utils.get_total_norm([p.grad for p in params])) == pytest.approx(0.05, rel=1e-4)
+
+
+def test_zero_weights_with_clip_grad_train_bitwise_as_the_bare_model_with_it(work_dir):
+    """With mmengine's default constructor this run is not bitwise the bare one (checked by hand on this stack):
+    its one norm over a longer parameter list rounds differently, even with the heads' gradients all zero."""
+    clip = {"optim_wrapper": {"optimizer": {"type": "AdamW", "lr": 1e-2}, "clip_grad": {"max_norm": 0.1}}}
+    bare = _train(work_dir, "bare_clipped", {"type": "MTATinyStack"}, **clip)
+    clip["optim_wrapper"]["constructor"] = "MTAOptimWrapperConstructor"
+    mta = S.mta_config(bla={**S.mta_config()["bla"], "weight": 0.0}, dca={**S.mta_config()["dca"], "weight": 0.0})
+    zero = _train(work_dir, "zero_clipped", S.wrapper_config(mta), **clip)
+    user = {k: v for k, v in _state(zero.model.model).items() if not k.startswith("mta.")}
+    _assert_bitwise(user, _state(bare.model))
+    assert zero.message_hub.get_scalar("train/grad_norm").current() == bare.message_hub.get_scalar(
+        "train/grad_norm").current()
+
+
 def test_predict_and_tensor_modes_are_the_bare_models_and_preprocessing_runs_once():
     torch.manual_seed(0)
     user = MODELS.build({"type": "MTATinyStack"})

@@ -20,6 +20,8 @@ Importing this module registers ``MTAModel`` in ``mmengine.registry.MODELS`` and
         text_encoder=dict(kind="minilm"),          # optional: default `mta.text_encoder`
     )
     custom_hooks = [dict(type="MTACheckpointHook")]  # bare checkpoints beside the runner's
+    # with clip_grad: clip the heads apart from the model (one norm over both would let the heads set it)
+    optim_wrapper = dict(constructor="MTAOptimWrapperConstructor", clip_grad=dict(max_norm=35), optimizer=...)
 
 The ``targets`` function is called after the user's model ran in loss mode, with the taps
 armed: ``targets(model, inputs, data_samples, losses)`` (``model`` is the user's model,
@@ -43,7 +45,8 @@ try:
     from mmengine.dist import is_main_process
     from mmengine.hooks import Hook
     from mmengine.model import BaseModel, is_model_wrapper
-    from mmengine.registry import HOOKS, MODELS
+    from mmengine.optim import DefaultOptimWrapperConstructor, OptimWrapper
+    from mmengine.registry import HOOKS, MODELS, OPTIM_WRAPPER_CONSTRUCTORS
 except ImportError as err:  # pragma: no cover - exercised only without mmengine
     raise ModuleNotFoundError(
         "`mta_plugin.integrations.mmengine` requires mmengine. HINT: pip install \"mta-plugin[mmengine]\""
@@ -273,6 +276,45 @@ class MTACheckpointHook(Hook):
         with atomic_open(path, "wb") as handle:
             torch.save(payload, handle)
         return path
+
+
+@OPTIM_WRAPPER_CONSTRUCTORS.register_module()
+class MTAOptimWrapperConstructor(DefaultOptimWrapperConstructor):
+    """mmengine's default optimizer-wrapper constructor, whose ``clip_grad`` clips the heads apart from the model.
+
+    ``optim_wrapper=dict(clip_grad=dict(max_norm=35))`` takes one norm over every parameter of
+    the optimizer, the heads' included: their gradient would change how hard the user's model
+    is clipped (the heads' gradients can be large, see DESIGN §7). Built by this constructor
+    (``optim_wrapper=dict(constructor="MTAOptimWrapperConstructor", clip_grad=..., ...)``), the
+    wrapper clips the user's parameters first, the very list in the very order that the run
+    without MTA clips (logged as ``train/grad_norm``), then the heads alone with the same
+    settings (``train/mta_grad_norm``). Everything else is the default constructor's.
+    """
+
+    def __call__(self, model: nn.Module) -> OptimWrapper:
+        """Build the optimizer wrapper; with an :class:`MTAModel` and ``clip_grad``, clip the heads apart."""
+        wrapper = super().__call__(model)
+        inner = model.module if is_model_wrapper(model) else model
+        if isinstance(inner, MTAModel) and inner.mta is not None and wrapper.clip_grad_kwargs:
+            head_ids = frozenset(id(p) for p in inner.mta.parameters())
+            # an instance attribute shadowing OptimWrapper._clip_grad, so AmpOptimWrapper & co. keep the rest
+            wrapper._clip_grad = lambda: _clip_grad_apart(wrapper, head_ids)  # type: ignore[method-assign]
+        return wrapper
+
+
+def _clip_grad_apart(wrapper: OptimWrapper, head_ids: frozenset[int]) -> None:
+    """``OptimWrapper._clip_grad`` run on the model's parameters, then on the heads' (``head_ids``) alone."""
+    stack: list[torch.Tensor] = []
+    heads: list[torch.Tensor] = []
+    for group in wrapper.optimizer.param_groups:
+        for param in group["params"]:
+            if param.requires_grad and param.grad is not None:
+                (heads if id(param) in head_ids else stack).append(param)
+    for params, name in ((stack, wrapper.grad_name), (heads, f"{LOG_PREFIX}{wrapper.grad_name}")):
+        if params:
+            norm = wrapper.clip_func(params, **wrapper.clip_grad_kwargs)
+            if norm is not None:  # clip_grad_value_ returns None
+                wrapper.message_hub.update_scalar(f"train/{name}", float(norm))
 
 
 def _mta_model(runner: Any) -> MTAModel:
