@@ -1,4 +1,4 @@
-"""MTA for mmengine stacks: the model wrapper ``MTAModel`` and the bare-checkpoint hook ``MTACheckpointHook``.
+"""MTA for mmengine stacks: the model wrapper ``MTAModel``, ``MTACheckpointHook`` and ``MTAOptimWrapperConstructor``.
 
 mmengine's ``BaseModel.train_step`` runs the forward, ``parse_losses`` (the sum of every
 returned key containing ``loss``) and the optimizer update in one call, and the runner
@@ -7,8 +7,9 @@ So MTA cannot be added by a hook: the wrapper attaches it when it is constructed
 heads then exist when the optimizer and DDP see the model) and adds the alignment terms
 to the loss dict that its own ``forward(mode="loss")`` returns.
 
-Importing this module registers ``MTAModel`` in ``mmengine.registry.MODELS`` and
-``MTACheckpointHook`` in ``HOOKS``; in a config file::
+Importing this module registers ``MTAModel`` in ``mmengine.registry.MODELS``,
+``MTACheckpointHook`` in ``HOOKS`` and ``MTAOptimWrapperConstructor`` in
+``OPTIM_WRAPPER_CONSTRUCTORS``; in a config file::
 
     custom_imports = dict(imports=["mta_plugin.integrations.mmengine"], allow_failed_imports=False)
     model = dict(
