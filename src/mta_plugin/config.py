@@ -17,6 +17,7 @@ from mta_plugin.taps import TapSpec
 
 # TOD3Cap's caption for an object without one (its loader's fallback; the released JSON has such records)
 TOD3CAP_FALLBACK_CAPTIONS = ("The object is ignored",)
+CAPTION_PROJECTION_CHOICES = ("auto", "output_embedding", "low_rank")
 
 
 @dataclass
@@ -72,10 +73,33 @@ class DCAConfig:
     num_classes: int | None = None
     box_dim: int | None = None
     caption_dim: int | None = None
-    # Φ^cap sees the LM vocabulary (V = 32,000 .. 128,256): a factorised first layer V → r, hidden width D
+    # Φ^cap sees the LM vocabulary (V = 32,000 .. 128,256). auto: through the LM's frozen output embedding
+    # W_out [V, H] (found from the caption tap's module, or `output_embedding`), else low_rank with a warning
+    caption_projection: str = "auto"
+    output_embedding: str | None = None  # dotted parameter path relative to the model, e.g. `llm.lm_head.weight`
+    # low_rank only: a factorised first layer V → r, hidden width D
     caption_rank: int | None = 64
     caption_hidden_dim: int | None = None
     caption_norm: str = "layernorm"
+
+    def check_caption_projection(self) -> None:
+        """Raise :class:`MTAConfigError` for a bad ``caption_projection`` / ``output_embedding`` pair."""
+        if self.caption_projection not in CAPTION_PROJECTION_CHOICES:
+            raise MTAConfigError(
+                f"Expected `mta.dca.caption_projection` to be one of {CAPTION_PROJECTION_CHOICES}, got "
+                f"{self.caption_projection!r}"
+            )
+        if self.output_embedding is not None:
+            if not isinstance(self.output_embedding, str) or not self.output_embedding.strip("."):
+                raise MTAConfigError(
+                    "Expected `mta.dca.output_embedding` to be null or a dotted parameter path relative to the "
+                    f"model (e.g. 'caption_head.llm.lm_head.weight'), got {self.output_embedding!r}"
+                )
+            if self.caption_projection == "low_rank":
+                raise MTAConfigError(
+                    f"Expected `mta.dca.output_embedding` to be null with `mta.dca.caption_projection: low_rank` "
+                    f"(it would be unused), got {self.output_embedding!r}"
+                )
 
     def tap_specs(self) -> dict[str, TapSpec]:
         specs = {}
@@ -144,6 +168,7 @@ class MTAConfig:
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         check_objective(self.bla.objective, "mta.bla.objective")
         check_objective(self.dca.objective, "mta.dca.objective")
+        self.dca.check_caption_projection()
         for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):
             if not isinstance(value, int | float) or value < 0:
                 raise MTAConfigError(f"Expected `{name}` to be a number >= 0, got {value!r}")

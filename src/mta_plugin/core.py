@@ -41,9 +41,9 @@ import torch
 from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from mta_plugin.config import MTAConfig
+from mta_plugin.config import DCAConfig, MTAConfig
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError, ShapeError, TapError
-from mta_plugin.heads import BLAHead, DCAHead, masked_mean_over_tokens
+from mta_plugin.heads import BLAHead, DCAHead, WeightRef, masked_mean_over_tokens
 from mta_plugin.heads._precision import no_autocast
 from mta_plugin.taps import TapSet, TapSpec
 from mta_plugin.text_targets import TextTargets, build_text_encoder
@@ -247,6 +247,7 @@ class MTA:
             bla = BLAHead(dims["bla_in"], self.text.dim, b.hidden_dim, b.num_layers, b.objective, b.temperature_init)
         if cfg.dca.enabled:
             d = cfg.dca
+            w_out = _resolve_output_embedding(self.model, d, dims["caption_dim"])
             dca = DCAHead(
                 num_classes=dims["num_classes"],
                 box_dim=dims["box_dim"],
@@ -263,6 +264,8 @@ class MTA:
                 caption_hidden_dim=d.caption_hidden_dim,
                 caption_rank=d.caption_rank,
                 caption_norm=d.caption_norm,
+                caption_projection="low_rank" if w_out is None else "output_embedding",
+                output_embedding=w_out,
             )
         heads = MTAHeads(bla, dca)
         param = next((p for p in self.model.parameters()), None)
@@ -405,6 +408,7 @@ class MTA:
                 features = masked_mean_over_tokens(logits, mask)
             out = self.heads.dca(cls_rows[dca_keep], box_rows[dca_keep], features[dca_keep])
             parts["dca"], metrics["dca_top1"] = out.loss, out.top1
+            metrics["dca_attention_entropy"] = out.attention_entropy  # caption side; 0 = collapsed (DESIGN §7)
         num = int(keep.sum()) if keep.dtype == torch.bool else rows
         if num == 0:
             self.stats["empty_steps"] += 1
@@ -654,6 +658,84 @@ def get_mta(model: nn.Module) -> MTA | None:
     """The controller attached to ``model`` (also after :meth:`MTA.detach`), or None."""
     found = getattr(model, _CONTROLLER_ATTR, None)
     return found if isinstance(found, MTA) else None
+
+
+def _resolve_output_embedding(model: nn.Module, dca: DCAConfig, caption_dim: int) -> WeightRef | None:
+    """The LM output embedding ``W_out [V, H]`` that DCA's Φ^cap projects through, or None for ``low_rank``.
+
+    ``mta.dca.output_embedding`` (a dotted parameter path relative to ``model``) wins; else, for ``auto`` and
+    ``output_embedding``, the caption tap's module, then its ancestors (nearest first), then its descendants are
+    asked for ``get_output_embeddings()`` (Hugging Face LMs; PEFT wrappers forward it) returning a module of
+    ``model`` whose ``.weight`` is ``[caption_dim, H]``. Nothing is changed on the model. ``auto`` without a
+    match falls back to ``low_rank`` with one :class:`MTAWarning`; ``output_embedding`` raises.
+
+    Raises:
+        MTAConfigError: a configured path that names no ``[caption_dim, H]`` tensor of ``model``, or
+            ``caption_projection: output_embedding`` with nothing found.
+    """
+    mode = dca.caption_projection
+    if mode == "low_rank":
+        return None
+    key = "mta.dca.output_embedding"
+    if dca.output_embedding is not None:
+        path = dca.output_embedding.strip(".")
+        owner_path, _, name = path.rpartition(".")
+        try:
+            owner = model.get_submodule(owner_path)
+        except AttributeError as err:
+            raise MTAConfigError(
+                f"Expected `{key}` to be a parameter path of `{type(model).__name__}`, but `{path}` does not "
+                f"resolve ({err}). HINT: run `mta-inspect` or list `model.named_parameters()`."
+            ) from None
+        value = getattr(owner, name, None)
+        if not isinstance(value, torch.Tensor) or value.dim() != 2 or value.shape[0] != caption_dim:
+            got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise MTAConfigError(
+                f"Expected `{key}` = `{path}` to be the LM's output embedding [V, H] with V = {caption_dim} "
+                f"(the caption logits' width), got {got}"
+            )
+        return WeightRef(owner, name, path)
+    names = {id(m): n for n, m in model.named_modules()}
+    tap = dca.tap_specs()["dca_caption"].module
+    parts = tap.split(".") if tap else []
+    start = model.get_submodule(tap)
+    ancestors = [model.get_submodule(".".join(parts[:i])) for i in range(len(parts) - 1, -1, -1)]
+    seen, mismatched = set(), []
+    for candidate in [start, *ancestors, *(m for _, m in start.named_modules() if m is not start)]:
+        get = getattr(candidate, "get_output_embeddings", None)
+        if id(candidate) in seen or not callable(get):
+            continue
+        seen.add(id(candidate))
+        try:
+            emb = get()
+        except (NotImplementedError, AttributeError):
+            continue
+        weight = getattr(emb, "weight", None) if isinstance(emb, nn.Module) else None
+        if not isinstance(weight, torch.Tensor) or weight.dim() != 2 or id(emb) not in names:
+            continue
+        path = f"{names[id(emb)]}.weight"
+        if weight.shape[0] != caption_dim:
+            mismatched.append(f"`{path}` {tuple(weight.shape)}")
+            continue
+        return WeightRef(emb, "weight", path)
+    found = f"; found only {', '.join(mismatched)}, not V = {caption_dim}" if mismatched else ""
+    if mode == "output_embedding":
+        raise MTAConfigError(
+            f"Expected `{key}` (the LM's output embedding [V, H], V = {caption_dim}) for "
+            f"`mta.dca.caption_projection: output_embedding`, but none was set and `get_output_embeddings()` on "
+            f"`{tap or '<root>'}`, its ancestors and descendants gave none{found}. HINT: set `{key}` to its "
+            "parameter path, e.g. `caption_head.llm.lm_head.weight`."
+        )
+    warnings.warn(
+        f"DCA found no LM output embedding near the caption tap `{tap or '<root>'}`{found}: Φ^cap falls back to "
+        f"`low_rank` (a V-wide trainable layer, which stays at chance at V >= 32,000 on "
+        f"benchmarks/bench_dca_caption_projection.py). HINT: set `{key}` to the LM's output embedding "
+        "parameter path (e.g. `caption_head.llm.lm_head.weight`), or `mta.dca.caption_projection: low_rank` "
+        "to silence this.",
+        MTAWarning,
+        stacklevel=4,
+    )
+    return None
 
 
 def _same_encoder(a: Any, b: Any) -> bool:

@@ -91,7 +91,7 @@ def test_weights_and_total():
     model, _, mta = _attach(DictStack, bla__weight=0.5, dca__weight=0.25)
     out = _step(model, mta)
     torch.testing.assert_close(out.loss, 0.5 * out.bla + 0.25 * out.dca)
-    assert set(out.metrics) == {"bla_cosine", "dca_top1"}
+    assert set(out.metrics) == {"bla_cosine", "dca_top1", "dca_attention_entropy"}
 
 
 def test_valid_mask_drops_rows():

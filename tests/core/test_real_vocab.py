@@ -94,22 +94,29 @@ def step_inputs(vocab: int):
     return query_index, tokens, mask, captions
 
 
-def attach(stack: RealSizeStack, vocab: int) -> MTA:
+def attach(stack: RealSizeStack, vocab: int, **dca: object) -> MTA:
     query_index, tokens, _, _ = step_inputs(vocab)
+    cfg = packaged_default_config()
+    cfg["dca"].update(dca)
     return MTA.attach(
-        stack, packaged_default_config(), text_encoder=HashingTextEncoder(dim=384),
-        probe=lambda: stack(1, query_index, tokens),
+        stack, cfg, text_encoder=HashingTextEncoder(dim=384), probe=lambda: stack(1, query_index, tokens),
     )
 
 
-def expected_head_parameters(vocab: int, d: int = 256, rank: int = 64, bla_in: int = 48, text: int = 384) -> int:
-    """Hand count of the default heads: Φ^Q (hidden max(in, out)), Φ^cls/Φ^box (hidden D/2), Φ^cap, prompts, τ."""
+def expected_head_parameters(
+    vocab: int, d: int = 256, rank: int = 64, bla_in: int = 48, text: int = 384, projection: str = "output_embedding"
+) -> int:
+    """Hand count of the default heads: Φ^Q (hidden max(in, out)), Φ^cls/Φ^box (hidden D/2), Φ^cap, prompts, τ.
+
+    Φ^cap of ``output_embedding`` (the default since the LM exposes ``lm_head``) is an MLP over the LM width
+    (no V-wide weight); ``low_rank`` has a ``V × rank`` first layer.
+    """
     def mlp(i: int, h: int, o: int) -> int:
         return i * h + h + h * o + o
 
     bla = mlp(bla_in, max(bla_in, text), text)
     cls_box = 2 * mlp(10, max(10, d // 2), d // 2)
-    cap = vocab * rank + mlp(rank, d, d)
+    cap = mlp(D_LM, d, d) if projection == "output_embedding" else vocab * rank + mlp(rank, d, d)
     return bla + cls_box + cap + 16 * d + 1
 
 
@@ -119,7 +126,18 @@ def test_default_heads_stay_small_at_real_vocabularies(vocab: int) -> None:
     mta = attach(stack, vocab)
     head_params = sum(p.numel() for p in mta.heads.parameters())
     assert mta.heads.dca.caption_dim == vocab
+    assert mta.heads.dca.caption_projection == "output_embedding"
+    assert mta.heads.dca.output_embedding.path == "llm.lm_head.weight"
     assert head_params == expected_head_parameters(vocab)
+    assert max(p.numel() for p in mta.heads.dca.parameters()) < vocab  # no trainable weight is V wide
+
+
+@pytest.mark.parametrize("vocab", [32_000, 128_256])
+def test_low_rank_heads_stay_small_at_real_vocabularies(vocab: int) -> None:
+    stack = build(vocab)
+    mta = attach(stack, vocab, caption_projection="low_rank")
+    head_params = sum(p.numel() for p in mta.heads.parameters())
+    assert head_params == expected_head_parameters(vocab, projection="low_rank")
     assert head_params <= 40_000_000
     cap_first = mta.heads.dca.cap_proj[0]
     assert isinstance(cap_first, nn.Linear) and cap_first.weight.shape == (64, vocab) and cap_first.bias is None
@@ -129,6 +147,7 @@ def test_full_width_option_is_hidden_d_never_vocab_wide() -> None:
     vocab = 32_000
     cfg = packaged_default_config()
     cfg["dca"]["caption_rank"] = None
+    cfg["dca"]["caption_projection"] = "low_rank"
     stack = build(vocab)
     query_index, tokens, _, _ = step_inputs(vocab)
     mta = MTA.attach(stack, cfg, text_encoder=HashingTextEncoder(dim=384), probe=lambda: stack(1, query_index, tokens))

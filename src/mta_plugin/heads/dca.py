@@ -12,7 +12,9 @@ through ĉ, b̂ and ô.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Union
 
 import torch
 from torch import nn
@@ -73,13 +75,102 @@ class PromptPool(nn.Module):
         return self.attention(x) @ self.prompts
 
 
+CAPTION_PROJECTIONS = ("output_embedding", "low_rank")
+
+
+class WeightRef:
+    """A reference to another module's weight, read at every call and never owned.
+
+    DCA's ``output_embedding`` projection uses the LM's ``W_out`` without making it a parameter or buffer of
+    the head: no ``mta.*`` checkpoint key, no second entry in the optimizer, nothing left behind by
+    :meth:`mta_plugin.core.MTA.detach`. The owner module is held (not the tensor), so ``model.to(device)``,
+    dtype casts and a re-assigned ``weight`` are seen at the next forward; ``copy.deepcopy`` of the whole
+    model maps the reference to the copy's module.
+
+    Args:
+        owner: the module holding the weight (e.g. the LM's ``lm_head``).
+        name: the attribute of ``owner`` (``"weight"``).
+        path: the dotted parameter path relative to the model, for messages.
+
+    Example:
+        >>> lin = nn.Linear(3, 5, bias=False)
+        >>> ref = WeightRef(lin, "weight", "lm_head.weight")
+        >>> ref().shape, ref.path
+        (torch.Size([5, 3]), 'lm_head.weight')
+    """
+
+    def __init__(self, owner: nn.Module, name: str = "weight", path: str = "") -> None:
+        self.owner, self.name, self.path = owner, name, path or name
+
+    def __call__(self) -> torch.Tensor:
+        value = getattr(self.owner, self.name)
+        if not isinstance(value, torch.Tensor):
+            raise ShapeError(f"Expected `{self.path}` to be a tensor [V, H], got {type(value).__name__}")
+        return value
+
+    def __repr__(self) -> str:
+        return f"WeightRef({self.path!r})"
+
+
+class _FixedTensor:
+    """A tensor given directly as the output embedding (standalone use of the head; tests, benchmarks)."""
+
+    def __init__(self, tensor: torch.Tensor) -> None:
+        self.tensor, self.path = tensor, "output_embedding"
+
+    def __call__(self) -> torch.Tensor:
+        return self.tensor
+
+
+OutputEmbedding = Union[WeightRef, Callable[[], torch.Tensor], torch.Tensor]  # noqa: UP007
+
+
+def project_through_output_embedding(
+    features: torch.Tensor, w_out: torch.Tensor, normalize_vocab: bool = True
+) -> torch.Tensor:
+    """``LN_H(LN_V(features) @ w_out.detach())``: token-mean logits ``[M, V]`` → LM-width features ``[M, H]``.
+
+    The product runs in ``w_out``'s dtype (no fp32 copy of a bf16 ``[V, H]`` matrix per step) and the result
+    comes back in ``features``' dtype. ``w_out`` is detached: the gradient reaches ``features`` (the logits),
+    never ``w_out`` through this route. Both layer norms have no parameters (eps 1e-5).
+
+    Example:
+        >>> w = torch.eye(4)[:, :2]                      # V = 4, H = 2
+        >>> project_through_output_embedding(torch.tensor([[1.0, 3.0, 0.0, 0.0]]), w)
+        tensor([[-1.0000,  1.0000]])
+    """
+    if features.dim() != 2 or w_out.dim() != 2 or w_out.shape[0] != features.shape[1]:
+        raise ShapeError(
+            f"Expected token-mean logits [M, V] and an output embedding [V, H] with the same V, got "
+            f"{tuple(features.shape)} and {tuple(w_out.shape)}"
+        )
+    x = nn.functional.layer_norm(features, features.shape[-1:]) if normalize_vocab else features
+    w = w_out.detach()
+    h = (x.to(w.dtype) @ w).to(features.dtype) if w.dtype != x.dtype and w.is_floating_point() else x @ w
+    return nn.functional.layer_norm(h, h.shape[-1:])
+
+
+def attention_entropy(attention: torch.Tensor) -> torch.Tensor:
+    """Mean entropy (nats) of the rows of an attention ``[M, N]``: ln N when uniform, 0 when collapsed."""
+    if attention.numel() == 0:
+        return attention.new_zeros(())
+    return -(attention * attention.clamp_min(1e-12).log()).sum(dim=-1).mean()
+
+
 @dataclass
 class DCAOutput:
-    """Loss and detached diagnostics of one DCA step."""
+    """Loss and detached diagnostics of one DCA step.
+
+    ``attention_entropy`` is the caption side's mean prompt-attention entropy (nats; ln N uniform, 0 when every
+    object pools to one prompt — the collapse that silences DCA at real vocabularies), ``attention_entropy_det``
+    the detection side's.
+    """
 
     loss: torch.Tensor
     top1: torch.Tensor
     num_objects: int
+    attention_entropy: torch.Tensor | None = None
+    attention_entropy_det: torch.Tensor | None = None
 
 
 class DCAHead(nn.Module):
@@ -94,11 +185,19 @@ class DCAHead(nn.Module):
         hidden_dim, num_layers: shape of the Φ MLPs (``hidden_dim=None``: ``max(in, out)`` for Φ^cls and Φ^box).
         caption_hidden_dim: hidden width of Φ^cap (``None``: ``hidden_dim`` if given, else D). Never
             ``max(in, out)``: that is a V × V layer (16.5 B parameters at V = 128,256).
-        caption_rank: rank r of Φ^cap's first layer, ``Linear(V, r, bias=False)`` before the MLP, so Φ^cap costs
-            ``V·r`` (8.2 M parameters at V = 128,256, r = 64) instead of ``V·hidden``; ``None``: a full-width
-            first layer ``Linear(V, hidden)``.
+        caption_projection: ``"low_rank"`` (Φ^cap = MLP over V with the ``caption_rank`` first layer) or
+            ``"output_embedding"`` (Φ^cap = MLP over ``LN_H(LN_V(ô̄) @ W_out)``: see the module docstring;
+            needs ``output_embedding``). The default stays ``"low_rank"`` here because a bare head knows no LM;
+            :class:`mta_plugin.core.MTA` picks ``"output_embedding"`` whenever it finds ``W_out``.
+        output_embedding: the LM's output embedding ``W_out [V, H]``: a :class:`WeightRef` (read at every
+            forward, never owned), a callable returning the tensor, or a tensor (held as given). Only for
+            ``caption_projection="output_embedding"``.
+        caption_rank: ``low_rank`` only: rank r of Φ^cap's first layer, ``Linear(V, r, bias=False)`` before the
+            MLP, so Φ^cap costs ``V·r`` (8.2 M parameters at V = 128,256, r = 64) instead of ``V·hidden``;
+            ``None``: a full-width first layer ``Linear(V, hidden)``.
         caption_norm: ``"layernorm"`` (default) normalises the token-reduced logits over the vocabulary (zero mean,
-            unit variance, no parameters) before Φ^cap; ``"none"`` feeds them as they are. LM logits carry a large
+            unit variance, no parameters) before Φ^cap (``output_embedding``: before the product with W_out; the
+            layer norm over H after it is always applied); ``"none"`` feeds them as they are. LM logits carry a large
             offset shared by every token (softmax ignores it) that dominates a linear layer of the raw logits:
             on ``benchmarks/bench_dca_caption_projection.py`` the raw-logit heads stay near chance where the
             normalised ones align (see the README's maths section).
@@ -130,6 +229,8 @@ class DCAHead(nn.Module):
         caption_hidden_dim: int | None = None,
         caption_rank: int | None = 64,
         caption_norm: str = "layernorm",
+        caption_projection: str = "low_rank",
+        output_embedding: OutputEmbedding | None = None,
     ) -> None:
         super().__init__()
         self.objective = check_objective(objective, "dca.objective")
@@ -143,15 +244,38 @@ class DCAHead(nn.Module):
             raise MTAConfigError(
                 f"Expected `dca.caption_norm` to be one of ('layernorm', 'none'), got {caption_norm!r}"
             )
+        if caption_projection not in CAPTION_PROJECTIONS:
+            raise MTAConfigError(
+                f"Expected `dca.caption_projection` to be one of {CAPTION_PROJECTIONS}, got {caption_projection!r}"
+            )
         self.caption_norm = caption_norm
+        self.caption_projection = caption_projection
         self.num_classes, self.box_dim, self.caption_dim = num_classes, box_dim, caption_dim
         self.cls_activation = cls_activation
         half = dim // 2
         self.cls_proj = projection_mlp(num_classes, half, hidden_dim, num_layers, "dca.cls_proj")
         self.box_proj = projection_mlp(box_dim, half, hidden_dim, num_layers, "dca.box_proj")
-        self.cap_proj = projection_mlp(
-            caption_dim, dim, caption_hidden_dim or hidden_dim or dim, num_layers, "dca.cap_proj", rank=caption_rank
-        )
+        cap_hidden = caption_hidden_dim or hidden_dim or dim
+        self.output_embedding: Callable[[], torch.Tensor] | None = None
+        if caption_projection == "output_embedding":
+            if output_embedding is None:
+                raise MTAConfigError(
+                    "Expected `dca.output_embedding` (the LM's output embedding W_out [V, H]) for "
+                    "`dca.caption_projection: output_embedding`, got None"
+                )
+            # a plain attribute holding a reference object: nn.Module registers nothing (no parameter, buffer
+            # or state_dict key), so W_out stays the LM's alone
+            self.output_embedding = (
+                _FixedTensor(output_embedding) if isinstance(output_embedding, torch.Tensor) else output_embedding
+            )
+            self.lm_width = self._w_out().shape[1]
+            self.cap_proj = projection_mlp(self.lm_width, dim, cap_hidden, num_layers, "dca.cap_proj")
+        else:
+            if output_embedding is not None:
+                raise MTAConfigError(
+                    "Expected no `dca.output_embedding` with `dca.caption_projection: low_rank` (it would be unused)"
+                )
+            self.cap_proj = projection_mlp(caption_dim, dim, cap_hidden, num_layers, "dca.cap_proj", rank=caption_rank)
         self.prompts = PromptPool(num_prompts, dim)
         self.clip = (
             ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)
@@ -163,23 +287,46 @@ class DCAHead(nn.Module):
         if x.dim() != 2 or x.shape != (rows, width):
             raise ShapeError(f"Expected DCA `{name}` of shape [{rows}, {width}], got {tuple(x.shape)}")
 
-    def embed_detection(self, cls_scores: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-        """``p_det`` for ``cls_scores [M, C]`` and ``boxes [M, box_dim]``."""
+    def _w_out(self) -> torch.Tensor:
+        """The output embedding ``[V, H]``, read now from its owner; its V checked against ``caption_dim``."""
+        assert self.output_embedding is not None
+        w = self.output_embedding()
+        path = getattr(self.output_embedding, "path", "dca.output_embedding")
+        if w.dim() != 2 or w.shape[0] != self.caption_dim:
+            raise ShapeError(
+                f"Expected the output embedding `{path}` to be [V, H] with V = {self.caption_dim} (the caption "
+                f"logits' width), got {tuple(w.shape)}"
+            )
+        if getattr(self, "lm_width", None) not in (None, w.shape[1]):
+            raise ShapeError(f"Expected the output embedding `{path}` to keep H = {self.lm_width}, got {w.shape[1]}")
+        return w
+
+    def detection_input(self, cls_scores: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+        """``x_det = [Φ^cls(ĉ), Φ^box(b̂)]`` for ``cls_scores [M, C]`` and ``boxes [M, box_dim]``."""
         dtype = self.prompts.prompts.dtype
         c = cls_scores.to(dtype)
         if self.cls_activation == "sigmoid":
             c = c.sigmoid()
         elif self.cls_activation == "softmax":
             c = c.softmax(dim=-1)
-        x_det = torch.cat([self.cls_proj(c), self.box_proj(boxes.to(dtype))], dim=-1)
-        return self.prompts(x_det)
+        return torch.cat([self.cls_proj(c), self.box_proj(boxes.to(dtype))], dim=-1)
+
+    def caption_input(self, caption_features: torch.Tensor) -> torch.Tensor:
+        """``x_cap = Φ^cap(ô̄)`` for token-reduced caption logits ``[M, caption_dim]``."""
+        x = caption_features.to(self.prompts.prompts.dtype)
+        if self.caption_projection == "output_embedding":
+            x = project_through_output_embedding(x, self._w_out(), self.caption_norm == "layernorm")
+        elif self.caption_norm == "layernorm":
+            x = nn.functional.layer_norm(x, x.shape[-1:])
+        return self.cap_proj(x)
+
+    def embed_detection(self, cls_scores: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+        """``p_det`` for ``cls_scores [M, C]`` and ``boxes [M, box_dim]``."""
+        return self.prompts(self.detection_input(cls_scores, boxes))
 
     def embed_caption(self, caption_features: torch.Tensor) -> torch.Tensor:
         """``p_cap`` for token-reduced caption logits ``[M, caption_dim]``."""
-        x = caption_features.to(self.prompts.prompts.dtype)
-        if self.caption_norm == "layernorm":
-            x = nn.functional.layer_norm(x, x.shape[-1:])
-        return self.prompts(self.cap_proj(x))
+        return self.prompts(self.caption_input(caption_features))
 
     def forward(
         self, cls_scores: torch.Tensor, boxes: torch.Tensor, caption_features: torch.Tensor
@@ -194,7 +341,13 @@ class DCAHead(nn.Module):
         self._check("boxes", boxes, self.box_dim, rows)
         self._check("caption_features", caption_features, self.caption_dim, rows)
         with no_autocast(cls_scores.device):  # fp32 head under bf16 autocast: see heads/_precision.py
-            return self._align(self.embed_detection(cls_scores, boxes), self.embed_caption(caption_features), rows)
+            x_det, x_cap = self.detection_input(cls_scores, boxes), self.caption_input(caption_features)
+            a_det, a_cap = self.prompts.attention(x_det), self.prompts.attention(x_cap)
+            out = self._align(a_det @ self.prompts.prompts, a_cap @ self.prompts.prompts, rows)
+            with torch.no_grad():
+                out.attention_entropy = attention_entropy(a_cap)
+                out.attention_entropy_det = attention_entropy(a_det)
+            return out
 
     def _align(self, p_det: torch.Tensor, p_cap: torch.Tensor, rows: int) -> DCAOutput:
         top1 = p_det.new_zeros(())

@@ -32,7 +32,12 @@ dca:
   num_prompts: 16         # N (not given in the paper)
   dim: 256                # D (not given in the paper)
   hidden_dim: null        # hidden width of Φ^cls / Φ^box (null: max(in, out))
-  caption_rank: 64        # Φ^cap's first layer V → 64 (V = LM vocabulary: 8.2 M params at 128,256); null: V → hidden
+  # Φ^cap: auto | output_embedding | low_rank. auto projects the token-mean logits through the LM's frozen output
+  # embedding W_out [V, H] (found from caption_tap.module by get_output_embeddings(), or output_embedding below),
+  # then H → D; without one it falls back to low_rank with a warning (low_rank stays at chance at V >= 32,000)
+  caption_projection: auto
+  output_embedding: null  # dotted parameter path of W_out [V, H], e.g. stack.caption_head.llm.lm_head.weight
+  caption_rank: 64        # low_rank: Φ^cap's first layer V → 64 (8.2 M params at V = 128,256); null: V → hidden
   caption_hidden_dim: null  # hidden width of Φ^cap (null: hidden_dim, else D); never V-wide
   caption_norm: layernorm # normalise the token-mean logits over V before Φ^cap (none: raw logits)
   num_layers: 2
