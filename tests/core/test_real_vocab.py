@@ -129,7 +129,7 @@ def test_default_heads_stay_small_at_real_vocabularies(vocab: int) -> None:
     assert mta.heads.dca.caption_projection == "output_embedding"
     assert mta.heads.dca.output_embedding.path == "llm.lm_head.weight"
     assert head_params == expected_head_parameters(vocab)
-    assert max(p.numel() for p in mta.heads.dca.parameters()) < vocab  # no trainable weight is V wide
+    assert all(vocab not in p.shape for p in mta.heads.parameters())  # no trainable weight is V wide
 
 
 @pytest.mark.parametrize("vocab", [32_000, 128_256])
