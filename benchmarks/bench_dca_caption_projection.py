@@ -255,8 +255,11 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--options", nargs="+", default=OPTIONS, choices=OPTIONS)
+    parser.add_argument("--lm-width", type=int, default=D_LM, help="d, the synthetic LM's hidden width")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    global D_LM
+    D_LM = args.lm_width
     torch.set_num_threads(args.threads)
     options = args.options
     rows: list[dict[str, Any]] = []

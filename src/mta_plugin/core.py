@@ -698,10 +698,14 @@ def _resolve_output_embedding(model: nn.Module, dca: DCAConfig, caption_dim: int
     names = {id(m): n for n, m in model.named_modules()}
     tap = dca.tap_specs()["dca_caption"].module
     parts = tap.split(".") if tap else []
-    start = model.get_submodule(tap)
-    ancestors = [model.get_submodule(".".join(parts[:i])) for i in range(len(parts) - 1, -1, -1)]
+    try:
+        start = model.get_submodule(tap)
+        ancestors = [model.get_submodule(".".join(parts[:i])) for i in range(len(parts) - 1, -1, -1)]
+        candidates = [start, *ancestors, *(m for _, m in start.named_modules() if m is not start)]
+    except AttributeError:  # a tap path TapSet resolves some other way: nothing to search from
+        candidates = []
     seen, mismatched = set(), []
-    for candidate in [start, *ancestors, *(m for _, m in start.named_modules() if m is not start)]:
+    for candidate in candidates:
         get = getattr(candidate, "get_output_embeddings", None)
         if id(candidate) in seen or not callable(get):
             continue
