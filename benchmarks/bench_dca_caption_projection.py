@@ -239,6 +239,7 @@ def learnability(model: CaptionDCA, task: Task, steps: int, m: int, held_out: in
 
 
 def main() -> None:
+    global D_LM
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--vocab", type=int, nargs="+", default=[32_000, 128_256])
     parser.add_argument("--objects", type=int, default=8, help="captioned objects per step (M) for the cost")
@@ -258,7 +259,6 @@ def main() -> None:
     parser.add_argument("--lm-width", type=int, default=D_LM, help="d, the synthetic LM's hidden width")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    global D_LM
     D_LM = args.lm_width
     torch.set_num_threads(args.threads)
     options = args.options
