@@ -154,7 +154,7 @@ def attention_entropy(attention: torch.Tensor) -> torch.Tensor:
     """Mean entropy (nats) of the rows of an attention ``[M, N]``: ln N when uniform, 0 when collapsed."""
     if attention.numel() == 0:
         return attention.new_zeros(())
-    return -(attention * attention.clamp_min(1e-12).log()).sum(dim=-1).mean()
+    return (attention * -attention.clamp_min(1e-12).log()).sum(dim=-1).mean()  # each term >= 0: no -0.0
 
 
 @dataclass
