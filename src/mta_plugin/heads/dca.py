@@ -8,6 +8,19 @@ prompts by attention, ``p = Σ_i softmax_i(x · p_i) p_i``, and the two pooled
 vectors are aligned with a CLIP contrastive loss (``mse`` and ``cosine`` are the
 ablations). Nothing is detached: gradients reach the detector and the captioner
 through ĉ, b̂ and ô.
+
+Φ^cap has two forms (``caption_projection``):
+
+* ``"output_embedding"`` (what ``mta.dca.caption_projection: auto`` builds when the LM exposes its output
+  embedding ``W_out [V, H]``): ``x_cap = MLP(LN_H(LN_V(ô̄) · W_out))``: the layer-normed token-mean logits
+  ô̄ are projected through the LM's own output embedding (detached: DCA trains the logits, not W_out, through
+  this route; held by reference, never owned) to the LM width H, layer-normed again (no parameters) and mapped
+  H → D by a small MLP. Logits are linear in the LM's hidden state, ``ô_t = W_out h_t``, so this is a fixed
+  linear image of the mean hidden state (``W_outᵀW_out h̄`` up to the layer norms), at O(M·V·H) and without an
+  ``[M, T, V]`` temporary. No trainable weight is V wide: an Adam step moves the output by ~lr·H, not ~lr·V.
+* ``"low_rank"``: ``MLP(LN_V(ô̄))`` with a factorised first layer ``V → rank``. At real vocabularies its output
+  norm grows ~lr·V per Adam step, the prompt attention collapses (``DCAOutput.attention_entropy`` → 0) and DCA
+  stops learning (``benchmarks/bench_dca_caption_projection.py``); kept for LMs that expose no output embedding.
 """
 
 from __future__ import annotations
