@@ -13,6 +13,7 @@ to the prompt width D = 256:
 * ``rank64_raw``       the same on the raw logits (``caption_norm: none``);
 * ``rank16``           rank 16;
 * ``width``            MLP V → D → D after the layer norm (``caption_rank: null``); ``width_raw`` on raw logits;
+* ``output_embedding_sqrth`` output_embedding with the LN_H output scaled by 1/√d; not shipped;
 * ``rank64_sqrtv``     rank64 with the layer-normed input scaled by 1/√V (unit norm); not shipped;
 * ``rank64_v``         rank64 with the layer-normed input scaled by 1/V; not shipped;
 * ``random_proj``      LN_V(ô̄) · R, R a fixed random [V, d] / √V (a non-persistent buffer), then LN and
@@ -48,11 +49,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from mta_plugin.heads import DCAHead, masked_mean_over_tokens
+from mta_plugin.heads import DCAHead, masked_mean_over_tokens, project_through_output_embedding
 
 D, LATENT, D_LM, CLASSES, BOX = 256, 8, 256, 10, 10
-OPTIONS = ["output_embedding", "rank64", "rank64_raw", "rank16", "width", "width_raw", "rank64_sqrtv", "rank64_v",
-           "random_proj", "lm_embed"]
+OPTIONS = ["output_embedding", "output_embedding_sqrth", "rank64", "rank64_raw", "rank16", "width", "width_raw",
+           "rank64_sqrtv", "rank64_v", "random_proj", "lm_embed"]
 DEFAULT_OPTION = "output_embedding"  # what `mta.dca.caption_projection: auto` builds when the LM exposes W_out
 BASELINE = "rank64"  # the 0.2 default (`low_rank`), the reference of the cost ratios
 
@@ -105,6 +106,19 @@ class ScaledDCA(CaptionDCA):
         return nn.functional.layer_norm(x, x.shape[-1:]) * self.scale
 
 
+class ScaledOutputEmbeddingDCA(CaptionDCA):
+    """output_embedding with the layer-normed LM-width features scaled by 1/√d (unit norm); not shipped."""
+
+    def __init__(self, w_out: torch.Tensor) -> None:
+        super().__init__()
+        self.w_out = w_out
+        self.inner = DCAHead(CLASSES, BOX, w_out.shape[1], dim=D, caption_rank=None, caption_norm="none")
+
+    def caption_features(self, logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = project_through_output_embedding(masked_mean_over_tokens(logits, mask), self.w_out)
+        return h * h.shape[-1] ** -0.5
+
+
 class RandomProjectionDCA(CaptionDCA):
     """LN_V(token-mean logits) @ R, R a fixed random [V, D_LM] / √V (a non-persistent buffer), then LN and MLP."""
 
@@ -132,6 +146,8 @@ def build(option: str, vocab: int, w_out: torch.Tensor) -> CaptionDCA:
         return LMEmbeddingDCA(w_out)
     if option == "output_embedding":
         return LogitDCA(vocab, None, "layernorm", "output_embedding", w_out)
+    if option == "output_embedding_sqrth":
+        return ScaledOutputEmbeddingDCA(w_out)
     if option == "rank64_sqrtv":
         return ScaledDCA(vocab, vocab**-0.5)
     if option == "rank64_v":
