@@ -6,14 +6,14 @@ to the prompt width D = 256:
 
 * ``old``              the 0.1 default: an MLP with hidden width max(V, D), a V × V layer (counted, never built);
 * ``output_embedding`` THE DEFAULT (``mta.dca.caption_projection: auto`` when the LM exposes
-                      ``get_output_embeddings()``): LN_H(LN_V(ô̄) · W_out), W_out the LM's frozen output
+                      ``get_output_embeddings()``): LN_H(LN_V(ô̄) · W_out) / √d, W_out the LM's frozen output
                       embedding [V, d] (detached, not owned), then an MLP d → D → D; no trainable V-wide weight;
 * ``rank64``           the 0.2 default, now ``caption_projection: low_rank`` (the fallback without W_out): first
                       layer factorised V → 64 → D → D after a layer norm over V (``caption_rank: 64``);
 * ``rank64_raw``       the same on the raw logits (``caption_norm: none``);
 * ``rank16``           rank 16;
 * ``width``            MLP V → D → D after the layer norm (``caption_rank: null``); ``width_raw`` on raw logits;
-* ``output_embedding_sqrth`` output_embedding with the LN_H output scaled by 1/√d; not shipped;
+* ``output_embedding_nosqrth`` output_embedding without the 1/√d (the first version of this default);
 * ``rank64_sqrtv``     rank64 with the layer-normed input scaled by 1/√V (unit norm); not shipped;
 * ``rank64_v``         rank64 with the layer-normed input scaled by 1/V; not shipped;
 * ``random_proj``      LN_V(ô̄) · R, R a fixed random [V, d] / √V (a non-persistent buffer), then LN and
@@ -52,7 +52,7 @@ from torch import nn
 from mta_plugin.heads import DCAHead, masked_mean_over_tokens, project_through_output_embedding
 
 D, LATENT, D_LM, CLASSES, BOX = 256, 8, 256, 10, 10
-OPTIONS = ["output_embedding", "output_embedding_sqrth", "rank64", "rank64_raw", "rank16", "width", "width_raw",
+OPTIONS = ["output_embedding", "output_embedding_nosqrth", "rank64", "rank64_raw", "rank16", "width", "width_raw",
            "rank64_sqrtv", "rank64_v", "random_proj", "lm_embed"]
 DEFAULT_OPTION = "output_embedding"  # what `mta.dca.caption_projection: auto` builds when the LM exposes W_out
 BASELINE = "rank64"  # the 0.2 default (`low_rank`), the reference of the cost ratios
@@ -107,7 +107,7 @@ class ScaledDCA(CaptionDCA):
 
 
 class ScaledOutputEmbeddingDCA(CaptionDCA):
-    """output_embedding with the layer-normed LM-width features scaled by 1/√d (unit norm); not shipped."""
+    """output_embedding without its 1/√d: the layer-normed LM-width features at norm √d (the first version)."""
 
     def __init__(self, w_out: torch.Tensor) -> None:
         super().__init__()
@@ -116,7 +116,7 @@ class ScaledOutputEmbeddingDCA(CaptionDCA):
 
     def caption_features(self, logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         h = project_through_output_embedding(masked_mean_over_tokens(logits, mask), self.w_out)
-        return h * h.shape[-1] ** -0.5
+        return h * h.shape[-1] ** 0.5
 
 
 class RandomProjectionDCA(CaptionDCA):
@@ -146,7 +146,7 @@ def build(option: str, vocab: int, w_out: torch.Tensor) -> CaptionDCA:
         return LMEmbeddingDCA(w_out)
     if option == "output_embedding":
         return LogitDCA(vocab, None, "layernorm", "output_embedding", w_out)
-    if option == "output_embedding_sqrth":
+    if option == "output_embedding_nosqrth":
         return ScaledOutputEmbeddingDCA(w_out)
     if option == "rank64_sqrtv":
         return ScaledDCA(vocab, vocab**-0.5)

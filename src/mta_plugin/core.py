@@ -353,16 +353,22 @@ class MTA:
     @contextmanager
     def step(self) -> Iterator[MTA]:
         """Capture the taps for one training step (the Lightning callback does this for you)."""
-        with self.taps.step():
-            yield self
+        self.last_output = None
+        try:
+            with self.taps.step():
+                yield self
+        finally:
+            self.last_output = None  # no graph outlives its step (a deepcopy of the model must still work)
 
     def begin_step(self) -> None:
         """Start capturing for one training step (what :meth:`step` does on entry; for callbacks)."""
+        self.last_output = None  # a step that does not call compute leaves no stale terms
         self.taps.arm()
 
     def end_step(self) -> None:
         """Stop capturing and drop every captured tensor (what :meth:`step` does on exit, also on error)."""
         self.taps.disarm()
+        self.last_output = None
 
     def parameters(self) -> Iterator[nn.Parameter]:
         """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""

@@ -57,7 +57,7 @@ def test_caption_input_equals_a_hand_computation_in_numpy():
     feats = torch.randn(m, v) * 5 + 40  # token-mean logits: a large shared offset and scale
     w = lm_head.weight.detach().numpy().astype(np.float64)
     lin = head.cap_proj
-    want = _np_layer_norm(_np_layer_norm(feats.numpy().astype(np.float64)) @ w)
+    want = _np_layer_norm(_np_layer_norm(feats.numpy().astype(np.float64)) @ w) / np.sqrt(h)  # unit norm
     want = want @ lin.weight.detach().numpy().T.astype(np.float64) + lin.bias.detach().numpy()
     got = head.caption_input(feats)
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-4, atol=1e-5)

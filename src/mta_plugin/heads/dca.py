@@ -141,16 +141,20 @@ OutputEmbedding = Union[WeightRef, Callable[[], torch.Tensor], torch.Tensor]  # 
 def project_through_output_embedding(
     features: torch.Tensor, w_out: torch.Tensor, normalize_vocab: bool = True
 ) -> torch.Tensor:
-    """``LN_H(LN_V(features) @ w_out.detach())``: token-mean logits ``[M, V]`` → LM-width features ``[M, H]``.
+    """``LN_H(LN_V(features) @ w_out.detach()) / √H``: token-mean logits ``[M, V]`` → LM-width features ``[M, H]``.
 
     The product runs in ``w_out``'s dtype (no fp32 copy of a bf16 ``[V, H]`` matrix per step) and the result
     comes back in ``features``' dtype. ``w_out`` is detached: the gradient reaches ``features`` (the logits),
-    never ``w_out`` through this route. Both layer norms have no parameters (eps 1e-5).
+    never ``w_out`` through this route. Both layer norms have no parameters (eps 1e-5). The ``1/√H`` gives the
+    result unit norm: Adam moves each of the H input weights of the next layer by about the learning rate per
+    step, so its output moves by ~lr·Σ|x_i|, which is lr·H for a layer-normed x and collapses the prompt
+    attention at a real LM width (H = 2,048: held-out top-1 0.28 without the scale, 1.00 with it, on
+    ``benchmarks/bench_dca_caption_projection.py``); with unit norm it moves by ~lr·√H.
 
     Example:
         >>> w = torch.eye(4)[:, :2]                      # V = 4, H = 2
         >>> project_through_output_embedding(torch.tensor([[1.0, 3.0, 0.0, 0.0]]), w)
-        tensor([[-1.0000,  1.0000]])
+        tensor([[-0.7071,  0.7071]])
     """
     if features.dim() != 2 or w_out.dim() != 2 or w_out.shape[0] != features.shape[1]:
         raise ShapeError(
@@ -160,7 +164,7 @@ def project_through_output_embedding(
     x = nn.functional.layer_norm(features, features.shape[-1:]) if normalize_vocab else features
     w = w_out.detach()
     h = (x.to(w.dtype) @ w).to(features.dtype) if w.dtype != x.dtype and w.is_floating_point() else x @ w
-    return nn.functional.layer_norm(h, h.shape[-1:])
+    return nn.functional.layer_norm(h, h.shape[-1:]) * h.shape[-1] ** -0.5
 
 
 def attention_entropy(attention: torch.Tensor) -> torch.Tensor:

@@ -107,7 +107,6 @@ class MTACallback(pl.Callback):
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
     ) -> None:
         if self._mta is not None:
-            self._mta.last_output = None  # a step that does not call compute leaves no stale terms
             self._mta.begin_step()
 
     @override
@@ -116,7 +115,6 @@ class MTACallback(pl.Callback):
     ) -> None:
         if self._mta is not None:
             self._mta.end_step()
-            self._mta.last_output = None
 
     @override
     def on_before_backward(self, trainer: pl.Trainer, pl_module: pl.LightningModule, loss: torch.Tensor) -> None:
