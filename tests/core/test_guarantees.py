@@ -272,7 +272,7 @@ def test_call_policy_picks_the_named_call(call, want_decoy):
 def test_call_policy_errors():
     cfg = mta_config(DictStack, layer=2)
     cfg["bla"]["tap"] = {**cfg["bla"]["tap"], "call": "second"}
-    with pytest.raises(TapError, match="'first', 'last' or an int"):
+    with pytest.raises(TapError, match="'first', 'last', 'all' or an int"):
         MTA.attach(DictStack(), cfg, text_encoder=HashingTextEncoder(12))
     cfg["bla"]["tap"]["call"] = 3
     model = DictStack()
