@@ -76,7 +76,27 @@ def test_ablation_sweeps_are_declared():
     assert str(cfg.hydra.sweeper.params["mta.bla.layer"]) == "1,4,8"
 
 
-@pytest.mark.parametrize("group", ["logger", "data", "trainer"])
+LOGGER_FILES = sorted(p.stem for p in (CONF / "logger").glob("*.yaml"))
+LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}  # the optional ones
+
+
+@pytest.mark.parametrize("name", LOGGER_FILES)
+def test_logger_files_instantiate(name, tmp_path, monkeypatch):
+    if name in LOGGER_PACKAGES:
+        pytest.importorskip(LOGGER_PACKAGES[name])  # mta-plugin[loggers] (wandb, mlflow) / [all] (tensorboard)
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)  # restored after: MTAMLFlowLogger sets it
+    cfg = _compose([f"logger={name}"])
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(tmp_path)
+    logger = instantiate(cfg.logger)
+    assert type(logger).__name__.endswith("Logger") and str(tmp_path) in str(logger.save_dir), name
+
+
+def test_there_are_logger_files():
+    assert {"csv", "tensorboard", "wandb", "mlflow"} <= set(LOGGER_FILES)
+
+
+@pytest.mark.parametrize("group", ["data", "trainer"])
 def test_group_files_instantiate(group, tmp_path):
     for path in sorted((CONF / group).glob("*.yaml")):
         if group == "trainer" and path.stem != "cpu":  # gpu / ddp need their hardware; composed above

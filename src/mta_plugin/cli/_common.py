@@ -179,6 +179,20 @@ def _relpaths(value: Any, run_dir: str) -> Any:
     return value
 
 
+def finish_loggers(loggers: Sequence[Any]) -> None:
+    """Close what a logger keeps open after fit, at the very end of a run (rank 0, after the final evaluation).
+
+    ``WandbLogger`` leaves its run as the process's ``wandb.run``, and a later ``WandbLogger`` reuses that run:
+    the next job of a multirun (``-m``, one process) would log into this job's run. ``wandb.finish`` also writes
+    the offline run's ``files/wandb-summary.json``.
+    """
+    from lightning.pytorch.loggers import WandbLogger  # imports no wandb
+
+    for logger in loggers:
+        if isinstance(logger, WandbLogger):
+            logger.experiment.finish()
+
+
 def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
     """The callbacks of ``cfg.callbacks`` (in key order, ``null`` entries left out) plus :class:`RunConfigCallback`.
 

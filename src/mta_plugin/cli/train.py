@@ -27,7 +27,14 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     from hydra.utils import instantiate
 
     from mta_plugin._fileio import atomic_open
-    from mta_plugin.cli._common import build_callbacks, build_datamodule, build_model, find_callback, output_dir
+    from mta_plugin.cli._common import (
+        build_callbacks,
+        build_datamodule,
+        build_model,
+        find_callback,
+        finish_loggers,
+        output_dir,
+    )
     from mta_plugin.lightning import MTACallback
 
     start = time.perf_counter()
@@ -62,6 +69,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     }
     if trainer.is_global_zero:
         _after_fit(cfg, model, dm, trainer, logger, out, results)
+        finish_loggers(trainer.loggers)
     results["wall_time_s"] = round(time.perf_counter() - start, 2)
     from mta_plugin.evaluation import write_json_atomic
 
