@@ -90,7 +90,7 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
     """
     if cfg.model.get("tokenizer"):
         return str(cfg.model.tokenizer)
-    if cfg.model.stack.get("llm_path"):
+    if (cfg.model.get("stack") or {}).get("llm_path"):
         return None  # AutoTokenizer of the checkpoint
     from mta_plugin.reference import build_word_tokenizer
 
@@ -102,16 +102,38 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
 def build_model(cfg: DictConfig, dm: Any, out: Path) -> Any:
     """The configured LightningModule; a tokenizer built into the run folder is stored as a relative path.
 
-    So no checkpoint of the run names an absolute path: loaders resolve ``tokenizer`` against the run folder
-    (:func:`~mta_plugin.cli._load.resolve_hparams`), wherever it has been copied to.
+    ``tokenizer`` and ``class_frequencies`` (the reference module's arguments) are passed only to a ``_target_``
+    whose signature names them, so any LightningModule works as ``model``. A tokenizer is stored relative to the
+    run folder, so no checkpoint of the run names an absolute path: loaders resolve ``tokenizer`` against the run
+    folder (:func:`~mta_plugin.cli._load.resolve_hparams`), wherever it has been copied to.
     """
-    tokenizer = prepare_tokenizer(cfg, dm, out)
-    frequencies = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
-    model = instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="all")
+    takes = _named_arguments(cfg.model.get("_target_"), ("tokenizer", "class_frequencies"))
+    extra: dict[str, Any] = {}
+    if "tokenizer" in takes:
+        extra["tokenizer"] = prepare_tokenizer(cfg, dm, out)
+    if "class_frequencies" in takes:
+        extra["class_frequencies"] = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
+    model = instantiate(cfg.model, **extra, _convert_="all")
+    tokenizer = extra.get("tokenizer")
     hparams = getattr(model, "hparams", None)
     if tokenizer and hparams is not None and "tokenizer" in hparams and _inside(Path(tokenizer), out):
         hparams["tokenizer"] = os.path.relpath(Path(tokenizer).resolve(), out.resolve())
     return model
+
+
+def _named_arguments(target: Any, names: Sequence[str]) -> set[str]:
+    """Which of ``names`` the ``_target_`` (a dotted path) takes as named parameters (``**kwargs`` does not count)."""
+    import inspect
+
+    from hydra.utils import get_object
+
+    obj = get_object(str(target))
+    try:
+        parameters = inspect.signature(obj).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): pass nothing extra
+        return set()
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {n for n in names if n in parameters and parameters[n].kind in named}
 
 
 def _inside(path: Path, folder: Path) -> bool:

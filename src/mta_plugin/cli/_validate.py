@@ -103,7 +103,11 @@ def validate_config(cfg: DictConfig, name: str) -> dict[str, Any]:
 
 
 def check_target_node(node: Mapping[str, Any], key: str, skip: Iterable[str] = ()) -> None:
-    """Every key of ``node`` must be an argument of ``node['_target_']``, with a value of its annotated type."""
+    """Every key of ``node`` must be an argument of ``node['_target_']``, with a value of its annotated type.
+
+    Keys in ``skip`` (values the command passes itself) are not type-checked, but they too must be arguments of
+    the target: ``model.tokenizer`` is the reference module's, not every LightningModule's.
+    """
     target = _import_target(node["_target_"], f"{key}._target_")
     signature, hints = _signature(target)
     if signature is None:
@@ -111,7 +115,7 @@ def check_target_node(node: Mapping[str, Any], key: str, skip: Iterable[str] = (
     params = signature.parameters
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     for arg, value in node.items():
-        if arg.startswith("_") or arg in skip:
+        if arg.startswith("_") or (arg in skip and arg in params):  # a passed argument the target lacks is unknown
             continue
         if arg not in params:
             if takes_any:
