@@ -11,7 +11,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from test_train_cli import TINY, _cfg
+from test_train_cli import TINY, _cfg, _strings
 
 from mta_plugin.cli._validate import validate_config
 from mta_plugin.cli.train import run_train
@@ -24,6 +24,18 @@ MTA_SCALARS = ("train/mta/bla", "train/mta/dca", "train/mta/bla_cosine", "train/
 def _run(tmp_path: Path, logger: str) -> dict:
     overrides = [*TINY, f"logger={logger}", *FAST, f"mta.text_cache_dir={tmp_path / 'cache'}"]
     return run_train(_cfg(tmp_path, overrides=overrides))
+
+
+def _stored_logger_node(results: dict) -> dict:
+    """The `logger` node of the run config stored in last.ckpt, after checking it names no path into the run."""
+    import torch
+
+    from mta_plugin.cli._load import RUN_CONFIG_KEY
+
+    out = results["output_dir"]
+    stored = torch.load(Path(out) / "checkpoints" / "last.ckpt", weights_only=True)[RUN_CONFIG_KEY]
+    assert [s for s in _strings(stored) if out in s] == []  # a copied run folder must not point back here
+    return stored["logger"]
 
 
 def _has_every_scalar(keys: set[str]) -> list[str]:
@@ -89,6 +101,7 @@ def test_wandb_offline_run_holds_the_mta_scalars(tmp_path, monkeypatch):
     assert all(math.isfinite(v) for name in MTA_SCALARS for v in history[f"{name}_epoch"])
     (nds,) = history["val/NDS"]  # the after-fit evaluation
     assert nds == pytest.approx(results["metrics"]["NDS"], abs=1e-6)
+    assert _stored_logger_node(results)["save_dir"] == "${paths.output_dir}"
     import wandb
 
     assert wandb.run is None  # finished at the end of mta-train: a multirun's next job starts its own run
@@ -105,5 +118,6 @@ def test_mlflow_file_store_holds_the_mta_scalars(tmp_path, monkeypatch):
     _, value, step = (metrics / "train" / "mta" / "bla_epoch").read_text().splitlines()[-1].split()
     assert math.isfinite(float(value)) and int(step) == results["global_step"] - 1  # "<time> <value> <step>"
     assert (metrics / "val" / "mAP_rare").is_file() and (metrics / "val" / "CIDEr_at_0.5").is_file()
+    assert _stored_logger_node(results)["tracking_uri"] == "file:${paths.output_dir}/mlruns"
     final = (metrics / "val" / "NDS").read_text().split()
     assert float(final[1]) == pytest.approx(results["metrics"]["NDS"], abs=1e-6)

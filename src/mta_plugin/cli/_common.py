@@ -164,8 +164,11 @@ def _relative_to_run(value: Any, out: str) -> Any:
         return {k: _relative_to_run(v, out) for k, v in value.items()}
     if isinstance(value, list):
         return [_relative_to_run(v, out) for v in value]
-    if isinstance(value, str) and (value == out or value.startswith(out.rstrip("/") + "/")):
-        return "${paths.output_dir}" + value[len(out.rstrip("/")):]
+    if isinstance(value, str):
+        scheme = next((s for s in ("file://", "file:") if value.startswith(s + out)), "")  # MLflow's tracking_uri
+        rest = value[len(scheme):]
+        if rest == out or rest.startswith(out.rstrip("/") + "/"):
+            return scheme + "${paths.output_dir}" + rest[len(out.rstrip("/")):]
     return value
 
 
