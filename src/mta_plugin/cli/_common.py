@@ -90,7 +90,7 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
     """
     if cfg.model.get("tokenizer"):
         return str(cfg.model.tokenizer)
-    if cfg.model.stack.get("llm_path"):
+    if (cfg.model.get("stack") or {}).get("llm_path"):
         return None  # AutoTokenizer of the checkpoint
     from mta_plugin.reference import build_word_tokenizer
 
@@ -102,16 +102,38 @@ def prepare_tokenizer(cfg: DictConfig, dm: Any, out: Path) -> str | None:
 def build_model(cfg: DictConfig, dm: Any, out: Path) -> Any:
     """The configured LightningModule; a tokenizer built into the run folder is stored as a relative path.
 
-    So no checkpoint of the run names an absolute path: loaders resolve ``tokenizer`` against the run folder
-    (:func:`~mta_plugin.cli._load.resolve_hparams`), wherever it has been copied to.
+    ``tokenizer`` and ``class_frequencies`` (the reference module's arguments) are passed only to a ``_target_``
+    whose signature names them, so any LightningModule works as ``model``. A tokenizer is stored relative to the
+    run folder, so no checkpoint of the run names an absolute path: loaders resolve ``tokenizer`` against the run
+    folder (:func:`~mta_plugin.cli._load.resolve_hparams`), wherever it has been copied to.
     """
-    tokenizer = prepare_tokenizer(cfg, dm, out)
-    frequencies = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
-    model = instantiate(cfg.model, tokenizer=tokenizer, class_frequencies=frequencies, _convert_="all")
+    takes = _named_arguments(cfg.model.get("_target_"), ("tokenizer", "class_frequencies"))
+    extra: dict[str, Any] = {}
+    if "tokenizer" in takes:
+        extra["tokenizer"] = prepare_tokenizer(cfg, dm, out)
+    if "class_frequencies" in takes:
+        extra["class_frequencies"] = dm.class_frequencies("train") if hasattr(dm, "class_frequencies") else None
+    model = instantiate(cfg.model, **extra, _convert_="all")
+    tokenizer = extra.get("tokenizer")
     hparams = getattr(model, "hparams", None)
     if tokenizer and hparams is not None and "tokenizer" in hparams and _inside(Path(tokenizer), out):
         hparams["tokenizer"] = os.path.relpath(Path(tokenizer).resolve(), out.resolve())
     return model
+
+
+def _named_arguments(target: Any, names: Sequence[str]) -> set[str]:
+    """Which of ``names`` the ``_target_`` (a dotted path) takes as named parameters (``**kwargs`` does not count)."""
+    import inspect
+
+    from hydra.utils import get_object
+
+    obj = get_object(str(target))
+    try:
+        parameters = inspect.signature(obj).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): pass nothing extra
+        return set()
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {n for n in names if n in parameters and parameters[n].kind in named}
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -142,8 +164,11 @@ def _relative_to_run(value: Any, out: str) -> Any:
         return {k: _relative_to_run(v, out) for k, v in value.items()}
     if isinstance(value, list):
         return [_relative_to_run(v, out) for v in value]
-    if isinstance(value, str) and (value == out or value.startswith(out.rstrip("/") + "/")):
-        return "${paths.output_dir}" + value[len(out.rstrip("/")):]
+    if isinstance(value, str):
+        scheme = next((s for s in ("file://", "file:") if value.startswith(s + out)), "")  # MLflow's tracking_uri
+        rest = value[len(scheme):]
+        if rest == out or rest.startswith(out.rstrip("/") + "/"):
+            return scheme + "${paths.output_dir}" + rest[len(out.rstrip("/")):]
     return value
 
 
@@ -177,6 +202,20 @@ def _relpaths(value: Any, run_dir: str) -> Any:
     if isinstance(value, str) and os.path.isabs(value) and _inside(Path(value), Path(run_dir)):
         return os.path.relpath(Path(value).resolve(), Path(run_dir).resolve())
     return value
+
+
+def finish_loggers(loggers: Sequence[Any]) -> None:
+    """Close what a logger keeps open after fit, at the very end of a run (rank 0, after the final evaluation).
+
+    ``WandbLogger`` leaves its run as the process's ``wandb.run``, and a later ``WandbLogger`` reuses that run:
+    the next job of a multirun (``-m``, one process) would log into this job's run. ``wandb.finish`` also writes
+    the offline run's ``files/wandb-summary.json``.
+    """
+    from lightning.pytorch.loggers import WandbLogger  # imports no wandb
+
+    for logger in loggers:
+        if isinstance(logger, WandbLogger):
+            logger.experiment.finish()
 
 
 def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
