@@ -4,7 +4,7 @@ Each line is taken as written (comments dropped, ``[optional]`` parts kept, ``<r
 first plain ``mta-train`` line wrote) and run through the command's real entry point (``main()`` with that
 ``sys.argv``, Hydra parsing included) with the tiny overrides of its command appended (Hydra applies the last
 value of a key, so these shrink the data and the training without hiding any key the README uses: an unknown or
-mistyped key still fails). All lines run one after the other in one subprocess, so torch and Lightning are
+mistyped key still fails; a sweep runs one seed of its seed list). All lines run one after the other in one subprocess, so torch and Lightning are
 imported once, not once per line.
 """
 
@@ -95,7 +95,8 @@ def _lines(tmp: Path, commands: list[list[str]]) -> list[tuple[str, list[str]]]:
         extra = [a.format(tmp=tmp) for a in TINY[command]]
         if "-m" in args:
             sweeps += 1
-            extra += ["trainer.limit_train_batches=1", f"hydra.sweep.dir={tmp / 'multirun' / str(sweeps)}"]
+            # one seed of a seed sweep (experiment=compare: 4 arms, not 4 x 5 runs); a run's keys are unchanged
+            extra += ["trainer.limit_train_batches=1", f"hydra.sweep.dir={tmp / 'multirun' / str(sweeps)}", "seed=0"]
         lines.append((MODULES[command], [command, *args, *extra]))
     return lines
 
