@@ -30,6 +30,7 @@ Example (a stack without Lightning):
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 import weakref
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -358,7 +359,7 @@ class MTA:
             with self.taps.step():
                 yield self
         finally:
-            self.last_output = None  # no graph outlives its step (a deepcopy of the model must still work)
+            self._release_last_output()
 
     def begin_step(self) -> None:
         """Start capturing for one training step (what :meth:`step` does on entry; for callbacks)."""
@@ -368,7 +369,19 @@ class MTA:
     def end_step(self) -> None:
         """Stop capturing and drop every captured tensor (what :meth:`step` does on exit, also on error)."""
         self.taps.disarm()
-        self.last_output = None
+        self._release_last_output()
+
+    def _release_last_output(self) -> None:
+        """Keep ``last_output``'s values after the step, without its graph (nothing of a step's graph outlives it;
+        a ``copy.deepcopy`` of the model then still works)."""
+        out = self.last_output
+        if out is None:
+            return
+        detach = lambda t: t.detach() if isinstance(t, torch.Tensor) else t  # noqa: E731
+        self.last_output = dataclasses.replace(
+            out, loss=detach(out.loss), bla=detach(out.bla), dca=detach(out.dca),
+            metrics={k: detach(v) for k, v in out.metrics.items()},
+        )
 
     def parameters(self) -> Iterator[nn.Parameter]:
         """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""

@@ -4,8 +4,8 @@ Each line is taken as written (comments dropped, ``[optional]`` parts kept, ``<r
 first plain ``mta-train`` line wrote) and run through the command's real entry point (``main()`` with that
 ``sys.argv``, Hydra parsing included) with the tiny overrides of its command appended (Hydra applies the last
 value of a key, so these shrink the data and the training without hiding any key the README uses: an unknown or
-mistyped key still fails; a sweep runs one seed of its seed list). All lines run one after the other in one subprocess, so torch and Lightning are
-imported once, not once per line.
+mistyped key still fails; a sweep runs one seed of its seed list). All lines run one after the other in one
+subprocess, so torch and Lightning are imported once, not once per line.
 """
 
 from __future__ import annotations

@@ -47,8 +47,8 @@ def test_skipped_nonfinite_step_gives_the_connected_zero_under_one_key():
 def test_diagnostics_are_detached_and_never_named_loss():
     mta, out = _compute()
     values = mta.diagnostics(out)
-    expected = {"bla", "dca", "bla_cosine", "dca_top1", "num_objects", "skipped_nonfinite", "excluded_captions",
-                "dca_empty_rows", "dca_skipped_steps"}
+    expected = {"bla", "dca", "bla_cosine", "dca_top1", "dca_attention_entropy", "num_objects", "skipped_nonfinite",
+                "excluded_captions", "dca_empty_rows", "dca_skipped_steps"}
     assert set(values) == expected
     assert not any("loss" in k for k in values)
     assert not any(isinstance(v, torch.Tensor) and v.requires_grad for v in values.values())

@@ -145,12 +145,17 @@ def test_every_arm_of_the_paper_scale_head_ablation_keeps_the_paper_settings(cho
     assert cfg["mta"]["text_encoder"]["kind"] == "hf_clip" and cfg["trainer"]["max_epochs"] == 10
 
 
-def test_compare_sweeps_baseline_and_mta_over_three_seeds():
-    assert _sweep("compare") == {"mta": "disabled,default", "seed": "0,1,2"}
+def test_compare_sweeps_four_arms_over_five_seeds_at_one_thread():
+    assert _sweep("compare") == {"mta": "disabled,bla_only,dca_only,default", "seed": "0,1,2,3,4"}
     demo, cfg = _flat(_plain("demo")), _flat(_plain("compare"))
-    assert {k for k in demo if demo[k] != cfg[k]} == {"task_name"}
-    arms = {c: MTAConfig.from_dict(_plain("compare", f"mta={c}")["mta"]).enabled for c in ("disabled", "default")}
-    assert arms == {"disabled": False, "default": True}
+    # what compare changes from the demo: its name, one torch thread, 3 epochs instead of 5
+    assert {k: cfg[k] for k in demo if demo[k] != cfg[k]} == {"task_name": "compare", "torch_threads": 1,
+                                                               "trainer.max_epochs": 3}
+    arms = {c: MTAConfig.from_dict(_plain("compare", f"mta={c}")["mta"])
+            for c in ("disabled", "bla_only", "dca_only", "default")}
+    assert {c: (a.enabled, a.bla.enabled, a.dca.enabled) for c, a in arms.items()} == {
+        "disabled": (False, True, True), "bla_only": (True, True, False), "dca_only": (True, False, True),
+        "default": (True, True, True)}
 
 
 def test_the_tod3cap_text_encoder_block_builds_a_clip_text_tower(tmp_path, monkeypatch):

@@ -9,6 +9,7 @@ the LLaMA-Adapter only with MTA on, exports, and leaves a strict-loadable ``infe
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -116,9 +117,12 @@ def test_llama3_vocab_stack_trains_with_mta_and_exports_as_the_bare_stack(llama3
     assert results["export"]["max_abs_diff"] == 0.0
     for key in ("mAP", "NDS", "CIDEr@0.5"):
         assert key in results["metrics"], key
-    # DCA read the LLM's 128,256-wide logits: its caption projection takes that width
+    # DCA read the LLM's 128,256-wide logits through the LM's own output embedding (found by itself): no head
+    # tensor is V wide, and Φ^cap's first layer takes the LM width
     full = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
-    assert any(k.startswith("mta.") and LLAMA3_VOCAB in v.shape for k, v in full.items())
+    assert not any(k.startswith("mta.") and LLAMA3_VOCAB in v.shape for k, v in full.items())
+    lm_width = json.loads((Path(llm) / "config.json").read_text())["hidden_size"]
+    assert any(k.startswith("mta.dca.cap_proj.") and v.dim() == 2 and v.shape[1] == lm_width for k, v in full.items())
 
 
 def test_only_the_adapter_trains_and_inference_ckpt_loads_strictly(llama3_run):

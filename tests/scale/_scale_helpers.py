@@ -126,11 +126,14 @@ def toy_mta_config(prefix: str = "stack.", **overrides: Any) -> dict[str, Any]:
     """
     cfg: dict[str, Any] = {
         "bla": {"tap": {"module": prefix + "caption_head.visual_blocks.{layer_index}", "select": "[:, 0]"},
-                "layer": 2, "in_dim": DIM},
+                # init default: these tests check where BLA's gradient reaches on the first step, which the
+                # default zero last layer of Φ^Q sends nowhere (by design)
+                "layer": 2, "in_dim": DIM, "init": "default"},
         "dca": {"cls_tap": prefix + "det_head|['all_cls_scores'][-1]",
                 "box_tap": prefix + "det_head|['all_bbox_preds'][-1]",
                 "caption_tap": prefix + "caption_head.llm|[0]",
-                "num_classes": NUM_CLASSES, "box_dim": BOX_DIM, "caption_dim": VOCAB, "dim": 8, "num_prompts": 4},
+                "num_classes": NUM_CLASSES, "box_dim": BOX_DIM, "caption_dim": VOCAB, "dim": 8, "num_prompts": 4,
+                "caption_projection": "low_rank"},  # the toy LM has no output embedding to find
     }
     for key, value in overrides.items():
         section, _, name = key.partition("__")

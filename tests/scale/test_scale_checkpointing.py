@@ -156,7 +156,8 @@ def _wrapper_run(wrap: bool, frozen_input: bool) -> tuple[dict[str, torch.Tensor
     """One BLA step on :class:`BlockStack` tapping block 1; the gradients and the MTA warnings it gave."""
     torch.manual_seed(0)
     root = BlockStack(wrap, frozen_input)
-    cfg = {"bla": {"tap": "blocks.{layer_index}", "layer": 1, "in_dim": DIM}, "dca": {"enabled": False}}
+    cfg = {"bla": {"tap": "blocks.{layer_index}", "layer": 1, "in_dim": DIM, "init": "default"},
+           "dca": {"enabled": False}}
     mta = MTA.attach(root, cfg, text_encoder=HashingTextEncoder(dim=4))
     x = torch.randn(5, DIM, generator=torch.Generator().manual_seed(1))
     with mta.step(), warnings.catch_warnings(record=True) as record:

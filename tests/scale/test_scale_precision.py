@@ -87,8 +87,8 @@ def test_bf16_mixed_training_keeps_heads_fp32_and_reaches_them(tmp_path) -> None
 
 def test_heads_cast_bf16_inputs_and_compute_outside_autocast() -> None:
     torch.manual_seed(0)
-    bla, dca = BLAHead(in_dim=16, text_dim=12), DCAHead(num_classes=10, box_dim=10, caption_dim=24, dim=8,
-                                                        num_prompts=4)
+    bla = BLAHead(in_dim=16, text_dim=12, init="default")  # a zero last layer would send no gradient to `tokens`
+    dca = DCAHead(num_classes=10, box_dim=10, caption_dim=24, dim=8, num_prompts=4)
     tokens, target = torch.randn(5, 16).to(BF16).requires_grad_(), torch.randn(5, 12)
     cls, box, cap = (torch.randn(5, n).to(BF16).requires_grad_() for n in (10, 10, 24))
     with torch.autocast("cpu", dtype=BF16):
