@@ -31,3 +31,6 @@ dca:
   num_classes: 10
   box_dim: 10
   caption_dim: 32000          # TOD3Cap's LLaMA-7B tokenizer (its adapter asserts vocab_size == 32000)
+  # Φ^cap projects the caption logits through the LM's frozen output embedding; TOD3Cap's LLaMA is not a Hugging
+  # Face model (no get_output_embeddings()), so name the weight: the Linear that makes the logits
+  output_embedding: llama_adapter.llama.output.weight
