@@ -106,6 +106,8 @@ MY_MTA_CONFIG = {
         "box_tap": {"module": "det", "select": "[1]"},
         "caption_tap": {"module": "cap.lm", "select": ".logits"},
         "num_classes": NUM_CLASSES, "box_dim": 10, "caption_dim": VOCAB, "dim": 64, "num_prompts": 8,
+        # Φ^cap projects the logits through the LM's output embedding: MyLM is no Hugging Face model, so name it
+        "output_embedding": "cap.lm.out.weight",
     },
 }
 
