@@ -208,17 +208,9 @@ class MTAConfig:
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         self.monitor.validate()
         check_objective(self.bla.objective, "mta.bla.objective")
-        from mta_plugin.heads.bla import INITS, INPUT_NORMS
+        from mta_plugin.heads.bla import check_bla_options
 
-        if self.bla.input_norm not in INPUT_NORMS:
-            raise MTAConfigError(
-                f"Expected `mta.bla.input_norm` to be one of {INPUT_NORMS}, got {self.bla.input_norm!r}"
-            )
-        if self.bla.init not in INITS or (self.bla.init == "zero_last" and self.bla.objective != "mse"):
-            raise MTAConfigError(
-                f"Expected `mta.bla.init` to be one of {INITS} (zero_last only with objective mse), got "
-                f"{self.bla.init!r} with objective {self.bla.objective!r}"
-            )
+        check_bla_options(self.bla.input_norm, self.bla.init, self.bla.objective, "mta.bla")
         check_objective(self.dca.objective, "mta.dca.objective")
         self.dca.check_caption_projection()
         for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):

@@ -49,7 +49,7 @@ SCALARS: dict[str, dict[str, Any]] = {
 }
 
 # Integer values that must be positive when set (a 0 would only fail at the evaluation after training).
-POSITIVE_OR_NULL = {"train": ("evaluate.gt_box_max_objects",), "eval": ("gt_box_max_objects",)}
+POSITIVE_OR_NULL = {"train": ("torch_threads", "evaluate.gt_box_max_objects"), "eval": ("gt_box_max_objects",)}
 
 # Blocks whose sub-keys are all listed in SCALARS (an added sub-key is a typo).
 CLOSED_BLOCKS = {"train": ("evaluate", "export")}

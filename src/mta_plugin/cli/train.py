@@ -79,11 +79,12 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
 
 
 def _set_threads(threads: int | None) -> int:
-    """Apply ``torch_threads`` (an int, checked by validate_config, or None for torch's default); return the count."""
+    """Apply ``torch_threads`` (a positive int, checked by validate_config, or None for torch's default); return the
+    count in force."""
     import torch
 
     if threads is not None:
-        torch.set_num_threads(max(int(threads), 1))
+        torch.set_num_threads(int(threads))
     return torch.get_num_threads()
 
 

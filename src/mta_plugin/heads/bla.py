@@ -43,6 +43,24 @@ INPUT_NORMS = ("layernorm", "none")
 INITS = ("auto", "zero_last", "default")
 
 
+def check_bla_options(input_norm: str, init: str, objective: str, where: str = "bla") -> None:
+    """Raise :class:`MTAConfigError` for an unknown ``input_norm`` / ``init``, or ``zero_last`` without ``mse``.
+
+    Example:
+        >>> check_bla_options("layernorm", "auto", "clip")
+    """
+    if input_norm not in INPUT_NORMS:
+        raise MTAConfigError(f"Expected `{where}.input_norm` to be one of {INPUT_NORMS}, got {input_norm!r}")
+    if init not in INITS:
+        raise MTAConfigError(f"Expected `{where}.init` to be one of {INITS}, got {init!r}")
+    if init == "zero_last" and objective != "mse":
+        raise MTAConfigError(
+            f"Expected `{where}.init: zero_last` only with `{where}.objective: mse`, got objective {objective!r}: "
+            "the cosine and clip objectives normalise Φ^Q's output, which has no gradient at zero. "
+            "HINT: `init: auto`."
+        )
+
+
 @dataclass
 class BLAOutput:
     """Loss and detached diagnostics of one BLA step."""
@@ -86,15 +104,7 @@ class BLAHead(nn.Module):
     ) -> None:
         super().__init__()
         self.objective = check_objective(objective, "bla.objective")
-        if input_norm not in INPUT_NORMS:
-            raise MTAConfigError(f"Expected `bla.input_norm` to be one of {INPUT_NORMS}, got {input_norm!r}")
-        if init not in INITS:
-            raise MTAConfigError(f"Expected `bla.init` to be one of {INITS}, got {init!r}")
-        if init == "zero_last" and objective != "mse":
-            raise MTAConfigError(
-                f"Expected `bla.init: zero_last` only with `bla.objective: mse`, got objective {objective!r}: the "
-                "cosine and clip objectives normalise Φ^Q's output, which has no gradient at zero. HINT: `init: auto`."
-            )
+        check_bla_options(input_norm, init, objective, "bla")
         self.in_dim, self.text_dim = in_dim, text_dim
         self.input_norm = input_norm
         self.proj = projection_mlp(in_dim, text_dim, hidden_dim, num_layers, "bla.proj")

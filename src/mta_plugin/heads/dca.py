@@ -12,12 +12,13 @@ through ĉ, b̂ and ô.
 Φ^cap has two forms (``caption_projection``):
 
 * ``"output_embedding"`` (what ``mta.dca.caption_projection: auto`` builds when the LM exposes its output
-  embedding ``W_out [V, H]``): ``x_cap = MLP(LN_H(LN_V(ô̄) · W_out))``: the layer-normed token-mean logits
+  embedding ``W_out [V, H]``): ``x_cap = MLP(LN_H(LN_V(ô̄) · W_out) / √H)``: the layer-normed token-mean logits
   ô̄ are projected through the LM's own output embedding (detached: DCA trains the logits, not W_out, through
-  this route; held by reference, never owned) to the LM width H, layer-normed again (no parameters) and mapped
-  H → D by a small MLP. Logits are linear in the LM's hidden state, ``ô_t = W_out h_t``, so this is a fixed
-  linear image of the mean hidden state (``W_outᵀW_out h̄`` up to the layer norms), at O(M·V·H) and without an
-  ``[M, T, V]`` temporary. No trainable weight is V wide: an Adam step moves the output by ~lr·H, not ~lr·V.
+  this route; held by reference, never owned) to the LM width H, layer-normed again (no parameters), scaled to
+  unit norm and mapped H → D by a small MLP. Logits are linear in the LM's hidden state, ``ô_t = W_out h_t``, so
+  this is a fixed linear image of the mean hidden state (``W_outᵀW_out h̄`` up to the layer norms), at O(M·V·H)
+  and without an ``[M, T, V]`` temporary. No trainable weight is V wide, and the unit-norm input keeps an Adam
+  step's change of the output at ~lr·√H (not ~lr·V, nor ~lr·H).
 * ``"low_rank"``: ``MLP(LN_V(ô̄))`` with a factorised first layer ``V → rank``. At real vocabularies its output
   norm grows ~lr·V per Adam step, the prompt attention collapses (``DCAOutput.attention_entropy`` → 0) and DCA
   stops learning (``benchmarks/bench_dca_caption_projection.py``); kept for LMs that expose no output embedding.
@@ -203,7 +204,7 @@ class DCAHead(nn.Module):
         caption_hidden_dim: hidden width of Φ^cap (``None``: ``hidden_dim`` if given, else D). Never
             ``max(in, out)``: that is a V × V layer (16.5 B parameters at V = 128,256).
         caption_projection: ``"low_rank"`` (Φ^cap = MLP over V with the ``caption_rank`` first layer) or
-            ``"output_embedding"`` (Φ^cap = MLP over ``LN_H(LN_V(ô̄) @ W_out)``: see the module docstring;
+            ``"output_embedding"`` (Φ^cap = MLP over ``LN_H(LN_V(ô̄) @ W_out) / √H``: see the module docstring;
             needs ``output_embedding``). The default stays ``"low_rank"`` here because a bare head knows no LM;
             :class:`mta_plugin.core.MTA` picks ``"output_embedding"`` whenever it finds ``W_out``.
         output_embedding: the LM's output embedding ``W_out [V, H]``: a :class:`WeightRef` (read at every

@@ -304,11 +304,7 @@ class TOD3CapLite(nn.Module):
     ) -> torch.Tensor:
         if self.box_input == "pred":
             return last_bbox_preds[rows.sample_index, rows.query_index]
-        codes = last_bbox_preds.new_zeros(len(rows.captions), BOX_CODE_SIZE)
-        for r, (b, g) in enumerate(zip(rows.sample_index.tolist(), rows.gt_index.tolist())):
-            if g >= 0:
-                codes[r] = encode_boxes(gt_boxes[b][g])
-        return torch.nan_to_num(codes, nan=0.0)
+        return _gt_box_codes(gt_boxes, rows.sample_index.tolist(), rows.gt_index.tolist(), last_bbox_preds)
 
     def tokenize_captions(
         self, captions: Sequence[str], has_caption: torch.Tensor
@@ -517,10 +513,7 @@ class TOD3CapLite(nn.Module):
         sample_index = torch.tensor(sample, dtype=torch.long, device=device)
         gt_index = torch.tensor(gt, dtype=torch.long, device=device)
         boxes = [boxes.to(device=device, dtype=bev.dtype) for boxes in batch["gt_boxes"]]
-        codes = bev.new_zeros(len(gt), BOX_CODE_SIZE)
-        for r, (b, g) in enumerate(zip(sample, gt)):
-            codes[r] = encode_boxes(boxes[b][g])
-        codes = torch.nan_to_num(codes, nan=0.0)  # as _box_tokens: nuScenes GT may lack a velocity
+        codes = _gt_box_codes(boxes, sample, gt, bev)
         texts: list[str] = []
         nll, tokens = [], []
         for lo in range(0, len(gt), GT_BOX_ROWS_PER_CALL):
@@ -546,6 +539,18 @@ class TOD3CapLite(nn.Module):
         ce = F.cross_entropy(logits.float().flatten(0, 1), target_ids.flatten(), ignore_index=IGNORE_INDEX,
                              reduction="none").view(target_ids.shape)
         return ce.sum(dim=1, dtype=torch.float64), mask.sum(dim=1)
+
+
+def _gt_box_codes(
+    gt_boxes: Sequence[torch.Tensor], sample: Sequence[int], gt: Sequence[int], like: torch.Tensor
+) -> torch.Tensor:
+    """Box codes ``[R, 10]`` of GT box ``gt[r]`` of sample ``sample[r]`` (zeros where ``gt[r] < 0``), NaN → 0
+    (nuScenes GT may lack a velocity); ``like`` gives the dtype and device."""
+    codes = like.new_zeros(len(gt), BOX_CODE_SIZE)
+    for r, (b, g) in enumerate(zip(sample, gt)):
+        if g >= 0:
+            codes[r] = encode_boxes(gt_boxes[b][g])
+    return torch.nan_to_num(codes, nan=0.0)
 
 
 def _gt_box_fields(found: GTBoxCaptions, sample: int) -> dict[str, Any]:
