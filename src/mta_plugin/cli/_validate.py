@@ -24,7 +24,7 @@ from mta_plugin.errors import MTAConfigError
 KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
     "train": frozenset({"task_name", "seed", "torch_threads", "ckpt_path", "loss_weights", "optimizer",
                         "warm_text_cache", "evaluate", "export", "mta", "model", "data", "trainer", "logger",
-                        "callbacks", "paths"}),
+                        "callbacks", "paths", "stages"}),
     "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "gt_box_captions",
                        "gt_box_max_objects", "allow_pickle", "data", "paths"}),
     "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),

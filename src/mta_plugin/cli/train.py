@@ -23,6 +23,9 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     from mta_plugin.cli._validate import validate_config
 
     validate_config(cfg, "train")  # before any file is written or any data generated
+    from mta_plugin.reference.stages import prepare_stages
+
+    cfg = prepare_stages(cfg)  # stage 0 / stage 1 (experiment=paper_regime): built once, then reused
     import lightning.pytorch as pl
     from hydra.utils import instantiate
 
@@ -66,6 +69,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
         "output_dir": str(out),
         "overrides": _overrides(),
         "init_from": getattr(model, "init_from_report", None),  # model.init_from: loaded / missing / unexpected
+        "stages": OmegaConf.to_container(cfg.stages.used) if cfg.get("stages") else None,
     }
     if trainer.is_global_zero:
         _after_fit(cfg, model, dm, trainer, logger, out, results)

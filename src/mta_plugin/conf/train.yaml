@@ -24,6 +24,9 @@ seed: 0
 torch_threads: null
 mta:
   seed: ${seed}   # the heads' own stream follows the run's seed (it never draws from the global one)
+# cached preparation stages shared by every arm (experiment=paper_regime): stage 0 pretrains the LM on the
+# captions, stage 1 the detector; null: none (see mta_plugin.reference.stages)
+stages: null
 # a Lightning checkpoint (last.ckpt) to resume from: global step, optimizer, schedulers, MTA heads and counters
 ckpt_path: null
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
