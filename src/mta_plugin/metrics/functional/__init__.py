@@ -1,8 +1,9 @@
-"""Functional twins of the metrics: caption scorers, 3D IoU, nuScenes detection, dense captioning."""
+"""Functional twins of the metrics: caption scorers, 3D IoU, nuScenes detection, dense captioning, coherence."""
 
 from mta_plugin.metrics.functional.bleu import bleu_score, sentence_bleu_scores
 from mta_plugin.metrics.functional.captions import caption_scores
 from mta_plugin.metrics.functional.cider import cider_d, sentence_cider_d
+from mta_plugin.metrics.functional.coherence import caption_coherence, parse_caption
 from mta_plugin.metrics.functional.dense_captioning import dense_captioning
 from mta_plugin.metrics.functional.iou3d import box_iou_3d, box_iou_3d_pairwise, scale_iou
 from mta_plugin.metrics.functional.meteor import MeteorScorer, meteor_score, sentence_meteor
@@ -21,12 +22,14 @@ __all__ = [
     "bleu_score",
     "box_iou_3d",
     "box_iou_3d_pairwise",
+    "caption_coherence",
     "caption_scores",
     "cider_d",
     "class_groups",
     "dense_captioning",
     "meteor_score",
     "nuscenes_detection",
+    "parse_caption",
     "ptb_tokenize",
     "rouge_l",
     "scale_iou",
