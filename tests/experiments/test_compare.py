@@ -149,7 +149,10 @@ def test_a_real_tiny_compare_multirun(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     table = list(csv.DictReader((sweep / "summary.csv").open()))
     assert {r["arm"] for r in table} == {"mta=disabled", "mta=default"}
-    assert {r["metric"] for r in table} == set(METRICS)
+    # the coherence fractions are NaN (null, not reported) when a 2-batch model's captions state no class,
+    # direction or distance; every other metric is reported
+    coherence = {m for m in METRICS if m.startswith("coherence/")}
+    assert set(METRICS) - coherence <= {r["metric"] for r in table} <= set(METRICS)
     assert all(r["n"] == "2" for r in table) and all(r["n_pairs"] == "2" for r in table if r["baseline"] == "False")
     summary = (sweep / "summary.md").read_text()
     assert "## Noise floor" in summary and "Every run at torch_threads = 1." in summary

@@ -297,3 +297,14 @@ def test_det_keys_are_not_read():
     pred.update(det_boxes=torch.zeros(3, 9), det_labels=torch.tensor([8, 8, 8]), det_scores=torch.ones(3))
     got = _values(caption_coherence([pred]))
     assert (got["coherence/class"], got["coherence/direction"], got["coherence/captions"]) == (1.0, 1.0, 1.0)
+
+
+def test_the_doctests_run():
+    import doctest
+
+    from mta_plugin.metrics import coherence
+    from mta_plugin.metrics.functional import coherence as functional_coherence
+
+    for module in (coherence, functional_coherence):
+        result = doctest.testmod(module)
+        assert result.failed == 0 and result.attempted > 0, module.__name__

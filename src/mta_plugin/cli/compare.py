@@ -42,7 +42,7 @@ from mta_plugin._fileio import atomic_open
 from mta_plugin.errors import DataFormatError, MTAError, MTAWarning
 
 METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare", "GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L",
-           "GT-NLL")
+           "GT-NLL", "coherence/class", "coherence/direction", "coherence/distance")
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 PAIR_KEY = "seed"

@@ -35,6 +35,7 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
         module.metrics_cfg["mode"] = str(cfg.mode)
     module.metrics_cfg["gt_box_captions"] = bool(cfg.gt_box_captions)
     module.metrics_cfg["gt_box_max_objects"] = cfg.gt_box_max_objects
+    module.metrics_cfg["coherence"] = bool(cfg.coherence)
     data = data_config(cfg, cfg.checkpoint, payload, overrides)
     log.info("Data of %s: %s", cfg.checkpoint, data_root_note(data))
     dm = build_datamodule(data, "validate" if cfg.split == "val" else "test")
@@ -47,7 +48,8 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
                    "data": data, "pictures": [str(p) for p in pictures] + result.plots,
                    "nuscenes_results": str(submission.write(out / SUBMISSION_FILE))}
     write_json_atomic(out / "results.json", payload_out)
-    main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5", "GT-CIDEr", "GT-NLL")
+    main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5", "GT-CIDEr", "GT-NLL",
+                 "coherence/class", "coherence/direction", "coherence/distance")
     log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,
              ", ".join(f"{k}={result.metrics[k]:.4f}" for k in main_keys if k in result.metrics))
     return payload_out

@@ -32,7 +32,7 @@ DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
 DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
 DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
 DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True,
-                   "gt_box_captions": True, "gt_box_max_objects": None}
+                   "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True}
 
 
 def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
@@ -73,7 +73,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             ``detection`` (compute nuScenes detection metrics at validation), ``gt_box_captions``
             (also caption every captioned GT object from its GT box and score the GT captions
             teacher-forced: :class:`~mta_plugin.metrics.GTBoxCaptioning`'s ``GT-CIDEr``, ``GT-NLL``, ...)
-            and ``gt_box_max_objects`` (at most this many GT objects per sample for it; None: all).
+            ``gt_box_max_objects`` (at most this many GT objects per sample for it; None: all) and
+            ``coherence`` (whether each caption names its box's class, direction and distance:
+            :class:`~mta_plugin.metrics.CaptionCoherence`'s ``coherence/class``, ...).
             ``mta-train`` / ``mta-eval`` set the last two from ``evaluate.*`` / their own keys.
         class_frequencies: training-set object count per class (rare/common/frequent breakdown).
         init_from: checkpoint whose weights start this run (TOD3Cap's stage 2 from stage 1); see
@@ -101,6 +103,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         self.optim_cfg = _merged(DEFAULT_OPTIMIZER, optimizer, "optimizer")
         self.generation = _merged(DEFAULT_GENERATION, generation, "generation")
         self.metrics_cfg = _merged(DEFAULT_METRICS, metrics, "metrics")
+        coherence = self.metrics_cfg["coherence"]
+        if not isinstance(coherence, bool):
+            raise MTAConfigError(f"Expected `metrics.coherence` to be true or false, got {coherence!r}")
         if tokenizer is None and caption_corpus is not None:
             warnings.warn(
                 "Building the tokenizer from `caption_corpus` without saving it: a checkpoint of this module "
@@ -148,7 +153,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
 
     # ------------------------------------------------------------ evaluation
     def build_metrics(self) -> dict[str, Any]:
-        from mta_plugin.metrics import DenseCaptioning, GTBoxCaptioning
+        from mta_plugin.metrics import CaptionCoherence, DenseCaptioning, GTBoxCaptioning
         from mta_plugin.reference.detection_metric import ReferenceDetection
 
         cfg = self.metrics_cfg
@@ -163,6 +168,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         if cfg["gt_box_captions"]:
             # what the captioner makes of GT boxes: m@IoU above is mostly the detector's recall at a low mAP
             metrics["gt_box_captioning"] = GTBoxCaptioning(scorers=scorers)
+        if cfg["coherence"]:
+            # each caption against its own box (class, direction, distance): no GT involved
+            metrics["coherence"] = CaptionCoherence()
         return metrics
 
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:

@@ -12,4 +12,4 @@ generation: {max_new_tokens: 32, top_p: null, temperature: 1.0}
 # and results.json, shape mismatches are refused.
 init_from: null
 init_from_modules: null
-metrics: {iou_thresholds: [0.25, 0.5], meteor: false, mode: paper, detection: true}
+metrics: {iou_thresholds: [0.25, 0.5], meteor: false, mode: paper, detection: true, coherence: true}
