@@ -36,6 +36,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import torch
@@ -127,6 +128,7 @@ _PRONOUNS = frozenset({"it", "them", "him", "her", "which", "its", "his", "their
 _FRONT_BACK = {"front": 0.0, "back": 180.0, "rear": 180.0}
 _SIDES = {"left": 90.0, "right": -90.0}
 _PREPOSITIONS = frozenset({"in", "on", "at", "to"})
+_DIRECTION_STARTS = _PREPOSITIONS | {"ahead", "behind"}
 _OPTIONAL_AFTER = frozenset({"hand", "side", "sides", "corner"})
 # "in the left lane", "on the right sidewalk": a place named by its side, not the object's bearing
 _PLACE_NOUNS = frozenset({"lane", "lanes", "turn", "sidewalk", "pavement", "shoulder", "curb", "kerb", "edge",
@@ -175,8 +177,11 @@ class CaptionFacts:
     distance: float | None
 
 
+@lru_cache(maxsize=1 << 16)
 def parse_caption(caption: str) -> CaptionFacts:
     """The class, direction and distance a caption states about its subject (the first of each).
+
+    Results are cached by caption text (generated captions repeat).
 
     Example:
         >>> parse_caption("A white sedan parked on the right side of the road, about 15 meters behind the ego car.")
@@ -299,10 +304,11 @@ def caption_bearing(tokens: Sequence[str]) -> float | None:
     side of the road``, ``behind it``), a side naming a place (``in the left lane``) and ``to the <d>``
     after a motion verb (``driving to the left``).
     """
-    for i in range(len(tokens)):
-        bearing = _direction_at(tokens, i)
-        if bearing is not None:
-            return bearing
+    for i, token in enumerate(tokens):
+        if token in _DIRECTION_STARTS:
+            bearing = _direction_at(tokens, i)
+            if bearing is not None:
+                return bearing
     return None
 
 
@@ -337,10 +343,11 @@ def caption_distance(tokens: Sequence[str]) -> float | None:
     width``), speeds (``10 m/s``), bounds (``within 10 m``, ``more than 5 meters``) and distances from
     anything but the ego car (``3 meters from the curb``).
     """
-    for i in range(len(tokens)):
-        distance = _distance_at(tokens, i)
-        if distance is not None:
-            return distance
+    for i, token in enumerate(tokens):
+        if token[0].isdigit():
+            distance = _distance_at(tokens, i)
+            if distance is not None:
+                return distance
     return None
 
 
