@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mta_plugin.boxes import DETECTION_CLASSES
-from mta_plugin.data.synthetic.captions import _DIRECTIONS, direction_phrase, object_captions
+from mta_plugin.data.synthetic.captions import direction_phrase, object_captions
 from mta_plugin.data.synthetic.scenes import sample_scene
 from mta_plugin.errors import DataFormatError, MTAConfigError
 from mta_plugin.metrics import COHERENCE_METRICS, CaptionCoherence
@@ -124,12 +124,15 @@ def test_the_first_named_class_is_the_subject():
 
 
 def test_every_direction_phrase_parses_to_its_own_sector():
-    for k, phrase in enumerate(_DIRECTIONS):
+    phrases = set()
+    for k in range(8):
         centre = 45.0 * k if k <= 4 else 45.0 * k - 360.0  # in (-180, 180]
         theta = math.radians(45.0 * k)
-        assert direction_phrase(10 * math.cos(theta), 10 * math.sin(theta)) == phrase
+        phrase = direction_phrase(10 * math.cos(theta), 10 * math.sin(theta))
+        phrases.add(phrase)
         for template in ("A car {}.", "It is {}.", "A car about 12 meters away {}, driving to the left."):
             assert parse_caption(template.format(phrase)).bearing == centre, (template, phrase)
+    assert len(phrases) == 8
 
 
 def test_sector_borders_do_not_flip():
