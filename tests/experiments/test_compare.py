@@ -159,3 +159,25 @@ def test_a_real_tiny_compare_multirun(tmp_path):
     assert "noise floor (baseline std over seeds):" in done.stdout
     assert sorted(p.name for p in sweep.iterdir() if p.is_dir()) == [  # run folders named by their overrides
         "mta=default,seed=0", "mta=default,seed=1", "mta=disabled,seed=0", "mta=disabled,seed=1"]
+
+
+def test_metrics_from_a_re_evaluation_replace_and_extend_the_runs_own(tmp_path):
+    sweep = _sweep(tmp_path)
+    for i, (arm, seed) in enumerate(sorted(NUMBERS)):
+        (sweep / str(i) / "eval").mkdir()
+        # the re-evaluation moves CIDEr@0.5 by +1 for the MTA arm only and adds a new metric
+        cider = NUMBERS[(arm, seed)][1] + (1.0 if arm == "default" else 0.0)
+        payload = {"metrics": {"CIDEr@0.5": cider, "coherence/class": 0.5 + 0.1 * seed}}
+        (sweep / str(i) / "eval" / "results.json").write_text(json.dumps(payload))
+    result = compare(sweep, metrics=["mAP", "CIDEr@0.5", "coherence/class"], metrics_from=Path("eval/results.json"))
+    rows = _rows(result)
+    assert rows[("mta=default", "mAP")]["diff_mean"] == pytest.approx((0.06 + 0.01 + 0.03) / 3)  # kept
+    assert rows[("mta=default", "CIDEr@0.5")]["diff_mean"] == pytest.approx(1.0 + (0.10 + 0.30 - 0.10) / 3)
+    assert rows[("mta=disabled", "coherence/class")]["mean"] == pytest.approx(0.6)
+    assert rows[("mta=default", "coherence/class")]["diff_mean"] == pytest.approx(0.0)
+    assert "eval/results.json" in (sweep / "summary.md").read_text()
+    (sweep / "0" / "eval" / "results.json").unlink()
+    with pytest.raises(DataFormatError, match=r"results.json and eval/results.json, got 1 of 6 without them: 0"):
+        compare(sweep, metrics=["mAP"], metrics_from=Path("eval/results.json"))
+    with pytest.raises(DataFormatError, match="relative to each run folder"):
+        compare(sweep, metrics=["mAP"], metrics_from=tmp_path / "eval.json")

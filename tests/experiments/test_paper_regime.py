@@ -19,7 +19,13 @@ from safetensors.torch import load_file
 
 from mta_plugin.cli.train import run_train
 from mta_plugin.errors import MTAConfigError
-from mta_plugin.reference.stages import STAGE_FILE, prepare_stages, pretrain_caption_lm
+from mta_plugin.reference.stages import (
+    DETECTOR_DEFAULTS,
+    STAGE_FILE,
+    detector_stage_key,
+    prepare_stages,
+    pretrain_caption_lm,
+)
 
 TINY = [
     "experiment=paper_regime",
@@ -118,3 +124,16 @@ def test_stage_settings_are_checked_before_any_work(tmp_path, overrides, match):
     with pytest.raises(MTAConfigError, match=match):
         prepare_stages(_cfg(tmp_path, "bad", overrides))
     assert not (tmp_path / "stages").exists()
+
+
+def test_the_arms_settings_do_not_reach_the_detector_stage_key(tmp_path):
+    settings = dict(DETECTOR_DEFAULTS)
+    key = detector_stage_key(_cfg(tmp_path, "a", ["mta=disabled", "seed=0"]), settings)
+    # another arm, seed, length and console (a 40-step monitored run) share stage 1
+    other = ["mta=default", "seed=4", "trainer.max_epochs=7", "trainer.max_steps=40", "trainer.log_every_n_steps=1",
+             "trainer.enable_progress_bar=false", "~callbacks.model_checkpoint", "model.metrics.coherence=false"]
+    assert detector_stage_key(_cfg(tmp_path, "b", other), settings) == key
+    # what stage 1 trains does change it
+    for changed in (["optimizer.lr=1e-2"], ["data.generate_if_missing.num_scenes=6"], ["torch_threads=1"]):
+        assert detector_stage_key(_cfg(tmp_path, "c", changed), settings) != key, changed
+    assert detector_stage_key(_cfg(tmp_path, "d"), {**settings, "epochs": 2}) != key

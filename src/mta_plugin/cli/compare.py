@@ -94,16 +94,26 @@ def _read_overrides(run_dir: Path, results: dict[str, Any]) -> dict[str, str]:
     raise DataFormatError(f"Expected {run_dir / 'results.json'} to record `overrides` (or {hydra_file}), got neither")
 
 
-def _read_run(run_dir: Path) -> Run:
-    path = run_dir / "results.json"
+def _read_json(path: Path, writer: str) -> dict[str, Any]:
     try:
         results = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as err:
-        raise DataFormatError(f"Expected {path} to be a JSON file written by mta-train, got {err}") from None
+        raise DataFormatError(f"Expected {path} to be a JSON file written by {writer}, got {err}") from None
     if not isinstance(results, dict):
         raise DataFormatError(f"Expected {path} to hold a JSON object, got {type(results).__name__}")
-    raw = results.get("metrics") or {}
-    metrics = {k: float(v) for k, v in raw.items() if isinstance(v, int | float) and not isinstance(v, bool)}
+    return results
+
+
+def _numbers(raw: Any) -> dict[str, float]:
+    raw = raw if isinstance(raw, dict) else {}
+    return {k: float(v) for k, v in raw.items() if isinstance(v, int | float) and not isinstance(v, bool)}
+
+
+def _read_run(run_dir: Path, metrics_from: Path | None = None) -> Run:
+    results = _read_json(run_dir / "results.json", "mta-train")
+    metrics = _numbers(results.get("metrics"))
+    if metrics_from is not None:  # a later evaluation of the run's checkpoint (mta-eval): its metrics win
+        metrics.update(_numbers(_read_json(run_dir / metrics_from, "mta-eval").get("metrics")))
     mta = results.get("mta")
     enabled = mta.get("enabled") if isinstance(mta, dict) else None
     threads = results.get("torch_threads")
@@ -115,12 +125,20 @@ def _is_run_dir(path: Path) -> bool:
     return path.is_dir() and ((path / "results.json").is_file() or (path / ".hydra").is_dir())
 
 
-def read_sweep(sweep: Path, allow_missing: bool = False) -> tuple[list[Run], list[Path]]:
+def read_sweep(sweep: Path, allow_missing: bool = False,
+               metrics_from: Path | None = None) -> tuple[list[Run], list[Path]]:
     """Every run directory directly under ``sweep``; returns ``(runs, run dirs without results.json)``.
 
+    ``metrics_from`` (a path relative to each run folder, e.g. ``eval/results.json`` of an ``mta-eval`` of the
+    run's checkpoint) adds that file's metrics over the run's own: a sweep re-scored with a new metric without
+    retraining. The arms, pairs and thread counts still come from the run's ``results.json``.
+
     Raises:
-        DataFormatError: no run directory at all, or runs without ``results.json`` (unless ``allow_missing``).
+        DataFormatError: no run directory at all, or runs without ``results.json`` (or ``metrics_from``)
+            (unless ``allow_missing``).
     """
+    if metrics_from is not None and Path(metrics_from).is_absolute():
+        raise DataFormatError(f"Expected `--metrics-from` to be relative to each run folder, got {str(metrics_from)!r}")
     if not sweep.is_dir():
         raise DataFormatError(f"Expected `sweep_dir` to be a directory, got {str(sweep)!r}")
     dirs = sorted((p for p in sweep.iterdir() if _is_run_dir(p)), key=lambda p: (len(p.name), p.name))
@@ -129,14 +147,17 @@ def read_sweep(sweep: Path, allow_missing: bool = False) -> tuple[list[Run], lis
             f"Expected {sweep} to hold run directories (<n>/results.json of a Hydra multirun), found none. "
             "HINT: pass the sweep directory (hydra.sweep.dir), e.g. multirun/compare/<date>"
         )
-    missing = [p for p in dirs if not (p / "results.json").is_file()]
+    needed = ["results.json"] + ([str(metrics_from)] if metrics_from is not None else [])
+    missing = [p for p in dirs if not all((p / name).is_file() for name in needed)]
     if missing and not allow_missing:
         names = ", ".join(p.name for p in missing)
+        what = "a results.json" if metrics_from is None else " and ".join(needed)
         raise DataFormatError(
-            f"Expected every run of {sweep} to have a results.json, got {len(missing)} of {len(dirs)} without one: "
-            f"{names}. HINT: the run failed or is still running; rerun it, or pass --allow-missing to leave it out"
+            f"Expected every run of {sweep} to have {what}, got {len(missing)} of {len(dirs)} without "
+            f"{'one' if metrics_from is None else 'them'}: {names}. HINT: the run (or its evaluation) failed or is "
+            "still running; rerun it, or pass --allow-missing to leave it out"
         )
-    return [_read_run(p) for p in dirs if p not in missing], missing
+    return [_read_run(p, metrics_from) for p in dirs if p not in missing], missing
 
 
 # ------------------------------------------------------------------------------------------ grouping
@@ -375,11 +396,12 @@ def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[
 
 def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRICS, pair_key: str = PAIR_KEY,
             baseline: str | None = None, resamples: int = RESAMPLES, bootstrap_seed: int = BOOTSTRAP_SEED,
-            allow_missing: bool = False, allow_unpaired: bool = False) -> dict[str, Any]:
+            allow_missing: bool = False, allow_unpaired: bool = False,
+            metrics_from: Path | None = None) -> dict[str, Any]:
     """Read ``sweep``, write ``summary.{md,csv,png}`` into ``out`` (default: ``sweep``); return rows and paths."""
     if resamples < 1:
         raise MTAError(f"Expected `--resamples` to be a positive int, got {resamples}")
-    runs, missing = read_sweep(sweep, allow_missing)
+    runs, missing = read_sweep(sweep, allow_missing, metrics_from)
     if not runs:
         raise DataFormatError(f"Expected at least one run of {sweep} with a results.json, got none")
     arms = group_arms(runs, pair_key)
@@ -401,6 +423,8 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
         warnings.warn(f"mta-compare: runs at different torch thread counts ({spread})", MTAWarning, stacklevel=2)
     elif None not in threads:
         notes.append(f"Every run at torch_threads = {next(iter(threads))}.")
+    if metrics_from is not None:
+        notes.append(f"Metrics of each run's `{metrics_from}` over its results.json (a re-evaluation).")
     if missing:
         notes.append(f"{len(missing)} run(s) without results.json left out: {', '.join(p.name for p in missing)}.")
     absent = [m for m in metrics if m not in reported]
@@ -433,6 +457,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--bootstrap-seed", type=int, default=BOOTSTRAP_SEED, help="bootstrap generator seed")
     parser.add_argument("--allow-missing", action="store_true", help="leave out runs without results.json")
     parser.add_argument("--allow-unpaired", action="store_true", help="compare the seeds common to both arms")
+    parser.add_argument("--metrics-from", type=Path, default=None,
+                        help="a results.json relative to each run folder whose metrics are used over the run's own "
+                             "(e.g. eval/results.json of `mta-eval checkpoint=<run>/checkpoints/last.ckpt "
+                             "hydra.run.dir=<run>/eval`)")
     return parser.parse_args(argv)
 
 
@@ -440,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of ``mta-compare``."""
     args = parse_args(argv)
     result = compare(args.sweep_dir, args.out, args.metrics, args.pair_key, args.baseline, args.resamples,
-                     args.bootstrap_seed, args.allow_missing, args.allow_unpaired)
+                     args.bootstrap_seed, args.allow_missing, args.allow_unpaired, args.metrics_from)
     print(result["paths"]["md"].read_text(encoding="utf-8"))
     print(noise_floor_line(result["rows"]))
     print("\n".join(f"wrote {path}" for path in result["paths"].values()))

@@ -58,6 +58,9 @@ CAPTION_LM_DEFAULTS: dict[str, Any] = {
 }
 """``stages.caption_lm`` settings and their defaults."""
 
+STAGE_LOG_EVERY_N_STEPS = 5
+"""Stage 1 logs every 5 steps whatever the run's ``trainer.log_every_n_steps``."""
+
 DETECTOR_DEFAULTS: dict[str, Any] = {
     "enabled": True,
     "epochs": 5,
@@ -328,6 +331,16 @@ def detector_stage_config(cfg: DictConfig, settings: Mapping[str, Any], folder: 
         stage.mta.enabled = False
         stage.loss_weights.lm = 0.0
         stage.trainer.max_epochs = int(settings["epochs"])
+        # what the run's own trainer settings say about its length or its console does not reach stage 1
+        # (they would also change the stage's key: a 40-step monitored run would rebuild the detector)
+        stage.trainer.max_steps = -1
+        stage.trainer.log_every_n_steps = STAGE_LOG_EVERY_N_STEPS
+        stage.trainer.enable_progress_bar = True
+        callbacks = stage.get("callbacks") or {}
+        if not any(str((node or {}).get("_target_", "")).endswith("ModelCheckpoint") for node in callbacks.values()):
+            stage.callbacks = {**callbacks, "model_checkpoint": {
+                "_target_": "lightning.pytorch.callbacks.ModelCheckpoint",
+                "dirpath": "${paths.output_dir}/checkpoints", "save_last": True}}
         stage.model.init_from = None
         stage.model.init_from_modules = None
         if stage.model.get("stack") is not None:
@@ -340,15 +353,20 @@ def detector_stage_config(cfg: DictConfig, settings: Mapping[str, Any], folder: 
     return stage
 
 
-def ensure_detector_stage(cfg: DictConfig, settings: Mapping[str, Any], cache: Path) -> Path:
-    """The stage-1 folder (an ``mta-train`` run folder with ``checkpoints/last.ckpt``), built if missing."""
+def detector_stage_key(cfg: DictConfig, settings: Mapping[str, Any]) -> str:
+    """The hash of what stage 1 trains: its seed, data, model, optimizer, loss weights, trainer and threads."""
     probe = detector_stage_config(cfg, settings, Path("."))
     determined = {k: _plain(probe[k])
                   for k in ("seed", "data", "model", "optimizer", "loss_weights", "trainer", "torch_threads")
                   if k in probe}
     for key in ("metrics", "generation"):  # evaluation settings: they do not change what stage 1 trains
         determined["model"].pop(key, None)
-    key = _key({"stage": "detector", "config": determined})
+    return _key({"stage": "detector", "config": determined})
+
+
+def ensure_detector_stage(cfg: DictConfig, settings: Mapping[str, Any], cache: Path) -> Path:
+    """The stage-1 folder (an ``mta-train`` run folder with ``checkpoints/last.ckpt``), built if missing."""
+    key = detector_stage_key(cfg, settings)
     folder = cache / f"detector-{key}"
     with _locked(cache / f"detector-{key}.lock"):
         done = _complete(folder)
@@ -365,8 +383,8 @@ def ensure_detector_stage(cfg: DictConfig, settings: Mapping[str, Any], cache: P
                   "mAP": metrics.get("mAP"), "NDS": metrics.get("NDS"), "settings": dict(settings)}
         if not (folder / "checkpoints" / "last.ckpt").is_file():
             raise MTAConfigError(
-                f"Expected stage 1 to write `{folder}/checkpoints/last.ckpt`, got none. HINT: keep the "
-                "callbacks' ModelCheckpoint (save_last) in the run's config"
+                f"Expected stage 1 to write `{folder}/checkpoints/last.ckpt`, got none. HINT: the run's "
+                "ModelCheckpoint callback needs save_last: true"
             )
         atomic_write_json(folder / STAGE_FILE, report, indent=2)
     return folder
