@@ -9,6 +9,8 @@ order, initialisation and seed in every run; only the MTA loss differs.
 
     python benchmarks/plot_monitor_first_steps.py                      # 40 steps, outputs/monitor_first_steps/
     python benchmarks/plot_monitor_first_steps.py --steps 20 --num-scenes 10 --out /tmp/monitor.png
+    python benchmarks/plot_monitor_first_steps.py --experiment paper_regime --num-scenes 100 --skip-old-bla \
+        --stage-cache /path/to/sweep/stages    # the paper-like regime on the sweep's own stages
 
 It prints, per group, the means over the steps of ‖λ1·∇BLA‖ / ‖∇task‖, cos(∇MTA, ∇task), and the ratio of
 Adam's mean √v (MTA run / λ = 0 run) at the last step, and the mean pre-clip total gradient norm of each run.
@@ -57,12 +59,16 @@ def run_arm(label: str, extra: list[str], args: argparse.Namespace, workdir: Pat
         "~callbacks.model_checkpoint",
         f"data.generate_if_missing.num_scenes={args.num_scenes}",
         f"seed={args.seed}",
+        f"experiment={args.experiment}",
+        f"torch_threads={args.threads}",  # also part of stage 1's key: the sweep's stages are reused at its count
         "mta.monitor.every_n_steps=1",
         f"mta.monitor.groups={groups}",
         *extra,
     ]
     env = {**os.environ, "MTA_TEXT_CACHE": str(workdir / "text_cache"),
            "OMP_NUM_THREADS": str(args.threads)}
+    if args.stage_cache is not None:  # experiment=paper_regime: reuse a sweep's stage-0 LM and stage-1 detector
+        env["MTA_STAGE_CACHE"] = str(args.stage_cache.resolve())
     start = time.perf_counter()
     with open(workdir / f"{label}.log", "w") as log:
         done = subprocess.run([sys.executable, "-c", TRAIN, *overrides], cwd=workdir, env=env, stdout=log,
@@ -107,23 +113,30 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--workdir", type=Path, default=Path("outputs/monitor_first_steps"))
     parser.add_argument("--out", type=Path, default=None, help="PNG (default: <workdir>/monitor_first_steps.png)")
+    parser.add_argument("--experiment", default="demo", help="demo or paper_regime (its stages are built or reused)")
+    parser.add_argument("--stage-cache", type=Path, default=None,
+                        help="stages.cache_dir for paper_regime (default: $MTA_STAGE_CACHE or .cache/mta_stages)")
+    parser.add_argument("--skip-old-bla", action="store_true", help="leave out the arm with 0.1's BLA choices")
     args = parser.parse_args()
     workdir = args.workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
     base, old, mta = "lambda0", "mta_0.1_bla", "mta_default"
-    dirs = {base: run_arm(base, ["mta.bla.weight=0", "mta.dca.weight=0"], args, workdir),
-            old: run_arm(old, ["mta.bla.input_norm=none", "mta.bla.init=default"], args, workdir),
-            mta: run_arm(mta, [], args, workdir)}
+    dirs = {base: run_arm(base, ["mta.bla.weight=0", "mta.dca.weight=0"], args, workdir)}
+    if not args.skip_old_bla:
+        dirs[old] = run_arm(old, ["mta.bla.input_norm=none", "mta.bla.init=default"], args, workdir)
+    dirs[mta] = run_arm(mta, [], args, workdir)
     runs = {label: read_monitor_csv(d) for label, d in dirs.items()}
     out = args.out or workdir / "monitor_first_steps.png"
-    title = f"Gradient monitor, first {args.steps} steps of the demo (seed {args.seed})"
-    fig = plot_monitor({"λ1 = λ2 = 0 (= baseline)": runs[base], "MTA, 0.1's BLA (raw q, default init)": runs[old],
-                        "MTA default (q layer-normed, zero last layer)": runs[mta]}, out, groups=GROUPS, title=title)
+    title = f"Gradient monitor, first {args.steps} steps of experiment={args.experiment} (seed {args.seed})"
+    labels = {base: "λ1 = λ2 = 0 (= baseline)", old: "MTA, 0.1's BLA (raw q, default init)",
+              mta: "MTA default (q layer-normed, zero last layer)"}
+    fig = plot_monitor({labels[k]: v for k, v in runs.items()}, out, groups=GROUPS, title=title)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
-    summarise(runs, base, old)
-    summarise(runs, base, mta)
+    for label in runs:
+        if label != base:
+            summarise(runs, base, label)
     print(f"wrote {out}")
 
 
