@@ -1,7 +1,10 @@
 """Alignment objectives shared by BLA and DCA.
 
 All three take two ``[M, D]`` tensors whose rows are paired (row ``m`` of ``a``
-belongs with row ``m`` of ``b``) and return a scalar.
+belongs with row ``m`` of ``b``) and return a scalar. As modules they share one
+interface, :class:`AlignmentLoss`: ``forward(a, b) -> {"loss": scalar, "top1": scalar}``
+(``top1`` is the a→b retrieval accuracy for ``clip``, zero for the others);
+:func:`alignment_loss` gives the module of an objective name.
 
 * :func:`squared_l2_loss` — ``mean_m ||a_m - b_m||²``: squared L2 summed over the
   embedding dimension, averaged over objects (BLA's paper objective).
@@ -138,7 +141,38 @@ def clip_contrastive_loss(
     return loss, top1.detach()
 
 
-class ClipContrastiveLoss(nn.Module):
+class AlignmentLoss(nn.Module):
+    """The interface of every alignment objective: ``forward(a, b) -> {"loss": scalar, "top1": scalar}``.
+
+    ``a`` and ``b`` are ``[M, D]`` with paired rows; ``loss`` carries the gradient, ``top1`` is detached.
+
+    Example:
+        >>> out = alignment_loss("mse")(torch.ones(2, 3), torch.zeros(2, 3))
+        >>> sorted(out), out["loss"].item(), out["top1"].item()
+        (['loss', 'top1'], 3.0, 0.0)
+    """
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+
+class SquaredL2Loss(AlignmentLoss):
+    """:func:`squared_l2_loss` as an :class:`AlignmentLoss` (no parameters, ``top1`` zero)."""
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
+        loss = squared_l2_loss(a, b)
+        return {"loss": loss, "top1": loss.new_zeros(())}
+
+
+class NegativeCosineLoss(AlignmentLoss):
+    """:func:`negative_cosine_loss` as an :class:`AlignmentLoss` (no parameters, ``top1`` zero)."""
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
+        loss = negative_cosine_loss(a, b)
+        return {"loss": loss, "top1": loss.new_zeros(())}
+
+
+class ClipContrastiveLoss(AlignmentLoss):
     """CLIP loss with a learnable temperature.
 
     The temperature is stored as ``log(1/τ)`` (init ``τ = 0.07``); the scale
@@ -146,7 +180,6 @@ class ClipContrastiveLoss(nn.Module):
 
     ``logit_scale`` is a one-element vector, not a 0-d tensor: FSDP (both
     ``FullyShardedDataParallel`` and ``fully_shard``) refuses scalar parameters.
-    Checkpoints written with the former 0-d shape still load.
 
     Example:
         >>> loss_fn = ClipContrastiveLoss()
@@ -173,14 +206,33 @@ class ClipContrastiveLoss(nn.Module):
         """The clamped scale ``exp(logit_scale)`` as a 0-d tensor."""
         return self.logit_scale.exp().clamp(max=self.max_logit_scale).squeeze(0)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
-        key = prefix + "logit_scale"
-        if key in state_dict and state_dict[key].dim() == 0:  # written before logit_scale became [1]
-            state_dict[key] = state_dict[key].reshape(1)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
+        loss, top1 = clip_contrastive_loss(a, b, self.scale(), gather=self.gather_distributed)
+        return {"loss": loss, "top1": top1}
 
-    def forward(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return clip_contrastive_loss(a, b, self.scale(), gather=self.gather_distributed)
+
+STATELESS_LOSSES: dict[str, AlignmentLoss] = {"mse": SquaredL2Loss(), "cosine": NegativeCosineLoss()}
+"""One shared module per objective without parameters (what a head without the CLIP temperature calls)."""
+
+
+def alignment_loss(
+    objective: str,
+    temperature_init: float = 0.07,
+    max_logit_scale: float = 100.0,
+    gather_distributed: bool = False,
+) -> AlignmentLoss:
+    """The :class:`AlignmentLoss` of ``objective`` (``"mse"``, ``"cosine"`` or ``"clip"``).
+
+    The temperature settings matter for ``clip`` alone (the only objective with a parameter).
+
+    Example:
+        >>> type(alignment_loss("clip")).__name__, type(alignment_loss("cosine")).__name__
+        ('ClipContrastiveLoss', 'NegativeCosineLoss')
+    """
+    check_objective(objective, "objective")
+    if objective == "clip":
+        return ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)
+    return type(STATELESS_LOSSES[objective])()
 
 
 def check_objective(objective: str, where: str) -> str:

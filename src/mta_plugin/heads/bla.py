@@ -6,7 +6,7 @@ text encoder's embedding of the object's ground-truth caption. The ``cosine``
 and ``clip`` objectives are the paper's ablations.
 
 Two choices the paper leaves open decide whether BLA helps or starves the captioner
-(issue 15, measured on the reference stack):
+(measured on the reference stack):
 
 * **the scale of q_ℓ.** A Q-Former token carrying a box code in metres has a norm of
   ~50 (TOD3Cap's ``bbox_query = Linear(10, 768)`` alike); Φ^Q's output then starts at
@@ -24,20 +24,17 @@ Two choices the paper leaves open decide whether BLA helps or starves the captio
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from mta_plugin.errors import MTAConfigError, ShapeError
+from mta_plugin.heads._config import config_kwargs
 from mta_plugin.heads._mlp import projection_mlp
 from mta_plugin.heads._precision import no_autocast
-from mta_plugin.losses import (
-    ClipContrastiveLoss,
-    check_objective,
-    negative_cosine_loss,
-    squared_l2_loss,
-)
+from mta_plugin.losses import STATELESS_LOSSES, AlignmentLoss, ClipContrastiveLoss, check_objective
 
 INPUT_NORMS = ("layernorm", "none")
 INITS = ("auto", "zero_last", "default")
@@ -112,7 +109,18 @@ class BLAHead(nn.Module):
             last = [m for m in self.proj.modules() if isinstance(m, nn.Linear)][-1]
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
+        # the CLIP loss holds the learnable temperature (checkpoint key `clip.logit_scale`); mse and cosine hold nothing
         self.clip = ClipContrastiveLoss(temperature_init) if objective == "clip" else None
+
+    @classmethod
+    def from_config(cls, config: Any, in_dim: int, text_dim: int) -> BLAHead:
+        """The head of a :class:`~mta_plugin.config.BLAConfig` (fields named like the arguments), at these widths."""
+        return cls(**config_kwargs(cls, config, in_dim=in_dim, text_dim=text_dim))
+
+    @property
+    def loss_fn(self) -> AlignmentLoss:
+        """The objective as an :class:`~mta_plugin.losses.AlignmentLoss`."""
+        return self.clip if self.clip is not None else STATELESS_LOSSES[self.objective]
 
     def forward(self, object_tokens: torch.Tensor, text_embeddings: torch.Tensor) -> BLAOutput:
         """``object_tokens`` ``[M, in_dim]`` and ``text_embeddings`` ``[M, text_dim]``, rows paired.
@@ -138,15 +146,7 @@ class BLAHead(nn.Module):
             tokens = F.layer_norm(tokens, tokens.shape[-1:])
         projected = self.proj(tokens)
         target = text_embeddings.to(device=projected.device, dtype=projected.dtype).detach()
-        if self.objective == "mse":
-            loss = squared_l2_loss(projected, target)
-        elif self.objective == "cosine":
-            loss = negative_cosine_loss(projected, target)
-        else:
-            assert self.clip is not None
-            loss, _ = self.clip(projected, target)
-        if self.clip is not None and projected.shape[0] == 0:
-            loss = loss + 0.0 * self.clip.logit_scale
+        loss = self.loss_fn(projected, target)["loss"]
         with torch.no_grad():
             cos = F.cosine_similarity(projected, target, dim=-1).mean() if len(projected) else loss.new_zeros(())
         return BLAOutput(loss=loss, cosine=cos.detach(), num_objects=int(projected.shape[0]))

@@ -28,20 +28,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Union
+from typing import Any, Union
 
 import torch
 from torch import nn
 
 from mta_plugin.errors import MTAConfigError, ShapeError
+from mta_plugin.heads._config import config_kwargs
 from mta_plugin.heads._mlp import projection_mlp
 from mta_plugin.heads._precision import no_autocast
-from mta_plugin.losses import (
-    ClipContrastiveLoss,
-    check_objective,
-    negative_cosine_loss,
-    squared_l2_loss,
-)
+from mta_plugin.losses import STATELESS_LOSSES, AlignmentLoss, ClipContrastiveLoss, check_objective
 
 
 def masked_mean_over_tokens(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -295,11 +291,26 @@ class DCAHead(nn.Module):
                 )
             self.cap_proj = projection_mlp(caption_dim, dim, cap_hidden, num_layers, "dca.cap_proj", rank=caption_rank)
         self.prompts = PromptPool(num_prompts, dim)
+        # the CLIP loss holds the learnable temperature (checkpoint key `clip.logit_scale`); mse and cosine hold nothing
         self.clip = (
             ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)
             if objective == "clip"
             else None
         )
+
+    @classmethod
+    def from_config(cls, config: Any, **given: Any) -> DCAHead:
+        """The head of a :class:`~mta_plugin.config.DCAConfig` (its fields named like the arguments); ``given`` wins.
+
+        ``given`` holds what the config does not settle: the widths, the resolved ``caption_projection``
+        (the config's ``auto`` is no head choice) and the ``output_embedding`` reference.
+        """
+        return cls(**config_kwargs(cls, config, **given))
+
+    @property
+    def loss_fn(self) -> AlignmentLoss:
+        """The objective as an :class:`~mta_plugin.losses.AlignmentLoss`."""
+        return self.clip if self.clip is not None else STATELESS_LOSSES[self.objective]
 
     def _check(self, name: str, x: torch.Tensor, width: int, rows: int) -> None:
         if x.dim() != 2 or x.shape != (rows, width):
@@ -368,12 +379,5 @@ class DCAHead(nn.Module):
             return out
 
     def _align(self, p_det: torch.Tensor, p_cap: torch.Tensor, rows: int) -> DCAOutput:
-        top1 = p_det.new_zeros(())
-        if self.objective == "clip":
-            assert self.clip is not None
-            loss, top1 = self.clip(p_det, p_cap)
-        elif self.objective == "mse":
-            loss = squared_l2_loss(p_det, p_cap)
-        else:
-            loss = negative_cosine_loss(p_det, p_cap)
-        return DCAOutput(loss=loss, top1=top1, num_objects=rows)
+        out = self.loss_fn(p_det, p_cap)
+        return DCAOutput(loss=out["loss"], top1=out["top1"], num_objects=rows)
