@@ -168,9 +168,12 @@ class MTAConfig:
     # of these are left out of BLA and DCA, counted and logged; compared after strip, casefold and a final "."
     exclude_captions: list[str] = field(default_factory=lambda: list(TOD3CAP_FALLBACK_CAPTIONS))
     attribute: str = "mta"
-    # the heads initialise from their own CPU stream seeded with this, never from the global one (issue 15)
+    # the heads initialise from their own CPU stream seeded with this, never from the global one
     seed: int = 0
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    # the sections of registered objectives beyond BLA and DCA, by name (`mta.<name>` in a run config): an
+    # objective is on when its section is given and enabled (see mta_plugin.objectives.register_objective)
+    objectives: dict[str, Any] = field(default_factory=dict, metadata={"section": True})
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
@@ -191,9 +194,20 @@ class MTAConfig:
         bla = _build(BLAConfig, data.pop("bla", None) or {}, "mta.bla")
         dca = _build(DCAConfig, data.pop("dca", None) or {}, "mta.dca")
         monitor = _build(MonitorConfig, data.pop("monitor", None) or {}, "mta.monitor")
-        cfg = _build(cls, data, "mta", bla=bla, dca=dca, monitor=monitor)
+        from mta_plugin.objectives.registry import registered_objectives
+
+        objectives = {
+            name: _build(kind.config_class, data.pop(name) or {}, f"mta.{name}")
+            for name, kind in registered_objectives().items()
+            if name not in ("bla", "dca") and name in data
+        }
+        cfg = _build(cls, data, "mta", bla=bla, dca=dca, monitor=monitor, objectives=objectives)
         cfg.validate()
         return cfg
+
+    def sections(self) -> dict[str, Any]:
+        """Every objective's section by name, enabled or not: ``bla``, ``dca``, then :attr:`objectives`."""
+        return {"bla": self.bla, "dca": self.dca, **self.objectives}
 
     def validate(self) -> None:
         if not isinstance(self.exclude_captions, list | tuple) or not all(
@@ -213,17 +227,22 @@ class MTAConfig:
         check_bla_options(self.bla.input_norm, self.bla.init, self.bla.objective, "mta.bla")
         check_objective(self.dca.objective, "mta.dca.objective")
         self.dca.check_caption_projection()
-        for name, value in (("mta.bla.weight", self.bla.weight), ("mta.dca.weight", self.dca.weight)):
+        for name, section in self.sections().items():
+            value = section.weight
             if not isinstance(value, int | float) or value < 0:
-                raise MTAConfigError(f"Expected `{name}` to be a number >= 0, got {value!r}")
+                raise MTAConfigError(f"Expected `mta.{name}.weight` to be a number >= 0, got {value!r}")
         if self.enabled and self.bla.enabled:
             self.bla.tap_spec()
         if self.enabled and self.dca.enabled:
             self.dca.tap_specs()
+        for section in self.objectives.values():
+            check = getattr(section, "validate", None)
+            if callable(check):
+                check()
 
     @property
     def active(self) -> bool:
-        return self.enabled and (self.bla.enabled or self.dca.enabled)
+        return self.enabled and any(section.enabled for section in self.sections().values())
 
     def differences(self, other: MTAConfig) -> list[str]:
         """Dotted keys (``"bla.layer"``) whose values differ between two configs, in field order.
@@ -243,6 +262,12 @@ def _differences(a: Any, b: Any, prefix: str) -> list[str]:
     if dataclasses.is_dataclass(a) and type(a) is type(b) and not isinstance(a, TapSpec):
         found: list[str] = []
         for f in dataclasses.fields(a):
+            if f.metadata.get("section"):  # named sections: keyed `<name>.<field>`, as written in the config
+                mine, theirs = getattr(a, f.name), getattr(b, f.name)
+                for name in dict.fromkeys([*mine, *theirs]):
+                    both = name in mine and name in theirs
+                    found += _differences(mine[name], theirs[name], f"{prefix}{name}.") if both else [prefix + name]
+                continue
             found += _differences(getattr(a, f.name), getattr(b, f.name), f"{prefix}{f.name}.")
         return found
     key = prefix.rstrip(".")
@@ -259,7 +284,7 @@ def _coerced(value: Any) -> Any:
 
 
 def _build(kind: type, data: Mapping[str, Any], where: str, **fixed: Any) -> Any:
-    names = {f.name for f in dataclasses.fields(kind)}
+    names = {f.name for f in dataclasses.fields(kind) if not f.metadata.get("section")}
     unknown = sorted(set(data) - names)
     if unknown:
         raise MTAConfigError(f"Unknown key(s) {unknown} in `{where}`; expected some of {sorted(names)}")

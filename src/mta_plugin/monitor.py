@@ -45,8 +45,8 @@ from mta_plugin.errors import MTAConfigError, MTAError
 if TYPE_CHECKING:
     from mta_plugin.core import MTA, AlignmentOutput
 
-TERMS = ("bla", "dca")
 STATS = ("grad_task", "grad_bla", "grad_dca", "cos_mta_task", "ratio_mta_task", "adam_sqrt_v")
+"""The per-group stats with BLA and DCA on (``grad_<name>``: one per objective)."""
 TOTALS = ("grad_total_preclip", "grad_stack_preclip")
 MODEL_GROUP = "model"  # every trainable parameter of the model, the MTA heads left out
 
@@ -62,14 +62,14 @@ def group_key(name: str) -> str:
 
 
 def weighted_terms(output: AlignmentOutput | None, controller: MTA) -> dict[str, torch.Tensor | None]:
-    """The MTA terms actually added to the loss: ``{"bla": λ1·L_BLA, "dca": λ2·L_DCA}`` (None where absent)."""
-    cfg = controller.config
+    """The MTA terms actually added to the loss: ``{"bla": λ1·L_BLA, "dca": λ2·L_DCA}`` (None where absent).
+
+    One key per enabled objective of ``controller``, in its order.
+    """
     terms: dict[str, torch.Tensor | None] = {}
-    for name in TERMS:
-        head = getattr(cfg, name)
-        if head.enabled:
-            part = None if output is None or output.skipped else getattr(output, name)
-            terms[name] = None if part is None else head.weight * part
+    for objective in controller.objectives:
+        part = None if output is None or output.skipped else output.terms.get(objective.name)
+        terms[objective.name] = None if part is None else objective.weight * part
     return terms
 
 

@@ -21,9 +21,10 @@ from torch import nn
 
 from mta_plugin import MTA
 from mta_plugin.config import MTAConfig
-from mta_plugin.core import _resolve_output_embedding, optimizer_param_groups
+from mta_plugin.core import optimizer_param_groups
 from mta_plugin.errors import MTAConfigError, MTAWarning, ShapeError
 from mta_plugin.heads import DCAHead, WeightRef, attention_entropy
+from mta_plugin.objectives.dca import resolve_output_embedding
 from mta_plugin.text import HashingTextEncoder
 
 transformers = pytest.importorskip("transformers")
@@ -123,7 +124,7 @@ def test_auto_finds_the_reference_stacks_lm_head_with_the_default_tap():
     vocab = llm.get_base_model().lm_head.weight.shape[0]
     with warnings.catch_warnings():
         warnings.simplefilter("error", MTAWarning)
-        ref = _resolve_output_embedding(root, dca, vocab)
+        ref = resolve_output_embedding(root, dca, vocab)
     assert ref() is llm.get_base_model().lm_head.weight
     assert ref.path.startswith("stack.caption_head.llm.") and ref.path.endswith("lm_head.weight")
     assert root.get_parameter(ref.path) is ref()

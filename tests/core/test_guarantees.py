@@ -198,11 +198,11 @@ def test_rows_with_an_empty_caption_mask_are_left_out_of_dca_and_counted():
         out = _compute(model, mta, mask=mask)
     # independent reference: the same step with row 1 marked invalid (so DCA never sees it)
     ref = _compute(model, mta, valid=torch.tensor([True, False, True, True]))
-    assert out.dca_empty_rows == 1 and not out.dca_skipped and mta.input_stats["dca_empty_rows"] == 1
+    assert out.dca_empty_rows == 1 and not out.dca_skipped and mta.stats.dca_empty_rows == 1
     assert torch.equal(out.dca, ref.dca)
     # padded rows (valid=False) with an empty mask are not counted: they are not captioned objects
     _compute(model, mta, mask=mask, valid=torch.tensor([True, False, True, True]))
-    assert mta.input_stats["dca_empty_rows"] == 1
+    assert mta.stats.dca_empty_rows == 1
 
 
 def test_a_step_whose_rows_are_all_empty_skips_dca_and_counts_it():
@@ -211,7 +211,7 @@ def test_a_step_whose_rows_are_all_empty_skips_dca_and_counts_it():
     with pytest.warns(MTAWarning):
         out = _compute(model, mta, mask=empty)
     assert out.dca_skipped and out.dca.item() == 0.0 and out.num_objects == 4 and out.bla.item() > 0
-    assert mta.input_stats["dca_skipped_steps"] == 1 and mta.input_stats["dca_empty_rows"] == 4
+    assert mta.stats.dca_skipped_steps == 1 and mta.stats.dca_empty_rows == 4
     out.loss.backward()  # still connected to every head parameter (no DDP unused-parameter error)
     assert all(p.grad is not None for p in mta.heads.dca.parameters())
 
@@ -371,7 +371,7 @@ def test_fallback_captions_are_left_out_of_bla_and_dca_and_counted():
             out = mta.compute(captions=captions, query_index=qi, caption_mask=mask, valid=valid)
         losses[how] = (out.bla.item(), out.dca.item(), out.num_objects, out.excluded_captions)
         if how == "default":
-            assert mta.input_stats["excluded_captions"] == 2
+            assert mta.stats.excluded_captions == 2
     assert losses["default"][:3] == pytest.approx(losses["valid"][:3], rel=1e-6)
     assert losses["default"][3] == 2 and losses["valid"][3] == 0
     with pytest.raises(MTAConfigError, match="exclude_captions"):

@@ -57,6 +57,7 @@ from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, AlignmentOutput
 from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.export import inference_state_dict
+from mta_plugin.objectives import dimension_keys
 
 LOSS_PREFIX = "loss_mta"
 """Prefix of the alignment terms in the loss dict (``loss_mta_bla``, ``loss_mta_dca``): summed by ``parse_losses``."""
@@ -208,17 +209,17 @@ class MTAModel(BaseModel):
         A tensor, not a dict: the runner broadcasts every state_dict value in DDP
         (``Runner._init_model_weights``) and accepts only tensors there.
         """
-        counters = {} if self._mta is None else self._mta.state_dict()
+        counters = {} if self._mta is None else self._mta.stats.state_dict()
         return torch.tensor([counters[k] for k in sorted(counters)], dtype=torch.int64)
 
     def set_extra_state(self, state: torch.Tensor) -> None:
         """Restore the counters written by :meth:`get_extra_state` (a checkpoint without MTA leaves them)."""
         if self._mta is None or state.numel() == 0:
             return
-        keys = sorted(self._mta.state_dict())
+        keys = sorted(self._mta.stats.state_dict())
         if state.numel() != len(keys):
             raise MTAError(f"Expected {len(keys)} MTA counters {keys} in the checkpoint, got {state.numel()}")
-        self._mta.load_state_dict(dict(zip(keys, state.tolist())))
+        self._mta.stats.load_state_dict(dict(zip(keys, state.tolist())))
 
 
 @HOOKS.register_module()
@@ -330,11 +331,7 @@ def _mta_model(runner: Any) -> MTAModel:
 
 def _check_dimensions(config: MTAConfig) -> None:
     """Raise unless every head dimension is set: a registry build cannot run a probe forward."""
-    needed = []
-    if config.bla.enabled and config.bla.in_dim is None:
-        needed.append("mta.bla.in_dim")
-    if config.dca.enabled:
-        needed += [f"mta.dca.{k}" for k in ("num_classes", "box_dim", "caption_dim") if getattr(config.dca, k) is None]
+    needed = dimension_keys(config, unset_only=True)
     if needed:
         raise MTAConfigError(
             f"Expected {', '.join(f'`{k}`' for k in needed)} to be set for MTAModel: the heads are built when "

@@ -14,12 +14,10 @@ from typing_extensions import override
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, get_mta
+from mta_plugin.counters import MTACounters
 from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 from mta_plugin.monitor import GradientMonitor
-
-# MTA.input_stats, saved apart from `stats`
-_INPUT_COUNTERS = ("dca_empty_rows", "dca_skipped_steps", "excluded_captions")
 
 
 class MTACallback(pl.Callback):
@@ -62,7 +60,7 @@ class MTACallback(pl.Callback):
         self.text_encoder = text_encoder
         self.warm_captions = warm_captions
         self.inference_checkpoint = inference_checkpoint
-        self._pending_state: dict[str, int] = {}
+        self._pending_state = MTACounters()  # the checkpoint's counters until the controller exists
         self._pending_text: dict[str, Any] | None = None
         self._mta: MTA | None = None
         self.monitor: GradientMonitor | None = None
@@ -83,7 +81,7 @@ class MTACallback(pl.Callback):
             return
         self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
         self._setup_monitor(trainer)
-        self._mta.load_state_dict(self._pending_state)
+        self._mta.stats.load_state_dict(self._pending_state.state_dict())
         self._check_text_handle()
         self._warm_text_cache(trainer)
         heads = sum(p.numel() for p in self._mta.heads.parameters())
@@ -166,11 +164,8 @@ class MTACallback(pl.Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        counters = self._mta.state_dict() if self._mta is not None else dict(self._pending_state)
-        state: dict[str, Any] = {
-            "stats": {k: v for k, v in counters.items() if k not in _INPUT_COUNTERS},
-            "input_stats": {k: v for k, v in counters.items() if k in _INPUT_COUNTERS},
-        }
+        counters = self._mta.stats if self._mta is not None else self._pending_state
+        state: dict[str, Any] = {"stats": counters.state_dict()}
         text = self._text_handle()
         if text is not None:
             state["text"] = text
@@ -180,10 +175,11 @@ class MTACallback(pl.Callback):
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._pending_state = {**state_dict.get("stats", {}), **state_dict.get("input_stats", {})}
+        self._pending_state = MTACounters()
+        self._pending_state.load_state_dict(state_dict.get("stats", {}))
         self._pending_text = state_dict.get("text")
         if self._mta is not None:
-            self._mta.load_state_dict(self._pending_state)
+            self._mta.stats.load_state_dict(self._pending_state.state_dict())
             self._check_text_handle()
 
     def _text_handle(self) -> dict[str, Any] | None:

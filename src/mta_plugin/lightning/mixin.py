@@ -89,11 +89,6 @@ class MTAMixin:
             if kept:
                 super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
 
-    def mta_parameters(self) -> list[torch.nn.Parameter]:
-        """The heads' parameters (empty when MTA is off)."""
-        mta = self.mta_controller
-        return [] if mta is None else list(mta.heads.parameters())
-
     def mta_optimizer_param_groups(
         self,
         lr: float | None = None,

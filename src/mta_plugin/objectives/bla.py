@@ -1,0 +1,65 @@
+"""BLA as an objective: the Q-Former object token at block ℓ against the frozen text embedding of its caption."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+
+from mta_plugin._isolation import preserved_rng
+from mta_plugin.config import BLAConfig
+from mta_plugin.errors import MTAError
+from mta_plugin.heads import BLAHead
+from mta_plugin.objectives.base import Objective, ObjectiveTerm, StepBatch, expect_rows, last_dim
+from mta_plugin.objectives.registry import register_objective
+from mta_plugin.taps import TapSpec
+from mta_plugin.text.factory import build_text_encoder
+from mta_plugin.text.targets import TextTargets
+
+
+@register_objective
+class BLAObjective(Objective):
+    """``L_BLA = mean_m ||Φ^Q(q_ℓ,m) − T(o_m)||²`` (``mta.bla``): the tap ``bla``, text targets, :class:`BLAHead`."""
+
+    name = "bla"
+    config_class = BLAConfig
+    dimensions = {"bla_in": "in_dim"}
+    config: BLAConfig
+
+    def __init__(self, config: BLAConfig, mta: Any) -> None:
+        super().__init__(config, mta)
+        self.text: TextTargets | None = None
+
+    def tap_specs(self) -> dict[str, TapSpec]:
+        return {"bla": self.config.tap_spec()}
+
+    def setup(self, text_encoder: Any = None) -> None:
+        cfg = self.mta.config
+        with preserved_rng():  # a text encoder may initialise modules before loading weights
+            encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
+        self.text = TextTargets(encoder, cfg.text_cache_dir)
+
+    def probe_dimensions(self) -> dict[str, int]:
+        return {"bla_in": last_dim(self.mta.taps["bla"].get(), "bla", 2)}
+
+    def build_head(self, dims: Mapping[str, int]) -> BLAHead:
+        assert self.text is not None
+        return BLAHead.from_config(self.config, in_dim=dims["bla_in"], text_dim=self.text.dim)
+
+    def rows(self) -> dict[str, int]:
+        return self.tap_rows("bla")
+
+    def compute(self, batch: StepBatch) -> ObjectiveTerm:
+        tokens = self.tapped("bla")
+        hint = " HINT: select the object token, e.g. `[:, 0]`." if getattr(tokens, "dim", lambda: 0)() == 3 else ""
+        expect_rows(tokens, batch.rows, "bla", self.mta.taps["bla"].spec, hint=hint)
+        text_embeddings = batch.text_embeddings
+        if text_embeddings is None:
+            if batch.captions is None:
+                raise MTAError("Expected `captions` or `text_embeddings` for BLA, got neither")
+            assert self.text is not None
+            text_embeddings = self.text(list(batch.captions))
+        target: torch.Tensor = text_embeddings.to(tokens.device)
+        out = self.head(tokens[batch.keep], target[batch.keep])
+        return ObjectiveTerm(out.loss, {"bla_cosine": out.cosine})
