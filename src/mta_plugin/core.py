@@ -5,7 +5,9 @@ touches the model, then registers the forward hooks and adds the heads to the
 model as one submodule (``model.mta`` by default) so that whatever trains,
 syncs and checkpoints the model also trains, syncs and checkpoints the heads.
 :meth:`MTA.detach` removes hooks and heads, leaving exactly the bare model;
-:meth:`MTA.reattach` puts the same objects back.
+:meth:`MTA.reattach` puts the same objects back. What each alignment term taps,
+builds and computes is its objective's (:mod:`mta_plugin.objectives`); the
+controller loops over the enabled ones.
 
 Example (a stack without Lightning):
     >>> from torch import nn

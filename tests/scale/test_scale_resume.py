@@ -92,8 +92,11 @@ def test_killed_run_died_mid_epoch_after_a_checkpoint(runs: Path) -> None:
     straight = _losses(runs, "straight")
     empty = sum(straight[s]["mta"] == 0.0 for s in range(1, CHECKPOINT_STEP + 1))
     assert empty >= 1  # the toy data has an empty step among the first three: the counter is exercised
-    assert ckpt["callbacks"]["MTACallback"]["stats"] == {"steps": CHECKPOINT_STEP, "skipped_nonfinite": 0,
-                                                         "empty_steps": empty}
+    stats = ckpt["callbacks"]["MTACallback"]["stats"]  # every counter, in one dict
+    assert set(stats) == {"steps", "skipped_nonfinite", "empty_steps", "dca_empty_rows", "dca_skipped_steps",
+                          "excluded_captions"}
+    assert {k: stats[k] for k in ("steps", "skipped_nonfinite", "empty_steps")} == {
+        "steps": CHECKPOINT_STEP, "skipped_nonfinite": 0, "empty_steps": empty}
     # ... and so is the text cache handle: which encoder made the BLA targets, and where they are cached
     assert ckpt["callbacks"]["MTACallback"]["text"] == {"identity": HashingTextEncoder(dim=12).identity, "dim": 12,
                                                         "cache_dir": str(runs / "text_cache")}
