@@ -4,6 +4,7 @@ The public API, imported lazily so that ``import mta_plugin`` stays cheap:
 
 * :class:`MTA` — attach taps and heads to any ``nn.Module`` (no Lightning needed).
 * :class:`MTAConfig` — the typed ``mta`` config.
+* :class:`Objective`, :func:`register_objective` — add an alignment objective beside BLA and DCA.
 * :class:`MTACallback`, :class:`MTAMixin` — the Lightning integration.
 * :class:`GradientMonitor` — per-group task / BLA / DCA gradient norms and cosine (``mta.monitor``).
 * :func:`detached`, :func:`inference_state_dict`, :func:`export_program`,
@@ -23,6 +24,8 @@ _EXPORTS = {
     "get_mta": "mta_plugin.core",
     "AlignmentOutput": "mta_plugin.core",
     "MTAConfig": "mta_plugin.config",
+    "Objective": "mta_plugin.objectives",
+    "register_objective": "mta_plugin.objectives",
     "TapSpec": "mta_plugin.taps",
     "TapSet": "mta_plugin.taps",
     "BLAHead": "mta_plugin.heads",
