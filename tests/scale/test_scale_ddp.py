@@ -118,5 +118,9 @@ def test_ddp_heads_synced_negatives_gathered_metrics_equal_one_process(tmp_path)
         for key, value in expected.items():
             if math.isnan(value):
                 assert math.isnan(got[key]), (rank, key)
+            elif key in ("GT-NLL", "GT-PPL"):
+                # teacher-forced float32 logits of other batches (a rank's batches are not the single process's):
+                # the last float32 bits differ (measured: 1.1e-8 relative on a loaded 2-core machine)
+                assert got[key] == pytest.approx(value, rel=1e-6), (rank, key)
             else:
                 assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), (rank, key)
