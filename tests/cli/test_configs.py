@@ -63,6 +63,35 @@ def test_demo_and_baseline_differ_only_by_mta():
     assert demo == base
 
 
+PAPER_TWINS = sorted(e.removeprefix("tod3cap_") for e in EXPERIMENTS
+                     if e.startswith("tod3cap_") and e.removeprefix("tod3cap_") in EXPERIMENTS)
+
+
+def test_there_are_paper_scale_twins():
+    assert set(PAPER_TWINS) == {"ablation_bla_objective", "ablation_dca_objective", "ablation_heads",
+                                "ablation_layer", "baseline"}
+
+
+@pytest.mark.parametrize("name", ["demo", *PAPER_TWINS])
+def test_a_paper_scale_experiment_is_its_demo_twin_at_scale_paper(name, monkeypatch):
+    monkeypatch.setenv("MTA_CLIP_TEXT", "/models/clip")
+    paper_name = "tod3cap" if name == "demo" else f"tod3cap_{name}"
+    paper = _compose([f"experiment={paper_name}"])
+    twin = _compose([f"experiment={name}", "scale=paper"])
+    with initialize_config_module("mta_plugin.conf", version_base="1.3"):
+        sweeps = [compose("train", overrides=overrides, return_hydra_config=True).hydra.sweeper.params
+                  for overrides in ([f"experiment={paper_name}"], [f"experiment={name}", "scale=paper"])]
+    assert sweeps[0] == sweeps[1]
+    paper, twin = (OmegaConf.to_container(c, resolve=True) for c in (paper, twin))
+    assert (paper.pop("task_name"), twin.pop("task_name")) == (paper_name, name)
+    paper["callbacks"]["mta"].pop("config"), twin["callbacks"]["mta"].pop("config")  # = ${mta}
+    assert paper == twin
+    # the paper-scale file says only which demo experiment it runs and its own name: nothing is copied
+    own = OmegaConf.load(CONF / "experiment" / f"{paper_name}.yaml")
+    assert set(own) == {"defaults", "task_name"}
+    assert list(own.defaults) == [name, {"override /scale": "paper"}]
+
+
 def test_overrides_reach_the_config():
     cfg = _compose(["mta.bla.layer=1", "mta.dca.weight=0.05", "mta.bla.objective=cosine"])
     mta = MTAConfig.from_dict(cfg.mta)

@@ -32,7 +32,8 @@ def test_wheel_install_finds_configs(tmp_path):
     for required in ("mta_plugin/conf/train.yaml", "mta_plugin/conf/experiment/demo.yaml",
                      "mta_plugin/conf/mta/default.yaml", "mta_plugin/conf/__init__.py",
                      "mta_plugin/conf/callbacks/default.yaml", "mta_plugin/conf/paths/default.yaml",
-                     "mta_plugin/conf/hydra/default.yaml"):
+                     "mta_plugin/conf/hydra/default.yaml", "mta_plugin/conf/scale/demo.yaml",
+                     "mta_plugin/conf/scale/paper.yaml"):
         assert required in names, required
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],

@@ -14,6 +14,7 @@ defaults:
   - paths: default
   - hydra: default
   - _self_
+  - scale: demo        # demo | paper: model, data, trainer and optimizer sizes (conf/scale/)
   - experiment: demo
 
 task_name: train

@@ -6,9 +6,8 @@
 #   NUSCENES_ROOT=/data/nuscenes mta-train experiment=tod3cap model.init_from=outputs/tod3cap_stage1/<run>/checkpoints/last.ckpt
 defaults:
   - tod3cap
+  - override /mta: disabled
 task_name: tod3cap_stage1
 loss_weights: {det: 10.0, lm: 0.0}
-mta:
-  enabled: false
 trainer:
   max_epochs: 24
