@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import secrets
 import shutil
@@ -42,7 +43,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
-from mta_plugin.errors import MTAConfigError
+from mta_plugin.errors import MTAConfigError, MTAError
 
 TEMP_PREFIX = ".tmp-"
 """Prefix of every temporary file or folder this module creates (stale ones can be swept)."""
@@ -208,21 +209,80 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def json_ready(value: Any, *, strict: bool = False, what: str = "value") -> Any:
+    """A copy of ``value`` that :func:`json.dumps` writes as strict JSON (no ``NaN`` / ``Infinity`` token).
+
+    Mappings become ``dict`` (keys other than ``str``, numbers, ``bool`` and ``None`` become ``str``), lists
+    and tuples become ``list``, path-like objects ``str``, and anything with ``tolist()`` (tensors, NumPy
+    arrays and scalars) its ``tolist()``, recursively; other values are kept (``json.dumps`` raises
+    ``TypeError`` for what it cannot encode).
+
+    Args:
+        value: Anything.
+        strict: Refuse a non-finite float (NaN, ±inf). Otherwise it becomes ``None`` (``null``).
+        what: The name used in the error message, e.g. ``"results.json"``.
+
+    Raises:
+        MTAError: With ``strict``, for a non-finite float; the message names its key path.
+
+    Example:
+        >>> json_ready({"mAP": float("nan"), "boxes": (1, 2.5)})
+        {'mAP': None, 'boxes': [1, 2.5]}
+    """
+    return _json_ready(value, strict, what, ())
+
+
+def _json_ready(value: Any, strict: bool, what: str, where: tuple[Any, ...]) -> Any:
+    if isinstance(value, float):
+        if math.isfinite(value):
+            return value
+        if strict:
+            key_path = "".join(f"[{key!r}]" for key in where)
+            raise MTAError(f"Expected finite numbers in `{what}`, got {value} at {what}{key_path}")
+        return None
+    if value is None or isinstance(value, (str, bool, int)):
+        return value
+    if isinstance(value, Mapping):
+        return {(k if k is None or isinstance(k, (str, bool, int, float)) else str(k)):
+                _json_ready(v, strict, what, (*where, k)) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v, strict, what, (*where, i)) for i, v in enumerate(value)]
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if callable(getattr(value, "tolist", None)):
+        return _json_ready(value.tolist(), strict, what, where)
+    return value
+
+
 def atomic_write_json(
     path: str | os.PathLike[str],
     value: Any,
     *,
+    strict: bool = False,
     indent: int | None = None,
     sort_keys: bool = False,
     ensure_ascii: bool = True,
+    newline: bool = False,
 ) -> Path:
-    """Write ``value`` as JSON to ``path`` atomically; returns ``path``.
+    """Write ``value`` as strict JSON to ``path`` atomically; returns ``path``. The one JSON writer.
 
-    ``value`` is serialised completely before the file is opened, so a value that JSON
-    cannot encode raises ``TypeError`` and leaves no file and no temporary file.
+    ``value`` goes through :func:`json_ready` (tensors, paths and tuples become JSON values; a non-finite
+    float becomes ``null``, or is refused with ``strict``) and is serialised completely before the file is
+    opened, so a value that JSON cannot encode raises ``TypeError`` (or, with ``strict``, a non-finite
+    float :class:`~mta_plugin.errors.MTAError` naming its key path) and leaves no file and no temporary file.
+
+    Args:
+        path: The final file; its folder is created if missing.
+        value: What to write.
+        strict: Refuse NaN / ±inf instead of writing ``null``: for files whose readers take only finite numbers.
+        indent: As :func:`json.dumps`.
+        sort_keys: As :func:`json.dumps`.
+        ensure_ascii: As :func:`json.dumps`.
+        newline: End the file with a newline.
     """
-    text = json.dumps(value, indent=indent, sort_keys=sort_keys, ensure_ascii=ensure_ascii)
-    return atomic_write_text(path, text)
+    text = json.dumps(json_ready(value, strict=strict, what=Path(path).name), indent=indent,
+                      sort_keys=sort_keys, ensure_ascii=ensure_ascii, allow_nan=False)
+    return atomic_write_text(path, text + "\n" if newline else text)
 
 
 def make_staging_dir(parent: str | os.PathLike[str], name: str) -> Path:
@@ -249,11 +309,6 @@ def staging_dir(parent: str | os.PathLike[str], name: str) -> Iterator[Path]:
         yield folder
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-
-
-def is_temp_name(name: str) -> bool:
-    """Whether a file or folder name is one of this module's temporaries."""
-    return name.startswith(TEMP_PREFIX)
 
 
 def to_plain(value: Any, *, strict: bool = False, what: str = "value") -> Any:
@@ -319,7 +374,7 @@ __all__ = [
     "file_mode",
     "fsync_dir",
     "fsync_tree",
-    "is_temp_name",
+    "json_ready",
     "make_dirs",
     "make_staging_dir",
     "staging_dir",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping
@@ -119,36 +118,6 @@ def draw_samples(
         )
         paths.append(path)
     return paths
-
-
-def write_json_atomic(path: str | os.PathLike, payload: Mapping[str, Any]) -> Path:
-    """Write JSON so that the file is either the old one or the complete new one.
-
-    Written through :func:`mta_plugin._fileio.atomic_open` (temporary file, fsync, umask mode,
-    ``os.replace``); an exception midway leaves the previous ``path`` as it was. Non-finite
-    floats become ``null`` (strict JSON).
-    """
-    from mta_plugin._fileio import atomic_open
-
-    path = Path(path)
-    with atomic_open(path, "w") as f:
-        json.dump(_jsonable(payload), f, indent=2, sort_keys=True, allow_nan=False)
-        f.write("\n")
-    return path
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if torch.is_tensor(value):
-        return _jsonable(value.tolist())
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def log_evaluation(

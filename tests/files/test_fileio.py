@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pickle
 import stat
@@ -25,7 +26,7 @@ from mta_plugin._fileio import (
     staging_dir,
     to_plain,
 )
-from mta_plugin.errors import MTAConfigError
+from mta_plugin.errors import MTAConfigError, MTAError
 
 UMASKS = [0o022, 0o002]
 
@@ -85,6 +86,31 @@ def test_content_round_trips(tmp_path):
     with pytest.raises(ValueError, match="`mode`"):
         with atomic_open(tmp_path / "x", "a"):
             pass
+
+
+def test_json_is_strict_nan_is_null_or_refused_with_its_key_path(tmp_path):
+    value = {"metrics": {"mAP": float("nan"), "NDS": 0.5}, "t": torch.tensor([1.0, float("inf")]),
+             "where": tmp_path, "pair": (1, 2)}
+    atomic_write_json(tmp_path / "loose.json", value, indent=2, sort_keys=True, newline=True)
+    text = (tmp_path / "loose.json").read_text()
+    assert text.endswith("}\n") and "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"metrics": {"mAP": None, "NDS": 0.5}, "t": [1.0, None], "where": str(tmp_path),
+                                "pair": [1, 2]}
+    (tmp_path / "strict.json").write_bytes(b"old")
+    with pytest.raises(MTAError, match=r"got nan at strict.json\['metrics'\]\['mAP'\]"):
+        atomic_write_json(tmp_path / "strict.json", value, strict=True)
+    with pytest.raises(MTAError, match=r"got inf at strict.json\['t'\]\[1\]"):
+        atomic_write_json(tmp_path / "strict.json", {"t": torch.tensor([1.0, float("inf")])}, strict=True)
+    assert (tmp_path / "strict.json").read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loose.json", "strict.json"]
+
+
+def test_finite_json_is_what_json_dumps_writes(tmp_path):
+    value = {"b": [1, 2.5, None, True], "a": {"é": "x", "1": [[]]}}
+    for options in ({}, {"indent": 1, "sort_keys": True, "ensure_ascii": False}, {"indent": 2, "strict": True}):
+        atomic_write_json(tmp_path / "j.json", value, **options)
+        dumps = {k: v for k, v in options.items() if k != "strict"}
+        assert (tmp_path / "j.json").read_text(encoding="utf-8") == json.dumps(value, **dumps)
 
 
 class _Unpicklable:

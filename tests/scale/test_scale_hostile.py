@@ -310,8 +310,9 @@ def _fail_midway(path: Path, *_args: Any, **_kwargs: Any) -> None:
 
 def _writers(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
     """Each writer as ``name -> (target, call that fails midway)``."""
+    from mta_plugin._fileio import atomic_write_json
     from mta_plugin.cli import _common
-    from mta_plugin.evaluation import write_json_atomic
+    from mta_plugin.cli._app import RUN_JSON
     from mta_plugin.export import export_onnx
     from mta_plugin.lightning import callback
 
@@ -321,7 +322,7 @@ def _writers(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
     net = torch.nn.Linear(2, 2)
 
     def results() -> None:
-        write_json_atomic(tmp_path / "results.json", {"a": list(range(5000)), "z": Unserialisable()})
+        atomic_write_json(tmp_path / "results.json", {"a": list(range(5000)), "z": Unserialisable()}, **RUN_JSON)
 
     def onnx() -> None:
         monkeypatch.setattr(torch.onnx, "export", lambda _m, _a, f, **_k: _fail_midway(f))
@@ -351,11 +352,12 @@ def test_a_failure_midway_keeps_the_previous_file_and_leaves_no_partial_one(
 
 
 def test_results_json_is_strict_json_and_replaces_the_old_file(tmp_path: Path) -> None:
-    from mta_plugin.evaluation import write_json_atomic
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
 
     path = tmp_path / "results.json"
     path.write_text("old")
-    write_json_atomic(path, {"mAP": float("nan"), "NDS": 0.5, "t": torch.tensor([1.0, float("inf")])})
+    atomic_write_json(path, {"mAP": float("nan"), "NDS": 0.5, "t": torch.tensor([1.0, float("inf")])}, **RUN_JSON)
     assert json.loads(path.read_text()) == {"mAP": None, "NDS": 0.5, "t": [1.0, None]}
     assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
 

@@ -7,7 +7,6 @@ happen inside the command, after Hydra has parsed the arguments.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 import sys
 import traceback
@@ -17,10 +16,14 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from mta_plugin._fileio import atomic_open, atomic_write_json
 from mta_plugin.errors import MTAError
 
 STATUS_FILE = "status.json"
 FAILED_FILE = "FAILED"
+RUN_JSON: dict[str, Any] = {"indent": 2, "sort_keys": True, "newline": True}
+"""How the JSON files of a run folder are written (``status.json``, ``results.json``, ``export.json``):
+:func:`~mta_plugin._fileio.atomic_write_json` keywords; a NaN metric is written as ``null``."""
 
 
 def run_reported(cfg: DictConfig, command: str, run: Callable[[DictConfig], Any]) -> Any:
@@ -68,20 +71,13 @@ def format_error(command: str, err: BaseException) -> str:
 
 def write_status(out: Path, status: str, **extra: Any) -> Path:
     """Write ``status.json`` (``running`` | ``completed`` | ``failed`` | ``interrupted``) into the run folder."""
-    from mta_plugin.data._io import atomic_open
-
     out.mkdir(parents=True, exist_ok=True)
     payload = {"status": status, "time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), **extra}
-    with atomic_open(out / STATUS_FILE, "w") as handle:
-        json.dump(payload, handle, indent=2, sort_keys=True)
-        handle.write("\n")
-    return out / STATUS_FILE
+    return atomic_write_json(out / STATUS_FILE, payload, **RUN_JSON)
 
 
 def mark_failed(out: Path, command: str, err: BaseException) -> None:
     """Record a failed run: ``status.json`` with the error, and a ``FAILED`` file no listing can miss."""
-    from mta_plugin.data._io import atomic_open
-
     error = f"{type(err).__name__}: {err}"
     write_status(out, "failed", command=command, error=error,
                  traceback="".join(traceback.format_exception(type(err), err, err.__traceback__))[-4000:])

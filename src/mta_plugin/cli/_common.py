@@ -45,9 +45,10 @@ def build_datamodule(cfg: DictConfig | Mapping[str, Any], stage: str = "fit") ->
         _check_manifest(Path(dm.data_root), settings, generated_before=dm.has_dataset())
     dm.prepare_data()
     if settings is not None and not (Path(dm.data_root) / SYNTHETIC_MANIFEST).is_file():
-        from mta_plugin.evaluation import write_json_atomic
+        from mta_plugin._fileio import atomic_write_json
+        from mta_plugin.cli._app import RUN_JSON
 
-        write_json_atomic(Path(dm.data_root) / SYNTHETIC_MANIFEST, settings)
+        atomic_write_json(Path(dm.data_root) / SYNTHETIC_MANIFEST, settings, **RUN_JSON)
     dm.setup(stage)
     return dm
 

@@ -21,11 +21,13 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
     from mta_plugin.cli._validate import validate_config
 
     validate_config(cfg, "eval")
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
     from mta_plugin.cli._common import build_datamodule, log, output_dir
     from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
     from mta_plugin.cli._stored import data_config, data_root_note
     from mta_plugin.data.submission import SUBMISSION_FILE, NuScenesSubmission
-    from mta_plugin.evaluation import draw_samples, evaluate_module, write_json_atomic
+    from mta_plugin.evaluation import draw_samples, evaluate_module
 
     out = output_dir(cfg)
     payload = load_checkpoint_file(cfg.checkpoint, cfg.allow_pickle)
@@ -46,7 +48,7 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
     payload_out = {"checkpoint": str(cfg.checkpoint), "split": cfg.split, "metrics": result.metrics,
                    "data": data, "pictures": [str(p) for p in pictures] + result.plots,
                    "nuscenes_results": str(submission.write(out / SUBMISSION_FILE))}
-    write_json_atomic(out / "results.json", payload_out)
+    atomic_write_json(out / "results.json", payload_out, **RUN_JSON)
     main_keys = ("mAP", "NDS", "CIDEr@0.5", "BLEU-4@0.5", "METEOR@0.5", "ROUGE-L@0.5", "GT-CIDEr", "GT-NLL")
     log.info("Evaluation of %s on %s: %s", cfg.checkpoint, cfg.split,
              ", ".join(f"{k}={result.metrics[k]:.4f}" for k in main_keys if k in result.metrics))

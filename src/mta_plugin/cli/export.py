@@ -21,11 +21,12 @@ def run_export(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[
     from mta_plugin.cli._validate import validate_config
 
     validate_config(cfg, "export")
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
     from mta_plugin.cli._common import build_datamodule, export_artifacts, log, output_dir
     from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
     from mta_plugin.cli._stored import data_config
     from mta_plugin.errors import MTAError
-    from mta_plugin.evaluation import write_json_atomic
 
     out = output_dir(cfg)
     payload = load_checkpoint_file(cfg.checkpoint, cfg.allow_pickle)
@@ -33,7 +34,7 @@ def run_export(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[
     dm = build_datamodule(data_config(cfg, cfg.checkpoint, payload, overrides), "validate")
     batch = next(iter(dm.val_dataloader()))
     report = export_artifacts(module, batch, out, onnx=cfg.onnx, program=cfg.torch_export)
-    write_json_atomic(out / "export.json", {"checkpoint": str(cfg.checkpoint), "export": report})
+    atomic_write_json(out / "export.json", {"checkpoint": str(cfg.checkpoint), "export": report}, **RUN_JSON)
     log.info("Export written to %s: %s", out, report)
     if cfg.torch_export and not report.get("ok", False):
         raise MTAError(f"Expected the exported graph to equal the bare model's, got differences: {report}")

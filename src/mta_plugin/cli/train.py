@@ -71,9 +71,10 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
         _after_fit(cfg, model, dm, trainer, logger, out, results)
         finish_loggers(trainer.loggers)
     results["wall_time_s"] = round(time.perf_counter() - start, 2)
-    from mta_plugin.evaluation import write_json_atomic
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
 
-    write_json_atomic(out / "results.json", results)
+    atomic_write_json(out / "results.json", results, **RUN_JSON)
     _print_summary(results, out)
     return results
 

@@ -1,7 +1,6 @@
-"""Small file helpers shared by the readers and writers: JSON loading and atomic writes.
+"""JSON loading for the data readers, with errors that name the file.
 
-Writing goes through :mod:`mta_plugin._fileio` (atomic, fsynced, honouring the umask);
-``atomic_open`` is re-exported here for the modules that import it from this place.
+Files are written through :func:`mta_plugin._fileio.atomic_write_json`.
 """
 
 from __future__ import annotations
@@ -11,11 +10,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from mta_plugin._fileio import atomic_open, atomic_write_json
 from mta_plugin.data.info_files import is_pickle_file
 from mta_plugin.errors import DataFormatError
 
-__all__ = ["atomic_open", "load_json", "write_json_atomic"]
+__all__ = ["load_json"]
 
 
 def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
@@ -53,8 +51,3 @@ def load_json(path: str | os.PathLike[str], what: str = "file") -> Any:
         raise DataFormatError(
             f"Expected {what} `{path}` to be a readable UTF-8 file, got {err}"
         ) from err
-
-
-def write_json_atomic(path: str | os.PathLike[str], value: Any, indent: int | None = None) -> None:
-    """Write ``value`` as JSON to ``path`` atomically (see :mod:`mta_plugin._fileio`)."""
-    atomic_write_json(path, value, indent=indent)

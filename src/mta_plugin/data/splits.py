@@ -20,7 +20,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from mta_plugin.data._io import load_json, write_json_atomic
+from mta_plugin._fileio import atomic_write_json
+from mta_plugin.data._io import load_json
 from mta_plugin.errors import DataFormatError
 
 DEFAULT_SPLITS_FILE = "splits.json"
@@ -74,7 +75,7 @@ def read_splits(path: str | os.PathLike[str]) -> dict[str, list[str]]:
 def write_splits(path: str | os.PathLike[str], splits: Mapping[str, Sequence[str]]) -> None:
     """Write a split file atomically."""
     data = check_splits({k: list(v) for k, v in splits.items()}, where="`splits`")
-    write_json_atomic(path, data, indent=2)
+    atomic_write_json(path, data, strict=True, indent=2)
 
 
 def official_splits(version: str = "v1.0-trainval") -> dict[str, list[str]]:

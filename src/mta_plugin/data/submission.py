@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mta_plugin._fileio import atomic_write_json
 from mta_plugin.boxes import ATTRIBUTES, DETECTION_CLASSES
-from mta_plugin.data._io import write_json_atomic
 from mta_plugin.data.geometry import matrix_to_quaternion, rotation_z
 from mta_plugin.errors import DataFormatError
 
@@ -249,6 +249,6 @@ class NuScenesSubmission:
                 "(no `limit_*_batches`)"
             )
         path = Path(path)
-        write_json_atomic(path, self.to_dict())
+        atomic_write_json(path, self.to_dict(), strict=True)
         return path
 

@@ -70,8 +70,7 @@ from typing import Any, Literal
 
 import torch
 
-from mta_plugin._fileio import TEMP_PREFIX, atomic_write_bytes
-from mta_plugin._fileio import atomic_write_json as _write_json
+from mta_plugin._fileio import TEMP_PREFIX, atomic_write_bytes, atomic_write_json
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
 from mta_plugin.text._io import check_captions
 from mta_plugin.text.protocol import TextEncoder, check_embeddings, is_batch_invariant
@@ -86,9 +85,8 @@ DEFAULT_CHUNK_SIZE = 256
 """Captions encoded between two flushes to disk: at most this many are lost to a kill."""
 
 
-def atomic_write_json(path: str | os.PathLike[str], payload: Any) -> Path:
-    """Write a cache metadata file: UTF-8 JSON, sorted keys, atomically (see :mod:`mta_plugin._fileio`)."""
-    return _write_json(path, payload, indent=1, sort_keys=True, ensure_ascii=False)
+_META_JSON: dict[str, Any] = {"strict": True, "indent": 1, "sort_keys": True, "ensure_ascii": False}
+"""How cache metadata (``namespace.json``, shard indices) is written: UTF-8, sorted keys, finite numbers only."""
 
 
 def caption_key(identity: str, caption: str) -> str:
@@ -414,7 +412,7 @@ class CaptionEmbeddingCache:
         }
         if not meta_path.exists():
             # Concurrent creators write identical bytes, so the last replace is harmless.
-            atomic_write_json(meta_path, expected)
+            atomic_write_json(meta_path, expected, **_META_JSON)
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as error:
@@ -652,7 +650,7 @@ class CaptionEmbeddingCache:
         on_disk = True
         try:
             atomic_write_bytes(self._shard_dir / f"{stem}.safetensors", data)
-            atomic_write_json(self._shard_dir / f"{stem}.json", index)  # the commit point
+            atomic_write_json(self._shard_dir / f"{stem}.json", index, **_META_JSON)  # the commit point
             self.stats.shards_written += 1
         except OSError as error:
             on_disk = False

@@ -47,9 +47,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from mta_plugin._fileio import fsync_tree, make_dirs, make_staging_dir
+from mta_plugin._fileio import atomic_write_json, fsync_tree, make_dirs, make_staging_dir
 from mta_plugin.boxes import ATTRIBUTES
-from mta_plugin.data._io import write_json_atomic
 from mta_plugin.data.cameras import (
     CAMERA_RIG,
     LIDAR_NAME,
@@ -469,7 +468,7 @@ class _DatasetWriter:
     def write_tables(self, version: str) -> None:
         self.tables["map"] = map_table(self.folder, self.tables["log"], self.trajectories, self.tok)
         for name, records in self.tables.items():
-            write_json_atomic(self.folder / version / f"{name}.json", records, indent=1)
+            atomic_write_json(self.folder / version / f"{name}.json", records, strict=True, indent=1)
 
 
 def _install(tmp: Path, root: Path, overwrite: bool) -> None:
@@ -633,8 +632,8 @@ def _write(
         "train": [n for i, n in enumerate(names) if i not in val],
         "val": [n for i, n in enumerate(names) if i in val],
     }
-    write_json_atomic(folder / captions_file, writer.captions, indent=1)
-    write_json_atomic(folder / splits_file, splits, indent=2)
+    atomic_write_json(folder / captions_file, writer.captions, strict=True, indent=1)
+    atomic_write_json(folder / splits_file, splits, strict=True, indent=2)
     return {
         "version": version,
         "splits": splits,
