@@ -29,7 +29,7 @@ def main() -> None:
     from mta_plugin.cli._common import build_datamodule
     from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
     from mta_plugin.cli._stored import data_config
-    from mta_plugin.evaluation import evaluate_module
+    from mta_plugin.reference.evaluation import evaluate_module
 
     torch.set_num_threads(1)
     payload = load_checkpoint_file(args.checkpoint)

@@ -21,7 +21,7 @@ largest difference of the values:
 A markdown table of all rows closes the output, with the load average at start and end.
 Use ``--scale 0.25`` (a quarter of the samples) on a loaded machine, ``--quick`` for a
 small smoke run. Needs pycocoevalcap, nuscenes-devkit 1.2.0 (see
-``mta_plugin.metrics.reference``) and Java for the PTB / METEOR sections.
+``benchmarks/_reference.py``) and Java for the PTB / METEOR sections.
 """
 
 from __future__ import annotations
@@ -236,11 +236,10 @@ def detection_scenes(samples: int, boxes: int, max_gt: int, seed: int = 0):
 
 
 def bench_detection(preds, targets) -> None:
+    import _reference as reference
     from nuscenes.eval.common.loaders import filter_eval_boxes
     from nuscenes.eval.detection.data_classes import DetectionConfig as DevkitConfig
     from nuscenes.eval.detection.evaluate import DetectionEval
-
-    from mta_plugin.metrics import reference
 
     print(f"detection: {len(preds)} samples, {sum(len(p['scores']) for p in preds)} predicted and "
           f"{sum(len(t['labels']) for t in targets)} ground-truth boxes", flush=True)

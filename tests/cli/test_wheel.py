@@ -1,4 +1,5 @@
-"""A built wheel, installed without the source tree, carries the Hydra configs (`pkg://mta_plugin.conf`)."""
+"""A built wheel, installed without the source tree, carries the Hydra configs (`pkg://mta_plugin.conf`) and no
+test-only module."""
 
 from __future__ import annotations
 
@@ -35,6 +36,8 @@ def test_wheel_install_finds_configs(tmp_path):
                      "mta_plugin/conf/hydra/default.yaml", "mta_plugin/conf/scale/demo.yaml",
                      "mta_plugin/conf/scale/paper.yaml"):
         assert required in names, required
+    # the reference implementations the tests and benchmarks compare against stay out of the wheel
+    assert not [n for n in names if n.endswith(("metrics/reference.py", "_reference.py"))], names
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
                    check=True, timeout=600)

@@ -19,8 +19,8 @@ from mta_plugin.data.submission import SUBMISSION_FILE, NuScenesSubmission, samp
 from mta_plugin.data.synthetic import generate_synthetic_dataset
 from mta_plugin.data.synthetic.official_scenes import official_scene_names
 from mta_plugin.errors import DataFormatError, MTAConfigError
-from mta_plugin.evaluation import evaluate_module
 from mta_plugin.metrics import NuScenesDetection
+from mta_plugin.reference.evaluation import evaluate_module
 
 nuscenes = pytest.importorskip("nuscenes")
 from nuscenes import NuScenes  # noqa: E402

@@ -196,7 +196,7 @@ def test_bad_view_arguments_are_refused() -> None:
 
 def test_draw_samples_draws_low_scored_predictions_with_the_rule_in_the_legend(tmp_path, monkeypatch) -> None:
     import mta_plugin.data as data
-    from mta_plugin.evaluation import draw_samples
+    from mta_plugin.reference.evaluation import draw_samples
 
     drawn = []
 

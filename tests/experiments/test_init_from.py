@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
-from mta_plugin.init_from import init_from_checkpoint
 from mta_plugin.reference import build_word_tokenizer
+from mta_plugin.reference.init_from import init_from_checkpoint
 from mta_plugin.reference.lit import ReferenceLitModule
 
 STACK = dict(

@@ -29,7 +29,7 @@ from mta_plugin.metrics.functional.meteor import (
 from mta_plugin.metrics.functional.rouge import _match_masks, lcs_length
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
-from mta_plugin.metrics.reference import coco_caption_scores  # noqa: E402
+from _reference import coco_caption_scores  # noqa: E402
 
 VOCAB = "a the car truck red blue is parked moving left right of ego near bus".split()
 

@@ -19,7 +19,7 @@ from mta_plugin.metrics.functional.meteor import MeteorUnavailableError
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
 pytest.importorskip("shapely.geometry", reason="shapely is the IoU reference")
-from mta_plugin.metrics.reference import coco_caption_scores  # noqa: E402
+from _reference import coco_caption_scores  # noqa: E402
 
 THRESHOLDS = (0.25, 0.5)
 NO_METEOR = ("bleu", "cider", "rouge")

@@ -15,7 +15,7 @@ from mta_plugin.metrics import NuScenesDetection
 from mta_plugin.metrics.functional import class_groups, nuscenes_detection, scene_conditions
 
 pytest.importorskip("nuscenes.eval.detection.algo", reason="nuscenes-devkit 1.2.0 is the detection reference")
-from mta_plugin.metrics.reference import devkit_detection  # noqa: E402
+from _reference import devkit_detection  # noqa: E402
 
 
 def _assert_same(ours: dict, ref: dict, tol: float = 1e-6) -> None:

@@ -21,7 +21,7 @@ from mta_plugin.metrics import GTBoxCaptioning
 from mta_plugin.metrics.functional import ptb_tokenize
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
-from mta_plugin.metrics.reference import coco_caption_scores  # noqa: E402
+from _reference import coco_caption_scores  # noqa: E402
 
 SCORE_KEYS = ("GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L")
 
@@ -142,7 +142,7 @@ def test_metric_without_objects_and_with_bad_fields():
 
 @pytest.mark.parametrize("enabled", [True, False])
 def test_evaluate_module_reports_them_only_when_enabled(batch, enabled):
-    from mta_plugin.evaluation import evaluate_module
+    from mta_plugin.reference.evaluation import evaluate_module
     from mta_plugin.reference.lit import ReferenceLitModule
 
     torch.manual_seed(0)

@@ -27,8 +27,8 @@ from lightning.pytorch.strategies import DDPStrategy
 
 from mta_plugin import MTACallback
 from mta_plugin.data import collate_caption_batch
-from mta_plugin.evaluation import evaluate_module
 from mta_plugin.reference import build_word_tokenizer
+from mta_plugin.reference.evaluation import evaluate_module
 from mta_plugin.reference.lit import ReferenceLitModule
 
 pytestmark = pytest.mark.slow

@@ -27,7 +27,7 @@ def run_eval(cfg: DictConfig, overrides: Sequence[str] | None = None) -> dict[st
     from mta_plugin.cli._load import load_checkpoint_file, load_reference_module
     from mta_plugin.cli._stored import data_config, data_root_note
     from mta_plugin.data.submission import SUBMISSION_FILE, NuScenesSubmission
-    from mta_plugin.evaluation import draw_samples, evaluate_module
+    from mta_plugin.reference.evaluation import draw_samples, evaluate_module
 
     out = output_dir(cfg)
     payload = load_checkpoint_file(cfg.checkpoint, cfg.allow_pickle)

@@ -93,7 +93,7 @@ def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, 
                results: dict[str, Any]) -> None:
     """Evaluate (results, logger, pictures) and export, on global rank 0."""
     from mta_plugin.cli._common import export_artifacts
-    from mta_plugin.evaluation import draw_samples, evaluate_module, log_evaluation
+    from mta_plugin.reference.evaluation import draw_samples, evaluate_module, log_evaluation
 
     if cfg.evaluate.after_fit:
         loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()

@@ -24,9 +24,9 @@ import torch
 
 from mta_plugin._fileio import to_plain
 from mta_plugin.errors import MTAConfigError, MTAWarning
-from mta_plugin.init_from import init_from_checkpoint
 from mta_plugin.lightning import MTAMixin
 from mta_plugin.reference.factory import build_reference_stack
+from mta_plugin.reference.init_from import init_from_checkpoint
 
 DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
 DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
@@ -77,7 +77,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             ``mta-train`` / ``mta-eval`` set the last two from ``evaluate.*`` / their own keys.
         class_frequencies: training-set object count per class (rare/common/frequent breakdown).
         init_from: checkpoint whose weights start this run (TOD3Cap's stage 2 from stage 1); see
-            :func:`mta_plugin.init_from.init_from_checkpoint`. The report is ``self.init_from_report``.
+            :func:`mta_plugin.reference.init_from.init_from_checkpoint`. The report is ``self.init_from_report``.
         init_from_modules: module paths loaded from ``init_from`` (``None``: every shared key).
     """
 
