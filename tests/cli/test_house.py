@@ -74,11 +74,17 @@ def test_callbacks_group_builds_mta_and_checkpoint_and_takes_user_callbacks(tmp_
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path)
         del cfg["hydra"]
-    callbacks = build_callbacks(cfg, warm_captions=["a car"])
+    callbacks = build_callbacks(cfg)
     assert [type(c) for c in callbacks] == [MTACallback, ModelCheckpoint, LearningRateMonitor, RunConfigCallback]
     mta, ckpt = callbacks[0], callbacks[1]
-    assert mta.warm_captions == ["a car"] and str(mta.inference_checkpoint) == str(tmp_path / "checkpoints" /
-                                                                                     "inference.ckpt")
+    # the MTA callback is built from its config alone, like every other: it reads the captions itself
+    assert mta.warm_captions is None and mta.warm_captions_from_datamodule
+    assert str(mta.inference_checkpoint) == str(tmp_path / "checkpoints" / "inference.ckpt")
+    off = _compose("train", ["warm_text_cache=false"])
+    with open_dict(off):
+        off.paths.output_dir = str(tmp_path)
+        del off["hydra"]
+    assert not build_callbacks(off)[0].warm_captions_from_datamodule
     assert ckpt.dirpath == str(tmp_path / "checkpoints") and ckpt.save_last and ckpt._every_n_epochs == 3
     assert "paths" not in callbacks[-1].config and callbacks[-1].config["seed"] == 0
     removed = _compose("train", ["~callbacks.model_checkpoint"])

@@ -239,7 +239,7 @@ def _step_captions() -> list[list[str]]:
 
 
 def test_warm_cold_or_no_cache_give_the_same_targets_even_with_a_batch_sensitive_encoder(tmp_path):
-    from mta_plugin.text_targets import TextTargets
+    from mta_plugin.text.targets import TextTargets
 
     steps = _step_captions()
     every = [c for step in steps for c in step]
@@ -268,3 +268,31 @@ def test_callback_warms_the_cache_before_the_first_step(tmp_path):
     # one sorted pass over the distinct captions at setup, each caption alone (the encoder is
     # batch-sensitive); training steps found everything cached
     assert encoder.calls == [[c] for c in sorted(set(every))]
+
+
+class _CaptionedData(pl.LightningDataModule):
+    def __init__(self, captions: list[str] | None) -> None:
+        super().__init__()
+        if captions is not None:
+            self.all_captions = lambda split="train": list(captions) if split == "train" else []
+
+    def train_dataloader(self):
+        return _loader()
+
+
+@pytest.mark.parametrize("lists_captions", [True, False])
+def test_callback_warms_the_cache_from_the_trainers_datamodule(tmp_path, lists_captions):
+    encoder = BatchSensitiveEncoder()
+    every = [c for step in _step_captions() for c in step]
+    cb = MTACallback(_cfg(text_cache_dir=str(tmp_path / "cache")), text_encoder=encoder,
+                     warm_captions_from_datamodule=True)
+    _trainer(tmp_path, [cb], steps=4).fit(LitStack(), datamodule=_CaptionedData(every if lists_captions else None))
+    warmed = [[c] for c in sorted(set(every))]
+    # listed: one sorted pass at setup; not listed: nothing warmed, the steps encode their captions (still alone)
+    assert (encoder.calls == warmed) is lists_captions
+    assert sorted(encoder.calls) == warmed
+
+
+def test_callback_takes_one_source_of_warm_captions():
+    with pytest.raises(MTAError, match="both `warm_captions` and `warm_captions_from_datamodule=True`"):
+        MTACallback(_cfg(), warm_captions=["a car"], warm_captions_from_datamodule=True)

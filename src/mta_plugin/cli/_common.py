@@ -12,7 +12,7 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 from typing_extensions import override
 
 from mta_plugin.cli._load import RUN_CONFIG_KEY, resolve_hparams
@@ -219,30 +219,22 @@ def finish_loggers(loggers: Sequence[Any]) -> None:
             logger.experiment.finish()
 
 
-def build_callbacks(cfg: DictConfig, warm_captions: Any) -> list[pl.Callback]:
+def build_callbacks(cfg: DictConfig) -> list[pl.Callback]:
     """The callbacks of ``cfg.callbacks`` (in key order, ``null`` entries left out) plus :class:`RunConfigCallback`.
 
-    The MTA callback gets ``warm_captions`` (it cannot come from a config file: it reads the datamodule).
+    Every node is instantiated alike, from its config alone.
     """
-    from mta_plugin.lightning import MTACallback
-
     callbacks: list[pl.Callback] = []
     for name, node in (cfg.get("callbacks") or {}).items():
         if node is None:
             continue
-        extra = {"warm_captions": warm_captions} if _is_target(node, MTACallback) else {}
-        callback = instantiate(node, _convert_="all", **extra)
+        callback = instantiate(node, _convert_="all")
         if not isinstance(callback, pl.Callback):
             raise MTAConfigError(f"Expected `callbacks.{name}` to build a Lightning Callback, got "
                                  f"{type(callback).__name__}")
         callbacks.append(callback)
     callbacks.append(RunConfigCallback(run_config(cfg), run_dir=cfg.paths.output_dir))
     return callbacks
-
-
-def _is_target(node: Any, cls: type) -> bool:
-    target = node.get("_target_", "") if hasattr(node, "get") else ""
-    return target in (f"{cls.__module__}.{cls.__qualname__}", f"mta_plugin.lightning.{cls.__qualname__}")
 
 
 def find_callback(callbacks: Sequence[pl.Callback], cls: type) -> Any:
@@ -302,14 +294,3 @@ def export_artifacts(module: Any, batch: dict[str, Any], directory: Path, onnx: 
             log.warning("ONNX export failed: %s", err)
             report["onnx_error"] = f"{type(err).__name__}: {err}"
     return report
-
-
-def mta_config(cfg: DictConfig) -> dict[str, Any]:
-    if "mta" not in cfg:
-        raise MTAConfigError("Expected an `mta` section in the run config")
-    return OmegaConf.to_container(cfg.mta, resolve=True)  # type: ignore[return-value]
-
-
-def set_output(cfg: DictConfig, out: Path) -> None:
-    with open_dict(cfg):
-        cfg.paths.output_dir = str(out)

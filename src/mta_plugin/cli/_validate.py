@@ -133,7 +133,7 @@ def _check_callback(node: Any, key: str) -> None:
             f"Expected `{key}` to be a node with a `_target_` (the callback's class), got {node!r}. "
             f"HINT: +{key}._target_=lightning.pytorch.callbacks.LearningRateMonitor"
         )
-    check_target_node(node, key, skip={"warm_captions"})
+    check_target_node(node, key)
 
 
 def _check_generator(data: Mapping[str, Any]) -> None:

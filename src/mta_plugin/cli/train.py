@@ -49,7 +49,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     _set_gt_box_evaluation(model, cfg.evaluate)
     if resume is not None:
         _check_resume_fits(model, resume, cfg)
-    callbacks = build_callbacks(cfg, _train_captions(dm) if cfg.get("warm_text_cache", True) else None)
+    callbacks = build_callbacks(cfg)
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
     trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
     trainer.fit(model, datamodule=dm, ckpt_path=str(resume[0]) if resume is not None else None)
@@ -157,13 +157,6 @@ def _hparams_for_logger(cfg: DictConfig) -> dict[str, Any]:
     plain = run_config(cfg)
     return {k: plain[k] for k in ("seed", "mta", "model", "optimizer", "loss_weights", "data", "trainer")
             if k in plain}
-
-
-def _train_captions(dm: Any) -> Any:
-    """The training split's captions, read when MTA warms its text cache (None if the datamodule can't list them)."""
-    if not callable(getattr(dm, "all_captions", None)):
-        return None
-    return lambda: dm.all_captions("train")
 
 
 def _overrides() -> list[str]:

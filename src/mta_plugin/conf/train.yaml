@@ -30,7 +30,8 @@ ckpt_path: null
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
 optimizer: {lr: 2.0e-4, weight_decay: 0.01, scheduler: cosine, warmup_steps: 0}
 # encode the training captions into mta.text_cache_dir before fit, so no training step encodes; the cache's
-# one fill rule (sorted, each caption alone) gives the same BLA targets whether it was cold, warm or skipped
+# one fill rule (sorted, each caption alone) gives the same BLA targets whether it was cold, warm or skipped.
+# Read by callbacks.mta.warm_captions_from_datamodule (conf/callbacks/default.yaml)
 warm_text_cache: true
 evaluate:
   after_fit: true

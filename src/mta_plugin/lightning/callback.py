@@ -14,7 +14,7 @@ from typing_extensions import override
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, get_mta
-from mta_plugin.errors import MTAError, MTAWarning
+from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 from mta_plugin.monitor import GradientMonitor
 
@@ -42,8 +42,12 @@ class MTACallback(pl.Callback):
         inference_checkpoint: path of a checkpoint of the bare model written at the end of fit.
         warm_captions: captions (or a callable returning them, e.g. ``lambda: dm.all_captions("train")``)
             to encode into ``mta.text_cache_dir`` once at ``setup``, on global rank 0 while the other
-            ranks wait, in a canonical order (see :meth:`~mta_plugin.text_targets.TextTargets.warm`).
+            ranks wait, in a canonical order (see :meth:`~mta_plugin.text.targets.TextTargets.warm`).
             Ignored without a cache directory.
+        warm_captions_from_datamodule: warm the cache with the training captions of the trainer's
+            datamodule instead, ``trainer.datamodule.all_captions("train")`` (``mta-train`` sets it from
+            ``warm_text_cache``). A datamodule without ``all_captions`` warms nothing (logged). Give it or
+            ``warm_captions``, not both.
 
     Example:
         >>> cb = MTACallback({"enabled": False})
@@ -57,10 +61,17 @@ class MTACallback(pl.Callback):
         text_encoder: Any = None,
         inference_checkpoint: str | os.PathLike | None = None,
         warm_captions: Sequence[str] | Callable[[], Sequence[str]] | None = None,
+        warm_captions_from_datamodule: bool = False,
     ) -> None:
+        if warm_captions is not None and warm_captions_from_datamodule:
+            raise MTAConfigError(
+                "Expected one source of captions to warm the text cache, got both `warm_captions` and "
+                "`warm_captions_from_datamodule=True`. HINT: drop one of them"
+            )
         self.config = MTAConfig.from_dict(config)
         self.text_encoder = text_encoder
         self.warm_captions = warm_captions
+        self.warm_captions_from_datamodule = bool(warm_captions_from_datamodule)
         self.inference_checkpoint = inference_checkpoint
         self._pending_state: dict[str, int] = {}
         self._pending_text: dict[str, Any] | None = None
@@ -196,14 +207,24 @@ class MTACallback(pl.Callback):
                 "cache_dir": self.config.text_cache_dir}
 
     def _warm_text_cache(self, trainer: pl.Trainer) -> None:
-        if self.warm_captions is None or self._mta is None or self._mta.text is None:
+        source = self._datamodule_captions(trainer) if self.warm_captions_from_datamodule else self.warm_captions
+        if source is None or self._mta is None or self._mta.text is None:
             return
         if trainer.is_global_zero:
-            captions = self.warm_captions() if callable(self.warm_captions) else self.warm_captions
+            captions = source() if callable(source) else source
             encoded = self._mta.text.warm(list(captions), progress=True)
             if encoded:
                 rank_zero_info(f"MTA text cache: encoded {encoded:,} new captions before training.")
         trainer.strategy.barrier("mta_warm_text_cache")
+
+    @staticmethod
+    def _datamodule_captions(trainer: pl.Trainer) -> Callable[[], Sequence[str]] | None:
+        datamodule = getattr(trainer, "datamodule", None)
+        if not callable(getattr(datamodule, "all_captions", None)):
+            rank_zero_info("MTA text cache: the trainer's datamodule cannot list its captions "
+                           "(no `all_captions`): nothing warmed before training.")
+            return None
+        return lambda: datamodule.all_captions("train")
 
     def _check_text_handle(self) -> None:
         saved, now = self._pending_text, self._text_handle()

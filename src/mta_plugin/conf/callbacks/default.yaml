@@ -6,7 +6,8 @@ mta:
   config: ${mta}
   # written at the end of fit without any MTA key; loads strict into the model built without MTA
   inference_checkpoint: ${paths.output_dir}/checkpoints/inference.ckpt
-  # `warm_captions` (the training captions, sorted) is passed by mta-train when warm_text_cache is true
+  # encode the datamodule's training captions into mta.text_cache_dir before fit (see warm_text_cache in train.yaml)
+  warm_captions_from_datamodule: ${warm_text_cache}
 model_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
