@@ -1,7 +1,7 @@
 """The Metric classes follow torchmetrics' convention: ``compute()`` gives 0-d tensors.
 
-That is what ``MetricCollection`` and ``LightningModule.log_dict`` need (issue 10,
-item 6); the functional twins keep returning floats and must hold the same values.
+That is what ``MetricCollection`` and ``LightningModule.log_dict`` need; the functional
+twins return the same 0-d float64 tensors and must hold the same values.
 """
 
 from __future__ import annotations
@@ -41,20 +41,22 @@ def _assert_tensors_equal_floats(got: dict, expected: dict) -> None:
     assert set(got) == set(expected)
     for key, value in expected.items():
         assert isinstance(got[key], torch.Tensor) and got[key].ndim == 0, key
+        value = float(value)
         if np.isnan(value):
             assert torch.isnan(got[key]), key
         else:
             assert float(got[key]) == pytest.approx(value, abs=1e-12), key
 
 
-def test_compute_returns_0d_tensors_equal_to_the_functional_floats():
+def test_compute_returns_0d_tensors_equal_to_the_functional_twins():
     det_p, det_t, cap_p, cap_t = _data()
     det, cap = NuScenesDetection(), DenseCaptioning(scorers=SCORERS)
     det.update(det_p, det_t)
     cap.update(cap_p, cap_t)
     expected_det = nuscenes_detection(det_p, det_t)
     expected_cap = dense_captioning(cap_p, cap_t, scorers=SCORERS)
-    assert all(isinstance(v, float) for v in (*expected_det.values(), *expected_cap.values()))
+    assert all(isinstance(v, torch.Tensor) and v.ndim == 0 and v.dtype == torch.float64
+               for v in (*expected_det.values(), *expected_cap.values()))
     assert expected_cap["CIDEr@0.25"] > 0 and expected_det["mAP"] > 0  # not a vacuous comparison
     _assert_tensors_equal_floats(det.compute(), expected_det)
     _assert_tensors_equal_floats(cap.compute(), expected_cap)
@@ -105,6 +107,6 @@ def test_lightning_log_dict_takes_compute_output(tmp_path):
     logged = trainer.callback_metrics
     expected_cap = dense_captioning(data[2], data[3], scorers=SCORERS)
     expected_det = nuscenes_detection(data[0], data[1])
-    assert float(logged["CIDEr@0.5"]) == pytest.approx(expected_cap["CIDEr@0.5"], abs=1e-6)
-    assert float(logged["mAP"]) == pytest.approx(expected_det["mAP"], abs=1e-6)
-    assert float(logged["NDS"]) == pytest.approx(expected_det["NDS"], abs=1e-6)
+    assert float(logged["CIDEr@0.5"]) == pytest.approx(float(expected_cap["CIDEr@0.5"]), abs=1e-6)
+    assert float(logged["mAP"]) == pytest.approx(float(expected_det["mAP"]), abs=1e-6)
+    assert float(logged["NDS"]) == pytest.approx(float(expected_det["NDS"]), abs=1e-6)

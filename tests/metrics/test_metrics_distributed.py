@@ -73,8 +73,9 @@ def test_ddp_results_equal_one_process(tmp_path):
     det_p, det_t, cap_p, cap_t = _data()
     one_process = GTBoxCaptioning(scorers=SCORERS)
     one_process.update(cap_p, cap_t)
-    expected = {"det": nuscenes_detection(det_p, det_t), "cap": dense_captioning(cap_p, cap_t, scorers=SCORERS),
-                "gt": {k: float(v) for k, v in one_process.compute().items()}}
+    expected = {group: {k: float(v) for k, v in values.items()} for group, values in (
+        ("det", nuscenes_detection(det_p, det_t)), ("cap", dense_captioning(cap_p, cap_t, scorers=SCORERS)),
+        ("gt", one_process.compute()))}
     assert expected["det"]["mAP"] > 0 and expected["cap"]["CIDEr@0.5"] > 0 and expected["gt"]["GT-CIDEr"] > 0
     for split, rank in ((split, rank) for split in SPLITS for rank in range(2)):
         got = json.loads((tmp_path / f"{split}-rank{rank}.json").read_text())

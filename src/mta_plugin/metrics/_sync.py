@@ -15,6 +15,8 @@ import torch
 from torchmetrics import Metric
 from torchmetrics.utilities.distributed import gather_all_tensors
 
+from mta_plugin.metrics.functional._arrays import scalar_tensors
+
 
 class TypedListStateMetric(Metric):
     """A ``Metric`` whose list states declare their dtype and trailing shape in ``STATE_SPECS``."""
@@ -33,13 +35,8 @@ class TypedListStateMetric(Metric):
         super()._sync_dist(dist_sync_fn, process_group)
 
     def _as_tensors(self, values: Mapping[str, float]) -> dict[str, torch.Tensor]:
-        """Plain numbers as 0-d float64 tensors on the metric's device (torchmetrics' convention).
-
-        ``compute()`` returning tensors is what lets ``MetricCollection`` and
-        ``LightningModule.log_dict`` take the result as is (issue 10); float64 keeps the
-        values equal to the references to 1e-9. ``float(v)`` gives the plain number back.
-        """
-        return {k: torch.tensor(float(v), dtype=torch.float64, device=self.device) for k, v in values.items()}
+        """Plain numbers as 0-d float64 tensors on the metric's device (see :func:`scalar_tensors`)."""
+        return scalar_tensors(values, self.device)
 
     def _state_tensor(self, name: str) -> torch.Tensor:
         """A list state (before sync) or a concatenated one (after sync) as one CPU tensor."""

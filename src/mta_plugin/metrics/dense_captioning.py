@@ -110,8 +110,8 @@ class DenseCaptioning(TypedListStateMetric):
 
         Returns:
             0-d float64 tensors (torchmetrics' convention, so ``MetricCollection`` and
-            ``LightningModule.log_dict`` take them); the functional
-            :func:`~mta_plugin.metrics.functional.dense_captioning` returns the same as floats.
+            ``LightningModule.log_dict`` take them), as the functional
+            :func:`~mta_plugin.metrics.functional.dense_captioning` returns them.
         """
         meteor = shared_meteor_scorer() if self.use_meteor else None
         values = score_dense_captions(self.items(), self.iou_thresholds, self.scorers, self.mode, meteor,

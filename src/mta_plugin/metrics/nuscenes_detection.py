@@ -110,8 +110,8 @@ class NuScenesDetection(TypedListStateMetric):
 
         Returns:
             0-d float64 tensors (torchmetrics' convention; NaN where the devkit gives NaN).
-            The functional :func:`~mta_plugin.metrics.functional.nuscenes_detection` and
-            :attr:`evaluation` ``.metrics`` hold the same values as floats.
+            The functional :func:`~mta_plugin.metrics.functional.nuscenes_detection` returns the same
+            tensors; :attr:`evaluation` ``.metrics`` holds the same values as floats.
         """
         self.evaluation = evaluate_detection(
             self._boxes("pred"), self._boxes("gt"), self.config, self.class_frequencies,

@@ -1,8 +1,24 @@
-"""Small numpy helpers shared by the vectorised metrics."""
+"""Small numpy helpers shared by the vectorised metrics, and their one way of returning numbers."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
+import torch
+
+
+def scalar_tensors(values: Mapping[str, float], device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+    """Plain numbers as 0-d float64 tensors (torchmetrics' convention), for the class and functional metrics.
+
+    Tensors are what ``MetricCollection`` and ``LightningModule.log_dict`` take as is; float64 keeps the values
+    equal to the references to 1e-9. ``float(v)`` gives the plain number back.
+
+    Example:
+        >>> scalar_tensors({"mAP": 0.5})
+        {'mAP': tensor(0.5000, dtype=torch.float64)}
+    """
+    return {k: torch.tensor(float(v), dtype=torch.float64, device=device) for k, v in values.items()}
 
 
 def sorted_unique(values: np.ndarray) -> np.ndarray:

@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
+from mta_plugin.metrics.functional._arrays import scalar_tensors
 from mta_plugin.metrics.functional.bleu import corpus_bleu_array, sentence_bleu_array
 from mta_plugin.metrics.functional.captions import corpus_statistics
 from mta_plugin.metrics.functional.cider import sentence_cider_array
@@ -475,7 +476,7 @@ def dense_captioning(
     mode: str = "paper",
     on_missing_meteor: str = "warn",
     workers: int | None = None,
-) -> dict[str, float]:
+) -> dict[str, torch.Tensor]:
     """Dense-captioning m@IoU=k of a whole evaluation set.
 
     Args:
@@ -488,21 +489,21 @@ def dense_captioning(
         workers: processes for the scorers (see :func:`score_dense_captions`).
 
     Returns:
-        A flat dict of floats, e.g. ``"CIDEr@0.5"`` (the ``DenseCaptioning`` class gives the
-        same values as 0-d tensors).
+        A flat dict of 0-d float64 tensors, e.g. ``"CIDEr@0.5"``, the values the ``DenseCaptioning``
+        class computes.
 
     Example:
         >>> box = torch.tensor([[5.0, 0, 0, 2, 4, 1.5, 0, 0, 0]])
         >>> out = dense_captioning([{"boxes": box, "captions": ["a red car"]}],
         ...                        [{"boxes": box, "captions": ["a red car"]}], scorers=("bleu",))
-        >>> round(out["BLEU-3@0.5"], 4)
-        1.0
+        >>> out["BLEU-3@0.5"]
+        tensor(1.0000, dtype=torch.float64)
     """
     check_dense_options(iou_thresholds, scorers, mode)
     use_meteor = "meteor" in scorers and meteor_available(on_missing_meteor)
     items = match_dense_captions(preds, targets, mode)
-    return score_dense_captions(items, iou_thresholds, scorers, mode,
-                                shared_meteor_scorer() if use_meteor else None, workers)
+    return scalar_tensors(score_dense_captions(items, iou_thresholds, scorers, mode,
+                                               shared_meteor_scorer() if use_meteor else None, workers))
 
 
 __all__ = ["CaptionItems", "dense_captioning", "match_dense_captions", "score_dense_captions",

@@ -32,7 +32,7 @@ import torch
 
 from mta_plugin.boxes import ATTRIBUTES, CLASS_RANGES, DETECTION_CLASSES
 from mta_plugin.errors import DataFormatError, MTAConfigError
-from mta_plugin.metrics.functional._arrays import run_starts, sorted_unique
+from mta_plugin.metrics.functional._arrays import run_starts, scalar_tensors, sorted_unique
 
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 """True-positive error names, in the devkit's order."""
@@ -602,7 +602,7 @@ def nuscenes_detection(
     targets: Sequence[Mapping],
     config: DetectionConfig | None = None,
     class_frequencies: Mapping[str, float] | None = None,
-) -> dict[str, float]:
+) -> dict[str, torch.Tensor]:
     """nuScenes detection metrics (mAP, NDS, TP errors, per class, breakdowns) of a whole set.
 
     Args:
@@ -614,15 +614,16 @@ def nuscenes_detection(
         class_frequencies: training-set frequency per class, for ``mAP/rare|common|frequent``.
 
     Returns:
-        A flat dict of floats (TP errors of classes the devkit excludes are NaN).
+        A flat dict of 0-d float64 tensors, the values the ``NuScenesDetection`` class computes (TP errors of
+        classes the devkit excludes are NaN).
 
     Example:
         >>> box = torch.tensor([[10.0, 0, 0, 2, 4, 1.5, 0, 0, 0]])
         >>> out = nuscenes_detection([{"boxes": box, "scores": torch.tensor([0.9]), "labels": torch.tensor([0])}],
         ...                          [{"boxes": box, "labels": torch.tensor([0])}])
-        >>> round(out["AP/car"], 3), round(out["ATE/car"], 3), round(out["mATE"], 3)
+        >>> round(float(out["AP/car"]), 3), round(float(out["ATE/car"]), 3), round(float(out["mATE"]), 3)
         (1.0, 0.0, 0.9)
     """
     cfg = config or DetectionConfig()
     pred, gt, weather, tod = flatten_detection_inputs(preds, targets, cfg)
-    return evaluate_detection(pred, gt, cfg, class_frequencies, weather, tod).metrics
+    return scalar_tensors(evaluate_detection(pred, gt, cfg, class_frequencies, weather, tod).metrics)
