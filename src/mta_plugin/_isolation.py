@@ -1,4 +1,4 @@
-"""Attaching MTA must change nothing about the user's run but the loss (issue 15).
+"""Attaching MTA must change nothing about the user's run but the loss.
 
 Three things an attach does could leak into the stack's training:
 

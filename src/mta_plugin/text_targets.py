@@ -1,4 +1,7 @@
-"""Former home of :class:`TextTargets`, kept importable: it now lives in :mod:`mta_plugin.text.targets`."""
+"""Re-exports :class:`~mta_plugin.text.targets.TextTargets` and ``build_text_encoder`` for ``core.py`` alone.
+
+Nothing else imports this module; it goes when ``core.py`` imports :mod:`mta_plugin.text` directly.
+"""
 
 from __future__ import annotations
 

@@ -36,8 +36,8 @@ class DenseCaptioning(TypedListStateMetric):
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` (rotated IoU, one-to-one, mean over GT) or ``"tod3cap_compat"``.
         on_missing_meteor: without Java, ``"warn"`` (METEOR keys left out) or ``"raise"``.
-        workers: processes for ``compute``'s scorers: ``1``, ``2`` (ROUGE-L forked beside
-            BLEU / CIDEr-D) or ``None`` (2 on a large set when a core is idle). Same values.
+        workers: threads for ``compute``'s scorers: ``1``, ``2`` (the n-gram and ROUGE-L passes on two
+            threads) or ``None`` (2 on a large set when a core is idle). Same values.
         kwargs: passed to :class:`torchmetrics.Metric` (``sync_on_compute``, ``process_group``...).
 
     Raises:

@@ -11,8 +11,8 @@ of which the point lies inside the image. The heights are kept apart: as in Simp
 ``input_proj`` (a 1x1 conv) maps them to ``embed_dims``. That vertical profile is the lift's
 depth cue: along a camera ray every cell samples the same pixels, but only at the object's own
 cell do the heights of the object (and not the ground in front of or the sky behind it) project
-onto it. Averaging over the heights as well, as an earlier version did, throws the cue away and
-smears each object evenly along its ray. The projected features are added to the learnable BEV
+onto it. Averaging over the heights as well would throw the cue away and
+smear each object evenly along its ray. The projected features are added to the learnable BEV
 queries and their positional encoding, then refined by ``num_layers`` residual 3x3 conv blocks.
 No temporal fusion (``prev_bev``) is done.
 

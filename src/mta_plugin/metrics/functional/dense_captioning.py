@@ -434,11 +434,12 @@ def score_dense_captions(items: CaptionItems, iou_thresholds: Sequence[float] = 
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` or ``"tod3cap_compat"``.
         meteor: the METEOR process; ``None`` leaves METEOR out even if listed.
-        workers: ``1``, ``2`` (ROUGE-L in a forked process) or ``None`` (2 on a large set
-            when a core is idle); the values do not depend on it.
+        workers: ``1``, ``2`` (the n-gram and ROUGE-L passes on two threads) or ``None`` (2 on a
+            large set when a core is idle); the values do not depend on it.
 
     Returns:
-        ``{"BLEU-1@0.25": ..., "CIDEr@0.5": ..., ...}`` floats.
+        ``{"BLEU-1@0.25": ..., "CIDEr@0.5": ..., ...}`` floats (:func:`dense_captioning` gives them as
+        0-d tensors).
     """
     check_dense_options(iou_thresholds, scorers, mode)
     meteor = meteor if "meteor" in scorers else None
@@ -486,7 +487,7 @@ def dense_captioning(
         scorers: any of ``"bleu"``, ``"cider"``, ``"rouge"``, ``"meteor"``.
         mode: ``"paper"`` or ``"tod3cap_compat"``.
         on_missing_meteor: ``"warn"`` (skip METEOR without Java) or ``"raise"``.
-        workers: processes for the scorers (see :func:`score_dense_captions`).
+        workers: threads for the scorers (see :func:`score_dense_captions`).
 
     Returns:
         A flat dict of 0-d float64 tensors, e.g. ``"CIDEr@0.5"``, the values the ``DenseCaptioning``

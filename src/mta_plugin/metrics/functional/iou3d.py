@@ -4,7 +4,7 @@ Boxes are decoded ``(x, y, z, w, l, h, yaw, ...)`` with ``(x, y, z)`` the centre
 along the heading and ``w`` across it (see :mod:`mta_plugin.boxes`). The rotated IoU is
 ``area(BEV_a ∩ BEV_b) * overlap_z / (vol_a + vol_b - that)``.
 
-Each pair is computed in the frame of its first box (issue 11): the centre offset
+Each pair is computed in the frame of its first box: the centre offset
 ``centre_b - centre_a`` is taken first (exact for nearby boxes, whatever their distance
 from the origin), box ``b`` is rotated into ``a``'s axes, and its four corners are clipped
 (Sutherland-Hodgman) against the axis-aligned rectangle ``a``. Clipping against an
@@ -13,9 +13,8 @@ is involved, so the result does not depend on where the boxes are or how big the
 it agrees with exact rational arithmetic on the same float64 inputs to within
 ``max(1e-12, 1e-9 * IoU)`` (tested on random, near-touching and yaw-near-±π pairs) and
 always lies in [0, 1]. All of it is batched in float64 numpy arrays, one array per
-coordinate (about half the time of the former torch kernel on the few hundred pairs of a
-``DenseCaptioning.update`` batch); cos, sin and the shoelace sums go through torch, so
-every value is bit-identical to that kernel's (issue 11, item 2).
+coordinate (fast on the few hundred pairs of a ``DenseCaptioning.update`` batch); cos, sin
+and the shoelace sums go through torch, so every value is the one torch's own ops give.
 """
 
 from __future__ import annotations
@@ -57,7 +56,7 @@ def _torch_op(fn, values: np.ndarray) -> np.ndarray:
 
     numpy's ``cos`` / ``sin`` (libm) and its pairwise ``sum`` round differently from
     torch's (SLEEF, vectorised lanes); going through torch for these three keeps every IoU
-    bit-identical to the torch kernel this one replaces (issue 11, item 2).
+    bit-identical to the same computation on torch tensors.
     """
     return fn(torch.from_numpy(values)).numpy()
 

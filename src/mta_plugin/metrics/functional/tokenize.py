@@ -266,7 +266,7 @@ def _ptb_tokenize_many(texts: list[str]) -> list[str]:
 
     Each block of :data:`_BLOCK` captions is split into chunks, looked up and joined as
     one string, with :data:`_SEPARATOR` between captions: a few C-level passes instead of
-    a split, a join and four checks per caption (issue 11, item 2). Captions that hold the
+    a split, a join and four checks per caption. Captions that hold the
     separator themselves take :func:`_ptb_tokenize_each`.
     """
     out: list[str] = []
