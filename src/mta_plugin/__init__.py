@@ -9,6 +9,14 @@ The public API, imported lazily so that ``import mta_plugin`` stays cheap:
 * :func:`detached`, :func:`inference_state_dict`, :func:`export_program`,
   :func:`export_onnx`, :func:`compare_to_bare` — bare-model export.
 * :func:`caption_mask_from_labels` — the DCA caption mask from Hugging Face ``labels``.
+
+The spine, in the order an attach → step → export call passes through it (``docs/architecture.md``)::
+
+    selectors → taps → config → core (the controller) → objectives/ → heads/ → losses → export → lightning/
+
+Around it: ``text/`` (BLA's frozen text targets and their cache), ``monitor``, ``integrations/``; and the
+reference app: ``reference/`` (a TOD3Cap-shaped stack, its evaluation), ``data/``, ``metrics/``, ``cli/`` +
+``conf/`` (the ``mta-*`` commands).
 """
 
 from __future__ import annotations
