@@ -207,8 +207,10 @@ class MTACallback(pl.Callback):
                 "cache_dir": self.config.text_cache_dir}
 
     def _warm_text_cache(self, trainer: pl.Trainer) -> None:
+        if self._mta is None or self._mta.text is None:
+            return
         source = self._datamodule_captions(trainer) if self.warm_captions_from_datamodule else self.warm_captions
-        if source is None or self._mta is None or self._mta.text is None:
+        if source is None:
             return
         if trainer.is_global_zero:
             captions = source() if callable(source) else source
