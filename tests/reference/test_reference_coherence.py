@@ -39,7 +39,9 @@ def test_build_metrics_has_coherence_by_default_and_not_when_off(batch):
 
 
 def test_evaluate_module_reports_the_coherence_keys_and_they_survive_json(batch, tmp_path):
-    from mta_plugin.evaluation import evaluate_module, write_json_atomic
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
+    from mta_plugin.reference.evaluation import evaluate_module
 
     torch.manual_seed(0)
     module = _module(batch)
@@ -51,7 +53,7 @@ def test_evaluate_module_reports_the_coherence_keys_and_they_survive_json(batch,
         value, count = result.metrics[f"coherence/{fact}"], result.metrics[f"coherence/{fact}_count"]
         assert 0 <= count <= captions
         assert math.isnan(value) if count == 0 else 0.0 <= value <= 1.0
-    path = write_json_atomic(tmp_path / "results.json", {"metrics": result.metrics})
+    path = atomic_write_json(tmp_path / "results.json", {"metrics": result.metrics}, **RUN_JSON)
     stored = json.loads(path.read_text())["metrics"]
     assert all(stored[k] is None or stored[k] == result.metrics[k] for k in COHERENCE_METRICS)
     assert "coherence" not in _module(batch, coherence=False).build_metrics()

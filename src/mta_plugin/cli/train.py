@@ -52,7 +52,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     _set_gt_box_evaluation(model, cfg.evaluate)
     if resume is not None:
         _check_resume_fits(model, resume, cfg)
-    callbacks = build_callbacks(cfg, _train_captions(dm) if cfg.get("warm_text_cache", True) else None)
+    callbacks = build_callbacks(cfg)
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
     trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
     trainer.fit(model, datamodule=dm, ckpt_path=str(resume[0]) if resume is not None else None)
@@ -75,9 +75,10 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
         _after_fit(cfg, model, dm, trainer, logger, out, results)
         finish_loggers(trainer.loggers)
     results["wall_time_s"] = round(time.perf_counter() - start, 2)
-    from mta_plugin.evaluation import write_json_atomic
+    from mta_plugin._fileio import atomic_write_json
+    from mta_plugin.cli._app import RUN_JSON
 
-    write_json_atomic(out / "results.json", results)
+    atomic_write_json(out / "results.json", results, **RUN_JSON)
     _print_summary(results, out)
     return results
 
@@ -96,7 +97,7 @@ def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, 
                results: dict[str, Any]) -> None:
     """Evaluate (results, logger, pictures) and export, on global rank 0."""
     from mta_plugin.cli._common import export_artifacts
-    from mta_plugin.evaluation import draw_samples, evaluate_module, log_evaluation
+    from mta_plugin.reference.evaluation import draw_samples, evaluate_module, log_evaluation
 
     if cfg.evaluate.after_fit:
         loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()
@@ -160,13 +161,6 @@ def _hparams_for_logger(cfg: DictConfig) -> dict[str, Any]:
     plain = run_config(cfg)
     return {k: plain[k] for k in ("seed", "mta", "model", "optimizer", "loss_weights", "data", "trainer")
             if k in plain}
-
-
-def _train_captions(dm: Any) -> Any:
-    """The training split's captions, read when MTA warms its text cache (None if the datamodule can't list them)."""
-    if not callable(getattr(dm, "all_captions", None)):
-        return None
-    return lambda: dm.all_captions("train")
 
 
 def _overrides() -> list[str]:
