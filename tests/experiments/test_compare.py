@@ -153,7 +153,8 @@ def test_a_real_tiny_compare_multirun(tmp_path):
     # direction or distance; every other metric is reported
     coherence = {m for m in METRICS if m.startswith("coherence/")}
     assert set(METRICS) - coherence <= {r["metric"] for r in table} <= set(METRICS)
-    assert all(r["n"] == "2" for r in table) and all(r["n_pairs"] == "2" for r in table if r["baseline"] == "False")
+    rows = [r for r in table if r["metric"] not in coherence]  # a NaN fraction leaves its run out (n = 1)
+    assert all(r["n"] == "2" for r in rows) and all(r["n_pairs"] == "2" for r in rows if r["baseline"] == "False")
     summary = (sweep / "summary.md").read_text()
     assert "## Noise floor" in summary and "Every run at torch_threads = 1." in summary
     assert "noise floor (baseline std over seeds):" in done.stdout
