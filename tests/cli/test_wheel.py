@@ -4,6 +4,7 @@ test-only module."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -26,7 +27,19 @@ print(mta_plugin.__file__, cfg.mta.enabled, cfg.model._target_)
 @pytest.mark.slow
 def test_wheel_install_finds_configs(tmp_path):
     dist = tmp_path / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(ROOT)],
+    # build from the tracked files only: setuptools reuses a checkout's build/lib, so a wheel built in a working
+    # tree can carry a module that git no longer has
+    try:
+        tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout (an unpacked sdist): build it as it is
+        tracked, source = b"", ROOT
+    else:
+        source = tmp_path / "source"
+    for name in filter(None, tracked.decode().split("\0")):
+        if (ROOT / name).is_file() and not (ROOT / name).is_symlink():
+            (source / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, source / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(source)],
                    check=True, timeout=600)
     wheel = next(dist.glob("mta_plugin-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
