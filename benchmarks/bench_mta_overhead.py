@@ -90,14 +90,9 @@ def make_batch(batch_size: int, objects: int, image_size: tuple[int, int], devic
 
 
 def _to(batch: dict[str, Any], device: str) -> dict[str, Any]:
-    def move(v: Any) -> Any:
-        if torch.is_tensor(v):
-            return v.to(device)
-        if isinstance(v, list):
-            return [move(x) for x in v]
-        return v
+    from mta_plugin.reference.evaluation import _to_device
 
-    return {k: move(v) for k, v in batch.items()}
+    return _to_device(batch, torch.device(device))
 
 
 def resize_vocabulary(model: torch.nn.Module, vocab: int, trainable: str) -> None:

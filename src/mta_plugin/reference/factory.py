@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -204,21 +204,24 @@ def _build_head(cfg: dict[str, Any]) -> BEVFormerLiteHead:
     return BEVFormerLiteHead(**{k: cfg[k] for k in keys})
 
 
+def build_stack_llm(sizes: Mapping[str, Any], tokenizer: Any):
+    """The in-code Llama of a stack with these preset sizes (``llm_*``, ``num_visual_tokens``,
+    ``max_caption_tokens``): its context holds the visual prefix, a caption and 64 spare positions."""
+    return build_small_llama(
+        vocab_size=len(tokenizer),
+        hidden_size=sizes["llm_hidden_size"],
+        num_layers=sizes["llm_layers"],
+        num_heads=sizes["llm_heads"],
+        intermediate_size=sizes["llm_intermediate_size"],
+        max_position_embeddings=sizes["num_visual_tokens"] + sizes["max_caption_tokens"] + 64,
+        pad_token_id=tokenizer.pad_token_id,
+        bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+    )
+
+
 def _build_caption_head(cfg: dict[str, Any], tokenizer: Any) -> LLaMAAdapterCaptioner:
-    if cfg["llm_path"] is not None:
-        base = load_llama(cfg["llm_path"])
-    else:
-        base = build_small_llama(
-            vocab_size=len(tokenizer),
-            hidden_size=cfg["llm_hidden_size"],
-            num_layers=cfg["llm_layers"],
-            num_heads=cfg["llm_heads"],
-            intermediate_size=cfg["llm_intermediate_size"],
-            max_position_embeddings=cfg["num_visual_tokens"] + cfg["max_caption_tokens"] + 64,
-            pad_token_id=tokenizer.pad_token_id,
-            bos_token_id=tokenizer.bos_token_id,
-            eos_token_id=tokenizer.eos_token_id,
-        )
+    base = load_llama(cfg["llm_path"]) if cfg["llm_path"] is not None else build_stack_llm(cfg, tokenizer)
     llm = apply_llama_adapter(base, cfg["adapter_layers"], cfg["adapter_len"])
     trainable = cfg["llm_trainable"]
     if trainable == "auto":

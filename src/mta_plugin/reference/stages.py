@@ -256,7 +256,7 @@ def pretrain_caption_lm(
     Returns:
         The report: steps, wall time, the first and last training losses, train and val NLL.
     """
-    from mta_plugin.reference.llm import build_small_llama
+    from mta_plugin.reference.factory import build_stack_llm
     from mta_plugin.reference.tokenizer import build_word_tokenizer, save_tokenizer
 
     if not train_captions:
@@ -266,17 +266,7 @@ def pretrain_caption_lm(
     generator = torch.Generator().manual_seed(int(settings["seed"]))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(settings["seed"]))
-        model = build_small_llama(
-            vocab_size=len(tokenizer),
-            hidden_size=sizes["llm_hidden_size"],
-            num_layers=sizes["llm_layers"],
-            num_heads=sizes["llm_heads"],
-            intermediate_size=sizes["llm_intermediate_size"],
-            max_position_embeddings=sizes["num_visual_tokens"] + sizes["max_caption_tokens"] + 64,
-            pad_token_id=tokenizer.pad_token_id,
-            bos_token_id=tokenizer.bos_token_id,
-            eos_token_id=tokenizer.eos_token_id,
-        )
+        model = build_stack_llm(sizes, tokenizer)
     model.train()
     steps, warmup = int(settings["steps"]), int(settings["warmup_steps"])
     optimizer = torch.optim.AdamW(model.parameters(), lr=float(settings["lr"]),
