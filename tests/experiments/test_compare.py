@@ -73,6 +73,17 @@ def test_bootstrap_bounds_of_two_pairs_are_the_two_differences():
     assert bootstrap_ci([1.0, 2.0], seed=3) == bootstrap_ci([1.0, 2.0], seed=3)
 
 
+def test_a_single_pair_has_no_interval_and_no_star(tmp_path):
+    numbers = {**NUMBERS, ("bla_only", 0): (0.5, 2.0)}  # one seed of a third arm
+    rows = _rows(compare(_sweep(tmp_path, numbers), metrics=["mAP"], allow_unpaired=True))
+    row = rows[("mta=bla_only", "mAP")]
+    assert row["n_pairs"] == 1 and row["diff_mean"] == pytest.approx(0.3)
+    assert np.isnan(row["ci_low"]) and np.isnan(row["ci_high"])
+    table = (tmp_path / "sweep" / "summary.md").read_text()
+    line = next(x for x in table.splitlines() if x.startswith("| mta=bla_only") and "[" in x)
+    assert "*" not in line
+
+
 def test_files_are_written_and_agree(tmp_path, capsys):
     sweep = _sweep(tmp_path)
     main([str(sweep), "--metrics", "mAP", "CIDEr@0.5", "mAP/rare"])

@@ -223,12 +223,17 @@ def bootstrap_ci(
 ) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean of ``diffs`` (resampled with replacement).
 
+    One difference has no spread to resample: its interval is NaN (not the point itself, which would read as
+    an interval that excludes 0).
+
     Example:
         >>> bootstrap_ci([1.0, 1.0, 1.0])
         (1.0, 1.0)
+        >>> bootstrap_ci([0.3])
+        (nan, nan)
     """
     d = np.asarray(diffs, dtype=np.float64)
-    if d.size == 0:
+    if d.size < 2:
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, d.size, size=(resamples, d.size))].mean(axis=1)
