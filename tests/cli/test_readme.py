@@ -35,6 +35,8 @@ TINY = {
     "mta-cache-text": [*DATA, *TEXT, "mta.text_cache_dir={tmp}/cache_text"],
 }
 
+STAGES = ["stages.caption_lm.steps=5", "stages.caption_lm.batch_size=8", "stages.detector.epochs=1"]
+
 
 def readme_commands(text: str) -> list[list[str]]:
     """The ``mta-*`` commands of the fenced code blocks of ``text``, as argument lists."""
@@ -93,6 +95,8 @@ def _lines(tmp: Path, commands: list[list[str]]) -> list[tuple[str, list[str]]]:
     for words in commands:
         command, args = words[0], words[1:]
         extra = [a.format(tmp=tmp) for a in TINY[command]]
+        if any(a.startswith("experiment=paper_regime") for a in args):  # its stages at tiny size too
+            extra += STAGES
         if "-m" in args:
             sweeps += 1
             # one seed of a seed sweep (experiment=compare: 4 arms, not 4 x 5 runs); a run's keys are unchanged
