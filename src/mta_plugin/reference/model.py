@@ -139,6 +139,17 @@ def decode_detections(
     return NMSFreeCoder(max_num=int(num_boxes), post_center_range=None).decode(cls_scores, bbox_preds)
 
 
+def caption_token_ids(
+    tokenizer: Any, captions: Sequence[str], max_tokens: int, has_caption: Sequence[bool] | None = None
+) -> list[list[int]]:
+    """The captioner's token rows: ``<s> caption[:max_tokens] </s>``, or ``<s>`` alone where ``has_caption`` is
+    false. Stage-0 language-model pretraining (:mod:`mta_plugin.reference.stages`) tokenizes with it too."""
+    encoded = tokenizer(list(captions), add_special_tokens=False)["input_ids"]
+    keep = [True] * len(encoded) if has_caption is None else list(has_caption)
+    return [[tokenizer.bos_token_id, *([*ids[:max_tokens], tokenizer.eos_token_id] if has else [])]
+            for ids, has in zip(encoded, keep)]
+
+
 class TOD3CapLite(nn.Module):
     """Detector (``img_backbone`` + ``pts_bbox_head``) and captioner (``caption_head``).
 
@@ -312,11 +323,7 @@ class TOD3CapLite(nn.Module):
         """``<s> caption </s> <pad>...`` ids ``[R, S]``, attention mask ``[R, S]`` and the number
         of supervised tokens per row (caption tokens + ``</s>``; 0 for rows without caption)."""
         tok = self.tokenizer
-        encoded = tok(list(captions), add_special_tokens=False)["input_ids"]
-        rows = []
-        for ids, has in zip(encoded, has_caption.tolist()):
-            ids = list(ids[: self.max_caption_tokens]) + [tok.eos_token_id] if has else []
-            rows.append([tok.bos_token_id, *ids])
+        rows = caption_token_ids(tok, captions, self.max_caption_tokens, has_caption.tolist())
         width = max(len(r) for r in rows)
         device = has_caption.device
         input_ids = torch.full((len(rows), width), tok.pad_token_id, dtype=torch.long, device=device)

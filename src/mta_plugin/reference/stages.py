@@ -177,9 +177,8 @@ def ensure_caption_lm_stage(cfg: DictConfig, settings: Mapping[str, Any], cache:
     """The stage-0 folder (``llm/`` = LLM + tokenizer, ``stage.json``), built if missing."""
     from mta_plugin.cli._common import build_datamodule
 
-    dm = build_datamodule(cfg, "fit")
-    train = list(dm.all_captions("train"))
-    val = list(dm.all_captions("val")) if _has_split(dm, "val") else []
+    dm = build_datamodule(cfg, "fit")  # sets up the run's own train and val splits
+    train, val = list(dm.all_captions(dm.train_split)), list(dm.all_captions(dm.val_split))
     stack = _stack_settings(cfg)
     sizes = {k: stack[k] for k in ("llm_hidden_size", "llm_layers", "llm_heads", "llm_intermediate_size",
                                    "num_visual_tokens", "max_caption_tokens")}
@@ -201,17 +200,11 @@ def ensure_caption_lm_stage(cfg: DictConfig, settings: Mapping[str, Any], cache:
     return folder
 
 
-def _has_split(dm: Any, split: str) -> bool:
-    try:
-        return bool(dm.all_captions(split))
-    except Exception:  # a datamodule without that split
-        return False
-
-
 def _caption_batch(tokenizer: Any, captions: Sequence[str], max_tokens: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``<s> caption </s>`` ids padded, and the labels (pad positions ignored), as the captioner tokenizes."""
-    encoded = tokenizer(list(captions), add_special_tokens=False)["input_ids"]
-    rows = [[tokenizer.bos_token_id, *list(ids[:max_tokens]), tokenizer.eos_token_id] for ids in encoded]
+    from mta_plugin.reference.model import caption_token_ids
+
+    rows = caption_token_ids(tokenizer, captions, max_tokens)
     width = max(len(r) for r in rows)
     ids = torch.full((len(rows), width), tokenizer.pad_token_id, dtype=torch.long)
     labels = torch.full((len(rows), width), -100, dtype=torch.long)
@@ -248,6 +241,9 @@ def pretrain_caption_lm(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train the in-code Llama on captions alone (language modelling) and save it with its tokenizer.
+
+    ``train_captions`` / ``val_captions`` are the splits' distinct captions (what the datamodule's
+    ``all_captions`` lists); training draws them uniformly.
 
     The tokenizer is the word-level one ``mta-train`` would build from the same captions, the LLM has
     the stack's sizes, and its context fits the captioner's visual prefix plus a caption, so the
@@ -297,17 +293,17 @@ def pretrain_caption_lm(
         losses.append(float(loss.detach()))
     model.save_pretrained(out)
     save_tokenizer(tokenizer, out)
-    unique_val = sorted(set(val_captions))
+    val = sorted(set(val_captions))
     return {
         "steps": steps,
         "wall_time_s": round(time.perf_counter() - start, 2),
         "first_loss": losses[0],
         "last_loss": sum(losses[-20:]) / len(losses[-20:]),
         "train_nll": _nll(model, tokenizer, sorted(set(train_captions)), max_tokens),
-        "val_nll": _nll(model, tokenizer, unique_val, max_tokens) if unique_val else float("nan"),
+        "val_nll": _nll(model, tokenizer, val, max_tokens) if val else float("nan"),
         "vocab_size": len(tokenizer),
         "train_captions": len(train_captions),
-        "val_captions": len(unique_val),
+        "val_captions": len(val),
     }
 
 
