@@ -128,6 +128,10 @@ def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
     try:
         _gather_cases(rank, Path(out_dir))
         _fsdp_runs(rank, world, Path(out_dir))
+        # both ranks done with every collective before either tears its group down: a rank that destroyed the
+        # group while the other still had gloo traffic in flight aborted ("terminate called without an active
+        # exception") after all results were written, once in a clean-clone .ci/run
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
