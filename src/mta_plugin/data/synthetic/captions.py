@@ -1,7 +1,9 @@
 """TOD3Cap-style captions of a synthetic object, from its class, attribute, place and motion.
 
 Example final caption: ``"A moving car about 12 meters away in the front left of the ego car,
-driving away."``; the five sub-captions describe the same facts one at a time.
+driving away."``; the five sub-captions describe the same facts one at a time. An object of the
+painted variant (:mod:`~mta_plugin.data.synthetic.paint`) is named with its paint colour first:
+``"A red moving car about 12 meters away ..."``.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ def object_captions(obj: SceneObject, box: np.ndarray) -> dict[str, str]:
     noun = f"{state} {obj.kind.noun}" if state else obj.kind.noun
     if obj.attribute == "cycle.with_rider":
         noun = f"{obj.kind.noun} with a rider"
+    if obj.paint:
+        noun = f"{obj.paint} {noun}"
     article = _article(noun)
     distance = max(1, round(math.hypot(box[0], box[1])))
     where = direction_phrase(box[0], box[1])

@@ -30,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--val-fraction", type=float, default=0.2)
     parser.add_argument("--missing-caption-fraction", type=float, default=0.0)
     parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg")
+    parser.add_argument("--paint", action="store_true",
+                        help="the painted variant: a paint colour per object, named in its captions")
     parser.add_argument("--overwrite", action="store_true")
     return parser
 
@@ -58,6 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         val_fraction=args.val_fraction,
         missing_caption_fraction=args.missing_caption_fraction,
         image_format=args.image_format,
+        paint=args.paint,
         overwrite=args.overwrite,
     )
     print(

@@ -61,6 +61,7 @@ from mta_plugin.data.splits import DEFAULT_SPLITS_FILE
 from mta_plugin.data.synthetic.captions import object_captions
 from mta_plugin.data.synthetic.maps import map_table
 from mta_plugin.data.synthetic.official_scenes import devkit_splits_of, official_scene_names
+from mta_plugin.data.synthetic.paint import PAINTS, TRIM_HEIGHT, draw_paints, painted_kinds, trim_colour
 from mta_plugin.data.synthetic.render import CLASS_COLOURS, render_camera
 from mta_plugin.data.synthetic.scenes import ALL_CATEGORIES, Scene, sample_scene
 from mta_plugin.errors import MTAConfigError
@@ -83,6 +84,7 @@ class SyntheticAnnotation:
         num_radar_pts: Radar points written.
         captions: The TOD3Cap record written (``None`` when dropped on purpose); it may lack
             ``final_caption`` when ``missing_caption_fraction`` removed it.
+        paint: The object's paint colour (``paint=True``), else ``None``.
     """
 
     token: str
@@ -94,6 +96,7 @@ class SyntheticAnnotation:
     num_lidar_pts: int
     num_radar_pts: int
     captions: dict[str, str] | None
+    paint: str | None = None
 
 
 @dataclass(frozen=True)
@@ -344,7 +347,8 @@ class _DatasetWriter:
         ex, ey, eyaw = scene.ego_pose(k)
         timestamp = scene.timestamp_of(k)
         boxes = scene.ego_boxes(k)
-        colours = [CLASS_COLOURS[o.kind.detection or "ignored"] for o in scene.objects]
+        colours = [PAINTS[o.paint] if o.paint else CLASS_COLOURS[o.kind.detection or "ignored"] for o in scene.objects]
+        trims = [trim_colour(o.kind.detection) if o.paint else None for o in scene.objects]
         gains = np.array([o.brightness for o in scene.objects])
         rng = np.random.default_rng([self.tok.seed, scene.index, k, 7])
         width, height = self.image_size
@@ -393,6 +397,8 @@ class _DatasetWriter:
                     scene.time_of_day,
                     gains,
                     rng,
+                    trims=trims,
+                    trim_height=TRIM_HEIGHT,
                 )
                 self._save_image(pixels, self.folder / filename)
 
@@ -463,6 +469,7 @@ class _DatasetWriter:
                     num_lidar_pts=int(scene.num_lidar_pts[i, k]),
                     num_radar_pts=int(scene.num_radar_pts[i, k]),
                     captions=record,
+                    paint=obj.paint,
                 )
 
     def write_tables(self, version: str) -> None:
@@ -501,6 +508,7 @@ def generate_synthetic_dataset(
     captions_file: str = DEFAULT_CAPTIONS_FILE,
     splits_file: str = DEFAULT_SPLITS_FILE,
     class_frequencies: Mapping[str, float] | None = None,
+    paint: bool = False,
     overwrite: bool = False,
 ) -> SyntheticDatasetInfo:
     """Write a synthetic nuScenes + TOD3Cap dataset to ``root``; deterministic given ``seed``.
@@ -524,6 +532,11 @@ def generate_synthetic_dataset(
         captions_file: Name of the captions file under ``root``.
         splits_file: Name of the split file under ``root``.
         class_frequencies: Share of each detection class and ``"ignored"``.
+        paint: The painted variant (:mod:`~mta_plugin.data.synthetic.paint`): every object gets a paint colour
+            drawn independently of everything else, rendered on its faces instead of its class colour and named
+            in its captions; truck and construction vehicle share one size and motion and differ only by the
+            trim along the bottom of their sides. The paints come from a random stream of their own, so they
+            change none of the scenes' own draws.
         overwrite: Replace a non-empty ``root``.
 
     Returns:
@@ -556,6 +569,8 @@ def generate_synthetic_dataset(
         },
         objects_per_scene,
     )
+    if not isinstance(paint, bool):
+        raise MTAConfigError(f"Expected `paint` to be true or false, got {paint!r}")
     root = Path(root)
     if root.exists() and (not root.is_dir() or (any(root.iterdir()) and not overwrite)):
         raise MTAConfigError(
@@ -581,6 +596,7 @@ def generate_synthetic_dataset(
             captions_file,
             splits_file,
             dict(class_frequencies) if class_frequencies else None,
+            paint,
         )
         fsync_tree(tmp)  # images are written plainly inside the staging folder
         _install(tmp, root, overwrite)
@@ -606,6 +622,7 @@ def _write(
     captions_file: str,
     splits_file: str,
     class_frequencies: dict[str, float] | None,
+    paint: bool = False,
 ) -> dict[str, Any]:
     tok = _Tokens(seed)
     writer = _DatasetWriter(folder, tok, image_size, image_format)
@@ -615,6 +632,7 @@ def _write(
     caption_rng = np.random.default_rng([seed, 2])
     val = _val_indices(np.random.default_rng([seed, 3]), conditions, val_fraction)
     names = _scene_names(version, num_scenes, val)
+    kinds = painted_kinds() if paint else None
     for index in range(num_scenes):
         rng = np.random.default_rng([seed, 1000 + index])
         count = int(rng.integers(objects_per_scene[0], objects_per_scene[1] + 1))
@@ -625,7 +643,12 @@ def _write(
             count,
             *conditions[index],
             class_frequencies=class_frequencies,
+            kinds=kinds,
         )
+        if paint:  # a stream of its own: the colour is independent of class, place and motion
+            colours = draw_paints(seed, index, len(scene.objects))
+            objects = tuple(dataclasses.replace(o, paint=c) for o, c in zip(scene.objects, colours, strict=True))
+            scene = dataclasses.replace(scene, objects=objects)
         writer.add_scene(dataclasses.replace(scene, name=names[index]), caption_rng, missing)
     writer.write_tables(version)
     splits = {

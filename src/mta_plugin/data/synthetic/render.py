@@ -40,6 +40,9 @@ FACES: tuple[tuple[tuple[int, int, int, int], float], ...] = (
     ((0, 3, 2, 1), 0.4),  # bottom
 )
 
+SIDE_FACES = 4
+"""The first four :data:`FACES` are the sides: corners ``(b0, b1, t1, t0)``, ``t0`` above ``b0``, ``t1`` above ``b1``."""
+
 NEAR_PLANE = 0.1
 """Metres; face polygons are clipped to camera depth >= this before projection."""
 
@@ -126,6 +129,8 @@ def render_camera(
     time_of_day: str = "day",
     brightness: np.ndarray | None = None,
     rng: np.random.Generator | None = None,
+    trims: list[tuple[int, int, int] | None] | None = None,
+    trim_height: float = 0.35,
 ) -> np.ndarray:
     """Render one camera image of ego-frame boxes.
 
@@ -138,6 +143,9 @@ def render_camera(
         time_of_day: ``"day"`` or ``"night"``.
         brightness: Per-box brightness factors, default 1.
         rng: Randomness for rain streaks (none drawn without it).
+        trims: Per box, the colour of a band along the bottom ``trim_height`` of its side faces, or
+            ``None`` for none (the painted variant's look-alike classes).
+        trim_height: Share of the side faces' height the trim covers.
 
     Returns:
         ``uint8 [H, W, 3]`` RGB image.
@@ -163,16 +171,41 @@ def render_camera(
         gain = np.ones(len(boxes)) if brightness is None else np.asarray(brightness)
         for i in np.argsort(-distance, kind="stable"):  # far to near
             centre = boxes[i, :3]
-            for face, shade in FACES:
+            trim = trims[i] if trims is not None else None
+            for f, (face, shade) in enumerate(FACES):
                 pts = corners[i, list(face)]
                 face_centre = pts.mean(axis=0)
                 if np.dot(face_centre - centre, cam_pos - face_centre) <= 0:  # back face
                     continue
-                polygon = _clip_near((pts - cam_pos) @ rot)
-                if len(polygon) < 3:
-                    continue
-                uv = polygon @ k.T
-                uv = np.clip(uv[:, :2] / uv[:, 2:3], -1e5, 1e5)
-                colour = face_colour(colours[i], shade, float(gain[i]), weather, time_of_day)
-                draw.polygon([(float(u), float(v)) for u, v in uv], fill=colour)
+                light = (shade, float(gain[i]), weather, time_of_day)
+                if trim is not None and f < SIDE_FACES:
+                    band, body = _split_side(pts, trim_height)
+                    _fill(draw, band, face_colour(trim, *light), cam_pos, rot, k)
+                    _fill(draw, body, face_colour(colours[i], *light), cam_pos, rot, k)
+                else:
+                    _fill(draw, pts, face_colour(colours[i], *light), cam_pos, rot, k)
     return np.asarray(canvas)
+
+
+def _split_side(pts: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """A side face ``(b0, b1, t1, t0)`` cut at ``height`` of its height: the bottom band and the rest above it."""
+    b0, b1, t1, t0 = pts
+    m0, m1 = b0 + height * (t0 - b0), b1 + height * (t1 - b1)
+    return np.stack([b0, b1, m1, m0]), np.stack([m0, m1, t1, t0])
+
+
+def _fill(
+    draw: ImageDraw.ImageDraw,
+    pts: np.ndarray,
+    colour: tuple[int, int, int],
+    cam_pos: np.ndarray,
+    rot: np.ndarray,
+    k: np.ndarray,
+) -> None:
+    """Project an ego-frame polygon into the camera (clipped at the near plane) and fill it."""
+    polygon = _clip_near((pts - cam_pos) @ rot)
+    if len(polygon) < 3:
+        return
+    uv = polygon @ k.T
+    uv = np.clip(uv[:, :2] / uv[:, 2:3], -1e5, 1e5)
+    draw.polygon([(float(u), float(v)) for u, v in uv], fill=colour)

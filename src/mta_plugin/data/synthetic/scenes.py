@@ -181,6 +181,7 @@ class SceneObject:
         velocity: Global ``(vx, vy)`` in m/s (zero when parked).
         attribute: nuScenes attribute name, or ``None`` (barriers, cones, ignored kinds).
         brightness: Render brightness factor of this instance, for variety.
+        paint: Paint colour name of the painted variant (:mod:`~mta_plugin.data.synthetic.paint`), else ``None``.
     """
 
     kind: ObjectKind
@@ -191,6 +192,7 @@ class SceneObject:
     velocity: tuple[float, float]
     attribute: str | None
     brightness: float
+    paint: str | None = None
 
     @property
     def moving(self) -> bool:
@@ -278,11 +280,13 @@ def _pick(rng: np.random.Generator, weights: dict[str, float]) -> str:
     return names[int(rng.choice(len(names), p=p / p.sum()))]
 
 
-def _pick_kind(rng: np.random.Generator, class_frequencies: dict[str, float]) -> ObjectKind:
+def _pick_kind(
+    rng: np.random.Generator, class_frequencies: dict[str, float], kinds: dict[str, ObjectKind]
+) -> ObjectKind:
     group = _pick(rng, class_frequencies)
     if group in _CATEGORY_WEIGHTS:
-        return KINDS[_pick(rng, _CATEGORY_WEIGHTS[group])]
-    return next(k for k in KINDS.values() if k.detection == group)
+        return kinds[_pick(rng, _CATEGORY_WEIGHTS[group])]
+    return next(k for k in kinds.values() if k.detection == group)
 
 
 def _attribute(
@@ -357,6 +361,7 @@ def sample_scene(
     weather: str,
     time_of_day: str,
     class_frequencies: dict[str, float] | None = None,
+    kinds: dict[str, ObjectKind] | None = None,
 ) -> Scene:
     """Draw one scene.
 
@@ -369,8 +374,11 @@ def sample_scene(
         time_of_day: ``"night"`` or ``"day"``.
         class_frequencies: Share of each detection class (and ``"ignored"``); defaults to
             :data:`CLASS_FREQUENCIES`.
+        kinds: The object kinds by category; defaults to :data:`KINDS` (the painted variant passes
+            :func:`~mta_plugin.data.synthetic.paint.painted_kinds`).
     """
     freqs = class_frequencies or CLASS_FREQUENCIES
+    kinds = KINDS if kinds is None else kinds
     ego_speed = 0.0 if rng.random() < 0.2 else float(rng.uniform(2.0, 10.0))
     ego_yaw_rate = float(rng.uniform(-0.08, 0.08)) if rng.random() < 0.3 else 0.0
     ego_yaw = float(rng.uniform(-math.pi, math.pi))
@@ -380,7 +388,7 @@ def sample_scene(
     objects: list[SceneObject] = []
     placed: list[tuple[float, float, float]] = []
     for _ in range(num_objects):
-        kind = _pick_kind(rng, freqs)
+        kind = _pick_kind(rng, freqs, kinds)
         size = tuple(float(v * rng.uniform(0.9, 1.1)) for v in kind.size)
         moving = bool(rng.random() < kind.moving_prob)
         radius = 0.5 * math.hypot(size[0], size[1])
