@@ -37,6 +37,9 @@ class BLAConfig:
     # of q_ℓ before Φ^Q, and Φ^Q's last layer zero-initialised for mse (first L_BLA = ||T||², no early gradient)
     input_norm: str = "layernorm"
     init: str = "auto"
+    # a negative control of the mechanism (mta_plugin.objectives.bla.BLA_CONTROLS): none | permuted_targets |
+    # stop_gradient
+    control: str = "none"
 
     def tap_spec(self) -> TapSpec:
         if self.tap is None:
@@ -224,7 +227,7 @@ class MTAConfig:
         check_objective(self.bla.objective, "mta.bla.objective")
         from mta_plugin.heads.bla import check_bla_options
 
-        check_bla_options(self.bla.input_norm, self.bla.init, self.bla.objective, "mta.bla")
+        check_bla_options(self.bla.input_norm, self.bla.init, self.bla.objective, "mta.bla", self.bla.control)
         check_objective(self.dca.objective, "mta.dca.objective")
         self.dca.check_caption_projection()
         for name, section in self.sections().items():

@@ -205,3 +205,54 @@ def test_lightning_clipping_clips_the_stack_and_the_heads_each_by_its_own_norm(t
     joint = _clipped(model.pre, 0.05)
     name = next(iter(stack))
     assert not torch.allclose(joint[name], model.post[name], rtol=1e-3)
+
+
+# --------------------------------------------------------------------- the negative controls of mta.bla.control
+def _bla_only(control: str) -> dict:
+    return {"bla": {**CONFIG["bla"], "weight": 1.0, "control": control}, "dca": {**CONFIG["dca"], "enabled": False}}
+
+
+def test_bla_with_the_gradient_stopped_trains_the_stack_bitwise_as_the_bare_one_while_its_head_learns(tmp_path):
+    bare = LitLSS(mta_on=False)
+    _fit(tmp_path / "bare", bare, [])
+    stopped = LitLSS(mta_on=True)
+    callback = MTACallback(_bla_only("stop_gradient"), text_encoder=HashingTextEncoder(dim=8))
+    _fit(tmp_path / "stopped", stopped, [callback])
+    want, got = _stack_state(bare), _stack_state(stopped)
+    differ = [k for k in want if not torch.equal(want[k], got[k])]
+    assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
+    heads = {k: v for k, v in stopped.state_dict().items() if k.startswith("mta.bla.")}
+    fresh = LitLSS(mta_on=True)
+    untrained = MTA.attach(fresh, {**_bla_only("stop_gradient"), "seed": 0}, text_encoder=HashingTextEncoder(dim=8),
+                           probe=fresh.mta_probe_forward).heads.bla.state_dict()
+    assert any(not torch.equal(heads["mta.bla." + k], v) for k, v in untrained.items())  # the head did train
+    # the check can fail: the same BLA without the control moves the stack
+    live = LitLSS(mta_on=True)
+    _fit(tmp_path / "live", live, [MTACallback(_bla_only("none"), text_encoder=HashingTextEncoder(dim=8))])
+    assert any(not torch.equal(want[k], v) for k, v in _stack_state(live).items())
+
+
+def test_permuted_targets_align_every_object_with_another_objects_target_each_step():
+    model = LitLSS(mta_on=True)
+    encoder = HashingTextEncoder(dim=8)
+    mta = MTA.attach(model, _bla_only("permuted_targets"), text_encoder=encoder, probe=model.mta_probe_forward)
+    seen: list[torch.Tensor] = []
+    handle = mta.heads.bla.register_forward_hook(lambda _m, args, _o: seen.append(args[1].detach().clone()))
+    images, tokens = next(iter(_loader()))
+    used_perms = set()
+    for _ in range(4):
+        with mta.step():
+            _, targets = model._step(images, tokens[:M])
+            captions = [f"object {i} {c}" for i, c in enumerate(targets["captions"])]  # M distinct captions
+            valid = torch.tensor([True, True, False, True])  # a dropped row must not be a target either
+            mta.compute(captions=captions, query_index=targets["query_index"], caption_mask=targets["caption_mask"],
+                        valid=valid)
+        own = encoder.encode([c for c, v in zip(captions, valid.tolist()) if v])
+        used = seen[-1]
+        assert used.shape == own.shape
+        match = torch.cdist(used.double(), own.double()) < 1e-6  # [row, which target]
+        assert bool((match.sum(1) == 1).all()) and bool((match.sum(0) == 1).all())  # a permutation of the kept rows
+        assert not bool(match.diagonal().any())  # no object keeps its own target
+        used_perms.add(tuple(match.long().argmax(1).tolist()))
+    handle.remove()
+    assert len(used_perms) > 1  # drawn anew each step

@@ -38,10 +38,13 @@ from mta_plugin.losses import STATELESS_LOSSES, AlignmentLoss, ClipContrastiveLo
 
 INPUT_NORMS = ("layernorm", "none")
 INITS = ("auto", "zero_last", "default")
+CONTROLS = ("none", "permuted_targets", "stop_gradient")
+"""``mta.bla.control``: negative controls of the mechanism (:mod:`mta_plugin.objectives.bla`)."""
 
 
-def check_bla_options(input_norm: str, init: str, objective: str, where: str = "bla") -> None:
-    """Raise :class:`MTAConfigError` for an unknown ``input_norm`` / ``init``, or ``zero_last`` without ``mse``.
+def check_bla_options(input_norm: str, init: str, objective: str, where: str = "bla", control: str = "none") -> None:
+    """Raise :class:`MTAConfigError` for an unknown ``input_norm`` / ``init`` / ``control``, or ``zero_last``
+    without ``mse``.
 
     Example:
         >>> check_bla_options("layernorm", "auto", "clip")
@@ -50,6 +53,8 @@ def check_bla_options(input_norm: str, init: str, objective: str, where: str = "
         raise MTAConfigError(f"Expected `{where}.input_norm` to be one of {INPUT_NORMS}, got {input_norm!r}")
     if init not in INITS:
         raise MTAConfigError(f"Expected `{where}.init` to be one of {INITS}, got {init!r}")
+    if control not in CONTROLS:
+        raise MTAConfigError(f"Expected `{where}.control` to be one of {CONTROLS}, got {control!r}")
     if init == "zero_last" and objective != "mse":
         raise MTAConfigError(
             f"Expected `{where}.init: zero_last` only with `{where}.objective: mse`, got objective {objective!r}: "

@@ -1,4 +1,17 @@
-"""BLA as an objective: the Q-Former object token at block ℓ against the frozen text embedding of its caption."""
+"""BLA as an objective: the Q-Former object token at block ℓ against the frozen text embedding of its caption.
+
+Negative controls (``mta.bla.control``), for telling a working mechanism from plumbing that merely trains; run each
+beside the same run without it (same seed):
+
+* ``permuted_targets``: every step, the kept objects' targets are permuted across rows by a random cyclic shift of
+  a random order (a derangement: no object keeps its own target), drawn from ``(mta.seed, step)`` alone, so the
+  data order and dropout are untouched and a resumed run draws the same permutations. The head and its gradient
+  into the model stay, the pairing of each object with its own caption goes. If this "helps" as much as the real
+  targets, what helps is the extra loss, not the alignment.
+* ``stop_gradient``: the tapped token is detached before Φ^Q: the head trains, the model receives no BLA gradient.
+  The model trains bitwise as without BLA (the stack's own gradient clipping is apart from the heads'), which rules
+  out any path from BLA into the model other than the tap.
+"""
 
 from __future__ import annotations
 
@@ -61,5 +74,28 @@ class BLAObjective(Objective):
             assert self.text is not None
             text_embeddings = self.text(list(batch.captions))
         target: torch.Tensor = text_embeddings.to(tokens.device)
-        out = self.head(tokens[batch.keep], target[batch.keep])
+        tokens, target = tokens[batch.keep], target[batch.keep]
+        if self.config.control == "stop_gradient":
+            tokens = tokens.detach()
+        elif self.config.control == "permuted_targets":
+            target = target[derangement(target.shape[0], self.mta.config.seed, self.mta.stats.steps).to(target.device)]
+        out = self.head(tokens, target)
         return ObjectiveTerm(out.loss, {"bla_cosine": out.cosine})
+
+
+def derangement(rows: int, seed: int, step: int) -> torch.Tensor:
+    """A permutation of ``rows`` rows with no fixed point (identity below 2 rows), drawn from ``(seed, step)`` alone:
+    a random order cycled by one, ``perm[order[i]] = order[i + 1]``.
+
+    Example:
+        >>> p = derangement(5, seed=0, step=3)
+        >>> sorted(p.tolist()), bool((p == torch.arange(5)).any()), torch.equal(p, derangement(5, 0, 3))
+        ([0, 1, 2, 3, 4], False, True)
+    """
+    if rows < 2:
+        return torch.arange(rows)
+    generator = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step)) % (2**63 - 1))
+    order = torch.randperm(rows, generator=generator)
+    perm = torch.empty(rows, dtype=torch.long)
+    perm[order] = order.roll(-1)
+    return perm

@@ -43,6 +43,10 @@ bla:
   # for mse, so the first L_BLA is ||T||² = 1 and BLA's gradient into the stack grows from zero
   input_norm: layernorm   # layernorm | none
   init: auto              # auto (zero_last for mse) | zero_last | default
+  # negative controls (docs/evaluating_mta.md): permuted_targets (each object aligned with another object's
+  # caption, a derangement per step) | stop_gradient (the head trains, the model gets no BLA gradient: the model
+  # trains bitwise as without BLA) | none
+  control: none
 dca:
   enabled: true
   weight: 0.01            # λ2
