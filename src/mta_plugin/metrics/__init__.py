@@ -15,6 +15,7 @@ from mta_plugin.metrics.functional.coherence import COHERENCE_METRICS
 from mta_plugin.metrics.functional.nuscenes_detection import DetectionConfig
 from mta_plugin.metrics.gt_box_captioning import GT_BOX_METRICS, GTBoxCaptioning
 from mta_plugin.metrics.nuscenes_detection import NuScenesDetection
+from mta_plugin.metrics.readouts import DetectionCaptionAgreement, FactReadout
 
-__all__ = ["COHERENCE_METRICS", "GT_BOX_METRICS", "CaptionCoherence", "DenseCaptioning", "DetectionConfig",
-           "GTBoxCaptioning", "NuScenesDetection", "functional"]
+__all__ = ["COHERENCE_METRICS", "GT_BOX_METRICS", "CaptionCoherence", "DenseCaptioning", "DetectionCaptionAgreement",
+           "DetectionConfig", "FactReadout", "GTBoxCaptioning", "NuScenesDetection", "functional"]

@@ -7,7 +7,13 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
    50x50 BEV) → flattened BEV tokens → ``bev_token_proj`` Linear(C → qformer_dim) +
    ``bev_proj_norm`` LayerNorm (TOD3Cap: ``bev_proj`` + ``bev_proj_norm``).
 2. The object's 10-value box code → ``box_proj`` Linear(10 → qformer_dim), one token
-   (TOD3Cap: ``bbox_query``).
+   (TOD3Cap: ``bbox_query``). Two options that TOD3Cap does not have, for the positive control of
+   MTA (``experiment=positive_control``): ``object_token="box+bev"`` adds to that token the BEV
+   feature bilinearly sampled at the box centre (``object_bev_proj``, Linear(C → qformer_dim)),
+   so the object's own appearance reaches the Q-Former (the strided ``bev_proj`` keeps one BEV
+   cell in ``bev_token_stride²``: most objects' cells never reach it); ``num_facts > 0`` adds a
+   learned embedding of a fact index given per object (``fact_embed``; index 0 = unknown), the
+   oracle arm that hands the captioner a fact (the paint colour) directly.
 3. ``visual_blocks``: ``qformer_depth`` pre-norm transformer blocks (timm ``Block`` layout,
    batch-first) over ``[box token; BEV tokens]``; each block returns ``[R, 1 + n_bev, D]`` and
    token 0 is the object token (the BLA tap).
@@ -25,10 +31,14 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from mta_plugin.boxes import BOX_CODE_SIZE
 from mta_plugin.errors import MTAConfigError, ShapeError
+
+
+OBJECT_TOKENS = ("box", "box+bev")
 
 
 class RelationBlock(nn.Module):
@@ -72,6 +82,9 @@ class LLaMAAdapterCaptioner(nn.Module):
         bev_token_stride: stride of ``bev_proj`` (paper 5: 50x50 → 100 tokens).
         num_visual_tokens: Q-Former tokens handed to the LLM (paper 10).
         mlp_ratio: Q-Former MLP ratio.
+        object_token: ``"box"`` (TOD3Cap) or ``"box+bev"`` (plus the BEV feature at the box centre).
+        point_cloud_range: the BEV grid's ``(x_min, y_min, z_min, x_max, y_max, z_max)``, for ``"box+bev"``.
+        num_facts: size of the oracle fact vocabulary (0: no fact embedding).
     """
 
     def __init__(
@@ -86,8 +99,19 @@ class LLaMAAdapterCaptioner(nn.Module):
         bev_token_stride: int = 4,
         num_visual_tokens: int = 4,
         mlp_ratio: float = 4.0,
+        object_token: str = "box",
+        point_cloud_range: tuple[float, ...] | list[float] | None = None,
+        num_facts: int = 0,
     ) -> None:
         super().__init__()
+        if object_token not in OBJECT_TOKENS:
+            raise MTAConfigError(f"Expected `object_token` to be one of {OBJECT_TOKENS}, got {object_token!r}")
+        if object_token == "box+bev" and (point_cloud_range is None or len(point_cloud_range) != 6):
+            raise MTAConfigError(
+                f"Expected `point_cloud_range` (6 numbers) with `object_token='box+bev'`, got {point_cloud_range!r}"
+            )
+        if isinstance(num_facts, bool) or not isinstance(num_facts, int) or num_facts < 0:
+            raise MTAConfigError(f"Expected `num_facts` to be an int >= 0, got {num_facts!r}")
         if bev_token_stride < 1 or qformer_depth < 1 or qformer_dim % qformer_heads:
             raise MTAConfigError(
                 "Expected positive `bev_token_stride` and `qformer_depth` and `qformer_dim` "
@@ -116,9 +140,42 @@ class LLaMAAdapterCaptioner(nn.Module):
         self.visual_proj = nn.Linear(qformer_dim, self.llm_dim)
         self.visual_proj_norm = nn.LayerNorm(self.llm_dim)
         self.llm = llm
+        # built after everything else, so that the default stack's initialisation draws are unchanged
+        self.object_token = object_token
+        self.point_cloud_range = tuple(float(v) for v in point_cloud_range) if point_cloud_range else None
+        self.object_bev_proj = nn.Linear(bev_dims, qformer_dim) if object_token == "box+bev" else None
+        self.fact_embed = nn.Embedding(1 + num_facts, qformer_dim) if num_facts else None
+
+    def object_tokens(
+        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor, facts: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Token 0 of each row ``[R, qformer_dim]``: the box code's projection (+ BEV at its centre, + its fact)."""
+        token = self.box_proj(box_codes)
+        if self.object_bev_proj is not None:
+            token = token + self.object_bev_proj(self.bev_at_centres(bev, box_codes, sample_index))
+        if self.fact_embed is not None:
+            if facts is None:
+                facts = torch.zeros(box_codes.shape[0], dtype=torch.long, device=box_codes.device)
+            token = token + self.fact_embed(facts)
+        return token
+
+    def bev_at_centres(self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor) -> torch.Tensor:
+        """The BEV feature ``[R, C]`` bilinearly sampled at each row's box centre (the location carries no gradient).
+
+        BEV column ``j`` runs along ego +x and row ``i`` along +y over ``point_cloud_range`` (cell centres at
+        ``x_min + (j + 0.5) · cell``), which is ``grid_sample``'s ``align_corners=False`` convention.
+        """
+        assert self.point_cloud_range is not None
+        x0, y0, _, x1, y1, _ = self.point_cloud_range
+        centre = box_codes[:, :2].detach()
+        grid = torch.stack([(centre[:, 0] - x0) / (x1 - x0), (centre[:, 1] - y0) / (y1 - y0)], dim=-1) * 2.0 - 1.0
+        sampled = F.grid_sample(bev[sample_index], grid.view(-1, 1, 1, 2).to(bev.dtype), mode="bilinear",
+                                padding_mode="zeros", align_corners=False)
+        return sampled.view(sampled.shape[0], -1)
 
     def encode_visual(
-        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor
+        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor,
+        facts: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Visual prefix ``[R, num_visual_tokens, llm_dim]`` for ``R`` objects.
 
@@ -126,12 +183,13 @@ class LLaMAAdapterCaptioner(nn.Module):
             bev: ``[B, C, H, W]``.
             box_codes: ``[R, 10]`` box code of each object.
             sample_index: ``[R]`` int64, the batch sample each object belongs to.
+            facts: ``[R]`` int64 oracle fact of each object (``num_facts > 0`` only; None: unknown, 0).
         """
         if box_codes.dim() != 2 or box_codes.shape[-1] != BOX_CODE_SIZE:
             raise ShapeError(f"Expected `box_codes` to be [R, 10], got {tuple(box_codes.shape)}")
         tokens = self.bev_proj(bev).flatten(2).transpose(1, 2)
         tokens = self.bev_proj_norm(self.bev_token_proj(tokens))[sample_index]
-        x = torch.cat([self.box_proj(box_codes).unsqueeze(1), tokens], dim=1)
+        x = torch.cat([self.object_tokens(bev, box_codes, sample_index, facts).unsqueeze(1), tokens], dim=1)
         for block in self.visual_blocks:
             x = block(x)
         return self.visual_proj_norm(self.visual_proj(x[:, : self.num_visual_tokens]))
@@ -143,6 +201,7 @@ class LLaMAAdapterCaptioner(nn.Module):
         sample_index: torch.Tensor,
         input_ids: torch.Tensor,
         attention_mask: torch.Tensor,
+        facts: torch.Tensor | None = None,
     ):
         """Teacher-forced LLM pass over ``[visual prefix; input_ids]``.
 
@@ -152,12 +211,13 @@ class LLaMAAdapterCaptioner(nn.Module):
             sample_index: ``[R]``.
             input_ids: ``[R, S]`` text tokens (``<s> caption </s> <pad>...``).
             attention_mask: ``[R, S]`` 1 for real tokens, 0 for padding.
+            facts: ``[R]`` oracle facts (see :meth:`encode_visual`).
 
         Returns:
             The LLM output (``CausalLMOutputWithPast``) with ``.logits`` ``[R, P + S, V]``,
             ``P = num_visual_tokens``; logits at position ``t`` predict the token at ``t + 1``.
         """
-        prefix = self.encode_visual(bev, box_codes, sample_index)
+        prefix = self.encode_visual(bev, box_codes, sample_index, facts)
         text = self.llm.get_input_embeddings()(input_ids)
         embeds = torch.cat([prefix.to(text.dtype), text], dim=1)
         mask = torch.cat([attention_mask.new_ones(prefix.shape[:2]), attention_mask], dim=1)
@@ -175,16 +235,17 @@ class LLaMAAdapterCaptioner(nn.Module):
         max_new_tokens: int = 32,
         top_p: float | None = None,
         temperature: float = 1.0,
+        facts: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Generate captions after ``[visual prefix; <s>]``: greedy, or nucleus (top-p)
-        sampling when ``top_p`` is given.
+        sampling when ``top_p`` is given (``facts``: see :meth:`encode_visual`).
 
         Returns:
             ``[R, <= max_new_tokens]`` generated token ids (``pad_token_id`` after eos).
         """
         from transformers import GenerationConfig
 
-        prefix = self.encode_visual(bev, box_codes, sample_index)
+        prefix = self.encode_visual(bev, box_codes, sample_index, facts)
         bos = torch.full((prefix.shape[0], 1), bos_token_id, dtype=torch.long, device=prefix.device)
         embeds = torch.cat([prefix, self.llm.get_input_embeddings()(bos).to(prefix.dtype)], dim=1)
         sample = top_p is not None

@@ -56,6 +56,10 @@ _DEMO: dict[str, Any] = {
     "qformer_depth": 8,
     "bev_token_stride": 8,  # 4x4 BEV tokens
     "num_visual_tokens": 4,
+    # not in TOD3Cap, for the positive control (experiment=positive_control): "box+bev" adds the BEV feature at
+    # the box centre to the object token; oracle_colour hands the caption head each object's paint colour
+    "object_token": "box",
+    "oracle_colour": False,
     # language model
     "llm_path": None,
     "llm_hidden_size": 128,
@@ -176,6 +180,7 @@ def build_reference_stack(
         detection_coder=NMSFreeCoder(
             cfg["det_max_num"], cfg["det_score_threshold"], cfg["det_post_center_range"]
         ),
+        oracle_colour=cfg["oracle_colour"],
     )
     model.build_config = cfg
     return model
@@ -237,7 +242,19 @@ def _build_caption_head(cfg: dict[str, Any], tokenizer: Any) -> LLaMAAdapterCapt
         qformer_depth=cfg["qformer_depth"],
         bev_token_stride=cfg["bev_token_stride"],
         num_visual_tokens=cfg["num_visual_tokens"],
+        object_token=cfg["object_token"],
+        point_cloud_range=cfg["point_cloud_range"],
+        num_facts=_num_facts(cfg),
     )
+
+
+def _num_facts(cfg: Mapping[str, Any]) -> int:
+    """The caption head's oracle fact vocabulary: the paint colours with ``oracle_colour``, else none."""
+    if not cfg["oracle_colour"]:
+        return 0
+    from mta_plugin.data.synthetic.paint import PAINT_NAMES
+
+    return len(PAINT_NAMES)
 
 
 def _saved_state(model: TOD3CapLite) -> dict[str, torch.Tensor]:

@@ -32,7 +32,11 @@ DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
 DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
 DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
 DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True,
-                   "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True}
+                   "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True, "colour": False,
+                   "probe_layer": 4, "matched_captions": False, "agreement_classes": None}
+BLA_TARGETS = ("caption", "without_colour", "colour")
+"""What BLA's text encoder embeds per object: the GT caption (the paper), the caption without its paint words (a
+negative control: the fact removed), or the paint word alone (the plumbing check: an ideal target)."""
 
 
 def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
@@ -81,6 +85,13 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         init_from: checkpoint whose weights start this run (TOD3Cap's stage 2 from stage 1); see
             :func:`mta_plugin.reference.init_from.init_from_checkpoint`. The report is ``self.init_from_report``.
         init_from_modules: module paths loaded from ``init_from`` (``None``: every shared key).
+        bla_targets: the text BLA aligns each object with (:data:`BLA_TARGETS`); the painted data's controls.
+
+    ``metrics`` also takes the positive control's readouts (painted data): ``colour`` (the paint colour read out of
+    the GT-box captions, teacher-forced at its word and by a linear probe on the object token of Q-Former block
+    ``probe_layer``: :class:`~mta_plugin.metrics.FactReadout`'s ``colour/*``), ``matched_captions`` (each GT
+    object's matched detection captioned: :class:`~mta_plugin.metrics.DetectionCaptionAgreement`'s
+    ``agreement/*``, with ``agreement/subset_*`` on the GT classes ``agreement_classes``).
     """
 
     def __init__(
@@ -95,17 +106,21 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         class_frequencies: Mapping[str, int] | None = None,
         init_from: str | None = None,
         init_from_modules: Sequence[str] | None = None,
+        bla_targets: str = "caption",
     ) -> None:
         super().__init__()
+        if bla_targets not in BLA_TARGETS:
+            raise MTAConfigError(f"Expected `bla_targets` to be one of {BLA_TARGETS}, got {bla_targets!r}")
+        self.bla_targets = bla_targets
         stack_cfg = dict(to_plain(stack) or {})
         preset_name = stack_cfg.pop("preset", "demo")
         self.loss_weights = _merged(DEFAULT_LOSS_WEIGHTS, loss_weights, "loss_weights")
         self.optim_cfg = _merged(DEFAULT_OPTIMIZER, optimizer, "optimizer")
         self.generation = _merged(DEFAULT_GENERATION, generation, "generation")
         self.metrics_cfg = _merged(DEFAULT_METRICS, metrics, "metrics")
-        coherence = self.metrics_cfg["coherence"]
-        if not isinstance(coherence, bool):
-            raise MTAConfigError(f"Expected `metrics.coherence` to be true or false, got {coherence!r}")
+        for flag in ("coherence", "colour", "matched_captions"):
+            if not isinstance(self.metrics_cfg[flag], bool):
+                raise MTAConfigError(f"Expected `metrics.{flag}` to be true or false, got {self.metrics_cfg[flag]!r}")
         if tokenizer is None and caption_corpus is not None:
             warnings.warn(
                 "Building the tokenizer from `caption_corpus` without saving it: a checkpoint of this module "
@@ -122,6 +137,21 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         )
         self.class_frequencies = dict(to_plain(class_frequencies) or {}) or None
         self._val_metrics: dict[str, Any] | None = None
+        self._set_readouts()
+
+    def _set_readouts(self) -> None:
+        """Point the stack's GT-box pass at the colour readout when ``metrics.colour`` asks for it."""
+        if not self.metrics_cfg["colour"]:
+            return
+        from mta_plugin.data.synthetic.paint import PAINT_NAMES
+
+        layer = self.metrics_cfg["probe_layer"]
+        depth = len(self.stack.caption_head.visual_blocks)
+        if isinstance(layer, bool) or not isinstance(layer, int) or not 1 <= layer <= depth:
+            raise MTAConfigError(f"Expected `metrics.probe_layer` to be an int in [1, {depth}], got {layer!r}")
+        self.stack.fact_words = PAINT_NAMES
+        self.stack.probe_layer = layer
+        self.stack.fact_token_ids()  # each colour must be one token: fail here, not at the first evaluation
 
     # ----------------------------------------------------------------- graph
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -136,8 +166,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         loss = self.loss_weights["det"] * loss_det + self.loss_weights["lm"] * loss_lm
         t = out.caption_targets
         loss_mta = self.mta_loss(
-            captions=t["captions"], query_index=t["query_index"], caption_mask=t["caption_mask"], valid=t["valid"],
-            batch_size=size,
+            captions=self.bla_texts(t["captions"]), query_index=t["query_index"], caption_mask=t["caption_mask"],
+            valid=t["valid"], batch_size=size,
         )
         total = loss + loss_mta
         logged = {"train/loss": total.detach(), "train/loss_det": loss_det.detach(), "train/loss_lm": loss_lm.detach()}
@@ -146,6 +176,16 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         self.log_dict(logged, batch_size=size, on_step=True, on_epoch=True, prog_bar=False)
         self.log("loss", total.detach(), batch_size=size, prog_bar=True, logger=False)
         return total
+
+    def bla_texts(self, captions: Sequence[str]) -> list[str]:
+        """The text MTA embeds for each caption row (``bla_targets``); a caption naming no colour stays itself."""
+        if self.bla_targets == "caption":
+            return list(captions)
+        from mta_plugin.data.synthetic.paint import caption_colour, strip_colour
+
+        if self.bla_targets == "without_colour":
+            return [strip_colour(c) for c in captions]
+        return [caption_colour(c) or c for c in captions]
 
     def mta_probe_forward(self) -> Any:
         """One training forward on a tiny synthetic batch, so MTA can read the head dimensions."""
@@ -171,13 +211,24 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         if cfg["coherence"]:
             # each caption against its own box (class, direction, distance): no GT involved
             metrics["coherence"] = CaptionCoherence()
+        if cfg["colour"] and cfg["gt_box_captions"]:
+            from mta_plugin.data.synthetic.paint import PAINT_NAMES
+            from mta_plugin.metrics import FactReadout
+
+            probe_dim = self.stack.caption_head.box_proj.out_features
+            metrics["colour"] = FactReadout(PAINT_NAMES, name="colour", probe_dim=probe_dim)
+        if cfg["matched_captions"]:
+            from mta_plugin.metrics import DetectionCaptionAgreement
+
+            metrics["agreement"] = DetectionCaptionAgreement(classes=cfg["agreement_classes"])
         return metrics
 
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
         g, m = self.generation, self.metrics_cfg
         return self.stack.predict(dict(batch), max_new_tokens=g["max_new_tokens"], top_p=g["top_p"],
                                   temperature=g["temperature"], gt_box_captions=bool(m["gt_box_captions"]),
-                                  gt_box_max_objects=m["gt_box_max_objects"])
+                                  gt_box_max_objects=m["gt_box_max_objects"],
+                                  matched_captions=bool(m["matched_captions"]))
 
     def on_validation_epoch_start(self) -> None:
         self._val_metrics = self.build_metrics()

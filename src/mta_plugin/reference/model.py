@@ -97,6 +97,13 @@ class GTBoxCaptions:
         nll: float64 ``[R]``, the summed teacher-forced cross-entropy of each GT caption's tokens (the
             tokens the LM loss supervises: the caption, truncated to ``max_caption_tokens``, and ``</s>``).
         num_tokens: int64 ``[R]``, how many tokens each ``nll`` sums over.
+        fact_target: int64 ``[R]``, the index in :attr:`TOD3CapLite.fact_words` of the first fact word of each GT
+            caption (-1: none, or no fact words set): the per-fact readout of the positive control.
+        fact_forced: int64 ``[R]``, the fact word the captioner ranks first among all fact words at that position,
+            teacher-forced (a forced choice; -1 where ``fact_target`` is).
+        fact_nll: float64 ``[R]``, the cross-entropy at that position (NaN where ``fact_target`` is -1).
+        probe_features: float32 ``[R, D]``, the object token at the output of Q-Former block
+            :attr:`TOD3CapLite.probe_layer` (1-based ℓ, BLA's q_ℓ) in the teacher-forced pass (``[R, 0]`` if unset).
     """
 
     sample_index: torch.Tensor
@@ -105,7 +112,14 @@ class GTBoxCaptions:
     references: list[str]
     nll: torch.Tensor
     num_tokens: torch.Tensor
+    fact_target: torch.Tensor | None = None
+    fact_forced: torch.Tensor | None = None
+    fact_nll: torch.Tensor | None = None
+    probe_features: torch.Tensor | None = None
 
+
+MATCH_DISTANCE = 2.0
+"""Metres: a GT object's matched detection is its nearest query whose predicted centre is at most this far."""
 
 GT_BOX_ROWS_PER_CALL = 64
 """Objects per caption-head call in :meth:`TOD3CapLite.caption_gt_boxes` (bounds the ``[R, T, V]`` logits)."""
@@ -171,6 +185,9 @@ class TOD3CapLite(nn.Module):
         detection_coder: how :meth:`predict` decodes the boxes for the detection metrics
             (default :class:`~mta_plugin.reference.nms_free_coder.NMSFreeCoder`: BEVFormer's
             top 300 query × class pairs inside its post-center range).
+        oracle_colour: the oracle of the positive control: hand the caption head each object's paint
+            colour, read from its GT caption (:func:`~mta_plugin.data.synthetic.paint.colour_index`), as
+            its fact index (the head needs ``num_facts``). Detections captioned at inference get 0 (unknown).
     """
 
     def __init__(
@@ -185,6 +202,7 @@ class TOD3CapLite(nn.Module):
         caption_sampling: str = "random",
         num_predictions: int = 10,
         detection_coder: NMSFreeCoder | None = None,
+        oracle_colour: bool = False,
     ) -> None:
         super().__init__()
         _check_model_args(captions_per_sample, max_caption_tokens, box_input, caption_sampling)
@@ -201,6 +219,21 @@ class TOD3CapLite(nn.Module):
         self.caption_sampling = caption_sampling
         self.num_predictions = int(num_predictions)
         self.detection_coder = NMSFreeCoder() if detection_coder is None else detection_coder
+        if oracle_colour and getattr(caption_head, "fact_embed", None) is None:
+            raise MTAConfigError("Expected a caption head with `num_facts` > 0 for `oracle_colour`, got none")
+        self.oracle_colour = bool(oracle_colour)
+        self.fact_words: tuple[str, ...] = ()
+        """Words of one fact (the paint colours) read out per GT caption by :meth:`caption_gt_boxes`; () for none."""
+        self.probe_layer: int | None = None
+        """1-based Q-Former block whose object token :meth:`caption_gt_boxes` returns (``probe_features``)."""
+
+    def caption_facts(self, captions: Sequence[str], device: torch.device) -> torch.Tensor | None:
+        """The oracle fact index of each caption row (its paint colour), or None without ``oracle_colour``."""
+        if not self.oracle_colour:
+            return None
+        from mta_plugin.data.synthetic.paint import colour_index
+
+        return torch.tensor(colour_index(captions), dtype=torch.long, device=device)
 
     # ------------------------------------------------------------------ detector
     def extract_feat(self, images: torch.Tensor) -> torch.Tensor:
@@ -267,7 +300,8 @@ class TOD3CapLite(nn.Module):
         box_codes = self._box_tokens(rows, gt_boxes, det["all_bbox_preds"][-1])
         input_ids, text_mask, lengths = self.tokenize_captions(rows.captions, rows.has_caption)
         llm_output = self.caption_head(
-            self.bev_map(det["bev_embed"]), box_codes, rows.sample_index, input_ids, text_mask
+            self.bev_map(det["bev_embed"]), box_codes, rows.sample_index, input_ids, text_mask,
+            facts=self.caption_facts(rows.captions, device),
         )
         caption_mask, target_ids = self._caption_positions(input_ids, lengths)
         losses["loss_lm"] = _lm_loss(llm_output.logits, target_ids, caption_mask & rows.valid[:, None])
@@ -359,6 +393,7 @@ class TOD3CapLite(nn.Module):
         num_boxes: int | None = None,
         gt_box_captions: bool = False,
         gt_box_max_objects: int | None = None,
+        matched_captions: bool = False,
     ) -> list[dict[str, Any]]:
         """Detect and caption, as BEVFormer evaluates and TOD3Cap captions.
 
@@ -377,7 +412,10 @@ class TOD3CapLite(nn.Module):
                 captions teacher-forced, on the same BEV (:meth:`caption_gt_boxes`; reads
                 ``gt_boxes`` and ``gt_captions`` too).
             gt_box_max_objects: at most this many GT objects per sample for ``gt_box_captions``
-                (``None``: all with a caption).
+                (``None``: all with a caption), and for ``matched_captions``.
+            matched_captions: also caption each captioned GT object's matched detection (the query whose
+                predicted centre is nearest, within :data:`MATCH_DISTANCE` m) from that query's predicted box
+                (:meth:`caption_matched_detections`).
 
         Returns:
             Per sample the captioned pairs ``{"boxes": [K, 9], "scores": [K], "labels": [K],
@@ -387,7 +425,11 @@ class TOD3CapLite(nn.Module):
             scores). With ``gt_box_captions``, also ``"gt_box_index"`` ``[G]`` (the captioned GT
             objects), ``"gt_box_captions"`` (G generated captions), ``"gt_box_nll"`` ``[G]`` float64
             and ``"gt_box_tokens"`` ``[G]`` (what
-            :class:`~mta_plugin.metrics.GTBoxCaptioning` scores).
+            :class:`~mta_plugin.metrics.GTBoxCaptioning` scores), and with the model's :attr:`fact_words` /
+            :attr:`probe_layer` set ``"gt_box_fact_target"``, ``"gt_box_fact_forced"``, ``"gt_box_fact_nll"`` and
+            ``"gt_box_probe"`` (:class:`~mta_plugin.metrics.FactReadout`). With ``matched_captions``,
+            ``"matched_gt_index"`` ``[K]``, ``"matched_labels"`` ``[K]`` (the query's top-1 class) and
+            ``"matched_captions"`` (:class:`~mta_plugin.metrics.DetectionCaptionAgreement`).
         """
         _check_generation(max_new_tokens, top_p, temperature)
         was_training = self.training
@@ -407,6 +449,12 @@ class TOD3CapLite(nn.Module):
                 with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
                     from_gt = self.caption_gt_boxes(batch, gt_box_max_objects, max_new_tokens, top_p, temperature,
                                                     bev_embed=det["bev_embed"])
+            matched = None
+            if matched_captions:
+                device = det["bev_embed"].device
+                with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                    matched = self.caption_matched_detections(batch, det, gt_box_max_objects,
+                                                              (max_new_tokens, top_p, temperature))
         finally:
             self.train(was_training)
         for b, (result, found) in enumerate(zip(results, detections)):
@@ -416,7 +464,42 @@ class TOD3CapLite(nn.Module):
             result.update({f"det_{key}": found[key] for key in ("boxes", "scores", "labels", "query_index")})
             if from_gt is not None:
                 result.update(_gt_box_fields(from_gt, b))
+            if matched is not None:
+                result.update(matched[b])
         return results
+
+    def caption_matched_detections(
+        self, batch: dict[str, Any], det: dict[str, Any], max_objects: int | None,
+        generation: tuple[int, float | None, float],
+    ) -> list[dict[str, Any]]:
+        """Per sample, each captioned GT object's nearest query (centre within :data:`MATCH_DISTANCE` m), that
+        query's top-1 class and its caption from its predicted box: ``matched_gt_index``, ``matched_labels``,
+        ``matched_captions``."""
+        cls_scores, bbox_preds = det["all_cls_scores"][-1], det["all_bbox_preds"][-1]
+        device = bbox_preds.device
+        sample, gt, query = [], [], []
+        for b, caps in enumerate(batch["gt_captions"]):
+            keep = [g for g, c in enumerate(caps) if c.strip()][:max_objects]
+            if not keep:
+                continue
+            centres = batch["gt_boxes"][b].to(device=device, dtype=bbox_preds.dtype)[keep, :2]
+            nearest, q = torch.cdist(centres, bbox_preds[b, :, :2]).min(dim=1)
+            for g, d, qq in zip(keep, nearest.tolist(), q.tolist()):
+                if d <= MATCH_DISTANCE:
+                    sample.append(b)
+                    gt.append(g)
+                    query.append(qq)
+        sample_t = torch.tensor(sample, dtype=torch.long, device=device)
+        query_t = torch.tensor(query, dtype=torch.long, device=device)
+        labels = cls_scores[sample_t, query_t].argmax(dim=-1)
+        texts = (self._generate_texts(self.bev_map(det["bev_embed"]), bbox_preds[sample_t, query_t], sample_t,
+                                      *generation) if sample else [])
+        out = []
+        for b in range(len(batch["gt_captions"])):
+            rows = [r for r, s in enumerate(sample) if s == b]
+            out.append({"matched_gt_index": torch.tensor([gt[r] for r in rows], dtype=torch.long),
+                        "matched_labels": labels[rows].cpu(), "matched_captions": [texts[r] for r in rows]})
+        return out
 
     def _caption_detections(
         self,
@@ -442,12 +525,13 @@ class TOD3CapLite(nn.Module):
         max_new_tokens: int,
         top_p: float | None,
         temperature: float,
+        facts: torch.Tensor | None = None,
     ) -> list[str]:
         """Generated captions (up to ``</s>``, special tokens dropped) of the objects ``codes`` ``[R, 10]``."""
         tok = self.tokenizer
         generated = self.caption_head.generate(
             bev, codes, sample_index, tok.bos_token_id, tok.eos_token_id, tok.pad_token_id, max_new_tokens,
-            top_p, temperature,
+            top_p, temperature, facts=facts,
         )
         texts = []
         for ids in generated.tolist():
@@ -522,30 +606,86 @@ class TOD3CapLite(nn.Module):
         boxes = [boxes.to(device=device, dtype=bev.dtype) for boxes in batch["gt_boxes"]]
         codes = _gt_box_codes(boxes, sample, gt, bev)
         texts: list[str] = []
-        nll, tokens = [], []
+        parts: dict[str, list[torch.Tensor]] = {}
         for lo in range(0, len(gt), GT_BOX_ROWS_PER_CALL):
             rows = slice(lo, lo + GT_BOX_ROWS_PER_CALL)
             chunk = (bev, codes[rows], sample_index[rows])
             if generate:
-                texts += self._generate_texts(*chunk, *generation)
-            row_nll, row_tokens = self._teacher_forced_nll(*chunk, refs[rows])
-            nll.append(row_nll)
-            tokens.append(row_tokens)
-        nll_t = torch.cat(nll) if nll else torch.zeros(0, dtype=torch.float64, device=device)
-        tokens_t = torch.cat(tokens) if tokens else torch.zeros(0, dtype=torch.long, device=device)
-        return GTBoxCaptions(sample_index, gt_index, texts, refs, nll_t, tokens_t)
+                texts += self._generate_texts(*chunk, *generation, facts=self.caption_facts(refs[rows], device))
+            for key, value in self._teacher_forced_nll(*chunk, refs[rows]).items():
+                parts.setdefault(key, []).append(value)
+        if not parts:  # no captioned GT object in the batch
+            parts = {key: [value] for key, value in self._teacher_forced_nll_empty(device).items()}
+        fields = {key: torch.cat(values) for key, values in parts.items()}
+        return GTBoxCaptions(sample_index, gt_index, texts, refs, **fields)
+
+    def _teacher_forced_nll_empty(self, device: torch.device) -> dict[str, torch.Tensor]:
+        """The fields of :meth:`_teacher_forced_nll` for zero rows."""
+        width = self.caption_head.box_proj.out_features if self.probe_layer is not None else 0
+        return {"nll": torch.zeros(0, dtype=torch.float64, device=device),
+                "num_tokens": torch.zeros(0, dtype=torch.long, device=device),
+                "fact_target": torch.zeros(0, dtype=torch.long, device=device),
+                "fact_forced": torch.zeros(0, dtype=torch.long, device=device),
+                "fact_nll": torch.zeros(0, dtype=torch.float64, device=device),
+                "probe_features": torch.zeros((0, width), dtype=torch.float32, device=device)}
 
     def _teacher_forced_nll(
         self, bev: torch.Tensor, codes: torch.Tensor, sample_index: torch.Tensor, captions: list[str]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Summed cross-entropy ``[R]`` (float64) and token count ``[R]`` of each caption given its object."""
+    ) -> dict[str, torch.Tensor]:
+        """Of each caption given its object: the summed cross-entropy ``nll`` ``[R]`` (float64), the token count
+        ``num_tokens`` ``[R]``, the fact readout (``fact_*``) and the probed object token (``probe_features``)."""
         has_caption = torch.ones(len(captions), dtype=torch.bool, device=codes.device)
         input_ids, text_mask, lengths = self.tokenize_captions(captions, has_caption)
-        logits = self.caption_head(bev, codes, sample_index, input_ids, text_mask).logits
+        captured: list[torch.Tensor] = []
+        handle = None
+        if self.probe_layer is not None:
+            block = self.caption_head.visual_blocks[self.probe_layer - 1]
+            handle = block.register_forward_hook(lambda _m, _i, out: captured.append(out[:, 0].detach().float()))
+        try:
+            logits = self.caption_head(bev, codes, sample_index, input_ids, text_mask,
+                                       facts=self.caption_facts(captions, codes.device)).logits
+        finally:
+            if handle is not None:
+                handle.remove()
         mask, target_ids = self._caption_positions(input_ids, lengths)
         ce = F.cross_entropy(logits.float().flatten(0, 1), target_ids.flatten(), ignore_index=IGNORE_INDEX,
                              reduction="none").view(target_ids.shape)
-        return ce.sum(dim=1, dtype=torch.float64), mask.sum(dim=1)
+        out = {"nll": ce.sum(dim=1, dtype=torch.float64), "num_tokens": mask.sum(dim=1)}
+        out.update(self._fact_readout(logits, target_ids, ce))
+        out["probe_features"] = captured[0] if captured else logits.new_zeros((len(captions), 0))
+        return out
+
+    def fact_token_ids(self) -> list[int]:
+        """The token id of each of :attr:`fact_words` (each must be one token of the captioner's tokenizer)."""
+        ids = []
+        for word in self.fact_words:
+            encoded = self.tokenizer(word, add_special_tokens=False)["input_ids"]
+            if len(encoded) != 1:
+                raise MTAConfigError(
+                    f"Expected the fact word {word!r} to be one token of the captioner's tokenizer, got {encoded}"
+                )
+            ids.append(int(encoded[0]))
+        return ids
+
+    def _fact_readout(
+        self, logits: torch.Tensor, target_ids: torch.Tensor, ce: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """At the first position of each row whose target is a fact word: which one, the forced choice, the NLL."""
+        rows = target_ids.shape[0]
+        none = torch.full((rows,), -1, dtype=torch.long, device=target_ids.device)
+        if not self.fact_words:
+            return {"fact_target": none, "fact_forced": none.clone(),
+                    "fact_nll": torch.full((rows,), math.nan, dtype=torch.float64, device=target_ids.device)}
+        ids = torch.tensor(self.fact_token_ids(), dtype=torch.long, device=target_ids.device)
+        is_fact = torch.isin(target_ids, ids)
+        has = is_fact.any(dim=1)
+        pos = is_fact.long().argmax(dim=1)  # the first fact position (0 where none: masked below)
+        index = torch.arange(rows, device=target_ids.device)
+        target = (target_ids[index, pos][:, None] == ids[None]).long().argmax(dim=1)
+        forced = logits[index, pos][:, ids].argmax(dim=1)
+        nll = ce[index, pos].to(torch.float64)
+        return {"fact_target": torch.where(has, target, none), "fact_forced": torch.where(has, forced, none),
+                "fact_nll": torch.where(has, nll, torch.full_like(nll, math.nan))}
 
 
 def _gt_box_codes(
@@ -569,6 +709,10 @@ def _gt_box_fields(found: GTBoxCaptions, sample: int) -> dict[str, Any]:
         "gt_box_captions": [found.captions[r] for r in picked] if found.captions else [],
         "gt_box_nll": found.nll[rows],
         "gt_box_tokens": found.num_tokens[rows],
+        "gt_box_fact_target": found.fact_target[rows],
+        "gt_box_fact_forced": found.fact_forced[rows],
+        "gt_box_fact_nll": found.fact_nll[rows],
+        "gt_box_probe": found.probe_features[rows],
     }
 
 
