@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import socket
 import sys
 import traceback
 from collections.abc import Callable
@@ -33,7 +34,7 @@ def run_reported(cfg: DictConfig, command: str, run: Callable[[DictConfig], Any]
     """
     out = _run_dir(cfg)
     if out is not None:
-        write_status(out, "running", command=command)
+        write_status(out, "running", command=command, pid=os.getpid(), host=socket.gethostname())
     try:
         result = run(cfg)
     except KeyboardInterrupt:

@@ -24,7 +24,7 @@ from mta_plugin.errors import MTAConfigError
 KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
     "train": frozenset({"task_name", "seed", "torch_threads", "ckpt_path", "loss_weights", "optimizer",
                         "warm_text_cache", "evaluate", "export", "mta", "model", "data", "trainer", "logger",
-                        "callbacks", "paths", "stages"}),
+                        "callbacks", "paths", "stages", "skip_completed"}),
     "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "gt_box_captions",
                        "gt_box_max_objects", "coherence", "allow_pickle", "data", "paths"}),
     "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),
@@ -36,6 +36,7 @@ KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
 # Values the commands themselves read: dotted key -> accepted type (a type hint).
 SCALARS: dict[str, dict[str, Any]] = {
     "train": {"seed": int, "torch_threads": int | None, "ckpt_path": str | None, "warm_text_cache": bool,
+              "skip_completed": bool,
               "evaluate.after_fit": bool,
               "evaluate.split": typing.Literal["val", "test"], "evaluate.bev_samples": int,
               "evaluate.gt_box_captions": bool, "evaluate.gt_box_max_objects": int | None,

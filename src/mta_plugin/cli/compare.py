@@ -1,4 +1,4 @@
-"""``mta-compare <sweep dir>``: per-arm mean ± std and paired differences with bootstrap intervals.
+"""``mta-compare <sweep dir>``: per-arm mean ± std, paired differences, exact paired tests and success criteria.
 
 Reads every run of a Hydra multirun directory (``<sweep>/<n>/results.json`` written by ``mta-train``)
 and its overrides (``results.json["overrides"]``, else ``<run>/.hydra/overrides.yaml``). Runs are
@@ -7,8 +7,13 @@ runs of different arms with the same seed are *pairs*. Writes into the sweep dir
 
 * ``summary.csv`` — one row per (arm, metric): ``n``, ``mean``, ``std`` (sample std, ddof = 1), and
   for every arm but the baseline the paired difference ``arm − baseline``: ``n_pairs``, ``diff_mean``,
-  ``ci_low``, ``ci_high``;
-* ``summary.md`` — the same as tables;
+  ``ci_low``, ``ci_high`` (bootstrap), ``effect_over_noise`` (diff / the baseline's std over seeds), and the
+  paired tests of :mod:`mta_plugin.cli._paired`: ``sd_diff``, ``t_low``/``t_high`` (95 % t-interval),
+  ``p_signflip`` (exact two-sided sign-flip p; ``p_exact`` false when n > 20 made it a Monte Carlo),
+  ``p_floor`` (its smallest possible value, 2/2^n), ``d_z`` (diff / sd of the differences),
+  ``n_positive``/``n_negative`` (pairs > 0 / < 0), ``mde_dz``/``mde_diff`` (the effect a paired t-test with these
+  many pairs detects with 80 % power at α = 0.05, noncentral t; in d_z and in the metric's units);
+* ``summary.md`` — the same as tables, plus the success criteria (``--criteria``) with PASS / FAIL per rule;
 * ``summary.png`` — per metric, the arms' means with ± std bars and each seed's value, and below them
   the paired differences with their intervals.
 
@@ -16,11 +21,22 @@ The interval is a percentile bootstrap of the mean paired difference: ``--resamp
 10,000) resamples of the seeds with replacement, a fixed generator seed (``--bootstrap-seed``, default
 0, numpy ``default_rng``), the 2.5th and 97.5th percentiles (numpy's linear interpolation). With 3
 seeds the interval is wide and coarse (only 10 distinct resample means exist): it says how little
-3 seeds can show, which is the point.
+3 seeds can show, which is the point. The percentile bootstrap undercovers at few seeds (~85 % at n = 5);
+read the t-interval and the exact sign-flip p beside it.
+
+Metric keys may hold ``/`` (``colour/accuracy``, ``coherence/class``). Differences are always ``arm − baseline``
+in the metric's units; metrics where lower is better (NLL, perplexity, the nuScenes error metrics, see
+:func:`lower_is_better`) are marked ``↓`` in the tables, so a negative difference there is a gain.
+
+``--criteria <file.yaml>`` checks thresholds written before the sweep's results (schema:
+:mod:`mta_plugin.cli._criteria`) and prints PASS / FAIL per rule with its numbers. Run folders that a resumed
+sweep moved aside (``<run>.interrupted-<time>``, see :mod:`mta_plugin.cli._resume`) are ignored and counted.
 
 Example:
     mta-train -m experiment=compare hydra.sweep.dir=multirun/compare
     mta-compare multirun/compare
+    mta-compare multirun/positive_control --criteria docs/criteria/positive_control.yaml \\
+        --metrics colour/accuracy colour/nll GT-CIDEr
 """
 
 from __future__ import annotations
@@ -39,6 +55,8 @@ from typing import Any
 import numpy as np
 
 from mta_plugin._fileio import atomic_open
+from mta_plugin.cli._paired import MAX_EXACT_PAIRS, MONTE_CARLO_PATTERNS, MONTE_CARLO_SEED, paired_stats
+from mta_plugin.cli._resume import is_set_aside
 from mta_plugin.errors import DataFormatError, MTAError, MTAWarning
 
 METRICS = ("mAP", "NDS", "CIDEr@0.25", "CIDEr@0.5", "BLEU-4@0.5", "mAP/rare", "GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L",
@@ -122,7 +140,13 @@ def _read_run(run_dir: Path, metrics_from: Path | None = None) -> Run:
 
 
 def _is_run_dir(path: Path) -> bool:
-    return path.is_dir() and ((path / "results.json").is_file() or (path / ".hydra").is_dir())
+    return (path.is_dir() and not is_set_aside(path)
+            and ((path / "results.json").is_file() or (path / ".hydra").is_dir()))
+
+
+def set_aside_dirs(sweep: Path) -> list[Path]:
+    """The run folders of ``sweep`` that a resumed sweep moved aside (``<run>.interrupted-<time>`` etc.)."""
+    return sorted(p for p in sweep.iterdir() if p.is_dir() and is_set_aside(p)) if sweep.is_dir() else []
 
 
 def read_sweep(sweep: Path, allow_missing: bool = False,
@@ -285,7 +309,8 @@ def summarise(arms: Sequence[Arm], baseline: Arm, metrics: Sequence[str], resamp
                 noise = noise_floor(baseline, metric)
                 diff = mean_std(diffs)[0]
                 row.update(n_pairs=len(diffs), diff_mean=diff, ci_low=low, ci_high=high,
-                           effect_over_noise=diff / noise if noise and not math.isnan(noise) else math.nan)
+                           effect_over_noise=diff / noise if noise and not math.isnan(noise) else math.nan,
+                           **paired_stats(diffs))
             rows.append(row)
     return rows
 
@@ -308,7 +333,21 @@ def thread_counts(runs: Sequence[Run]) -> dict[int | None, int]:
 
 # ------------------------------------------------------------------------------------------ writing
 CSV_FIELDS = ("arm", "baseline", "metric", "n", "mean", "std", "min", "max", "n_pairs", "diff_mean", "ci_low",
-              "ci_high", "effect_over_noise")
+              "ci_high", "effect_over_noise", "sd_diff", "t_low", "t_high", "p_signflip", "p_exact", "p_floor", "d_z",
+              "n_positive", "n_negative", "mde_dz", "mde_diff")
+LOWER_IS_BETTER = frozenset({"GT-NLL", "GT-PPL", "mATE", "mASE", "mAOE", "mAVE", "mAAE"})
+
+
+def lower_is_better(metric: str) -> bool:
+    """Metrics where a lower value is better: :data:`LOWER_IS_BETTER`, and any key whose last ``/`` part is or
+    ends with ``nll``, ``ppl``, ``loss`` or ``error`` (``colour/nll``, ``val/lm_loss``)."""
+    last = metric.rsplit("/", 1)[-1].lower()
+    return metric in LOWER_IS_BETTER or any(last == s or last.endswith(("_" + s, "-" + s))
+                                            for s in ("nll", "ppl", "loss", "error"))
+
+
+def _label(metric: str) -> str:
+    return f"{metric} ↓" if lower_is_better(metric) else metric
 
 
 def _fmt(value: Any, digits: int = 4) -> str:
@@ -334,13 +373,41 @@ def _star(row: dict[str, Any]) -> str:
     return "*" if not (math.isnan(low) or math.isnan(high)) and (low > 0 or high < 0) else ""
 
 
-def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
-    """The per-arm table (mean ± std) and the paired-difference table (mean, 95 % bootstrap interval)."""
+def _p(value: float) -> str:
+    return "nan" if math.isnan(value) else f"{value:.4g}"
+
+
+def paired_tests_table(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """``## Paired tests``: one line per (arm, metric) with the t-interval, exact p, d_z, signs and the MDE."""
+    lines = ["", "## Paired tests arm − baseline (by seed)", "",
+             "diff: mean paired difference in the metric's units (↓: lower is better, a negative diff is a gain). "
+             "t-interval: 95 % Student-t. p: exact two-sided sign-flip p (floor 2/2^n). d_z: diff / sd of the "
+             "differences. σ_base: diff / the baseline's std over seeds. signs: pairs > 0 of all pairs. MDE: the "
+             "effect a paired t-test with these n detects with 80 % power at α = 0.05 (d_z; metric units with the "
+             "observed sd of the differences).", "",
+             "| arm | metric | n | diff | 95 % t-interval | p (sign-flip) | d_z | σ_base | signs | MDE d_z (units) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["baseline"]:
+            continue
+        exact = "" if r.get("p_exact", True) else " (MC)"
+        lines.append(
+            f"| {r['arm']} | {_label(r['metric'])} | {r['n_pairs']} | {_fmt(r['diff_mean'])} | "
+            f"[{_fmt(r['t_low'])}, {_fmt(r['t_high'])}] | {_p(r['p_signflip'])}{exact} (≥ {_p(r['p_floor'])}) | "
+            f"{_fmt(r['d_z'], 2)} | {_fmt(r['effect_over_noise'], 2)} | {r['n_positive']}/{r['n_pairs']} > 0 | "
+            f"{_fmt(r['mde_dz'], 2)} ({_fmt(r['mde_diff'])}) |")
+    return lines
+
+
+def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str], extra: Sequence[str] = ()) -> str:
+    """The per-arm table (mean ± std), the noise floor, the paired-difference table (mean, 95 % bootstrap
+    interval), the paired tests (:func:`paired_tests_table`), then ``extra`` lines (the success criteria)."""
     metrics = list(dict.fromkeys(row["metric"] for row in rows))
     arms = list(dict.fromkeys(row["arm"] for row in rows))
     cell = {(row["arm"], row["metric"]): row for row in rows}
+    header = "| arm | " + " | ".join(_label(m) for m in metrics) + " |"
     lines = ["# mta-compare summary", "", "## Per arm: mean ± std over seeds (n runs)", "",
-             "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+             header, "|---|" + "---|" * len(metrics)]
     for arm in arms:
         tag = " (baseline)" if cell[(arm, metrics[0])]["baseline"] else ""
         values = [cell[(arm, m)] for m in metrics]
@@ -348,13 +415,13 @@ def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
             f"{_fmt(r['mean'])} ± {_fmt(r['std'])} (n={r['n']})" for r in values) + " |")
     base = next(arm for arm in arms if cell[(arm, metrics[0])]["baseline"])
     lines += ["", "## Noise floor: the baseline over seeds", "",
-              "| | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics),
+              "| | " + " | ".join(_label(m) for m in metrics) + " |", "|---|" + "---|" * len(metrics),
               "| std (ddof = 1) | " + " | ".join(_fmt(cell[(base, m)]["std"]) for m in metrics) + " |",
               "| range (max − min) | " + " | ".join(
                   _fmt(cell[(base, m)]["max"] - cell[(base, m)]["min"]) for m in metrics) + " |"]
     lines += ["", "## Paired difference arm − baseline (by seed): mean [95 % bootstrap interval] (pairs)", "",
               "`*`: the interval excludes 0. `/σ`: the mean difference in units of the baseline's std over seeds.",
-              "", "| arm | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+              "", header, "|---|" + "---|" * len(metrics)]
     for arm in arms:
         values = [cell[(arm, m)] for m in metrics]
         if values[0]["baseline"]:
@@ -362,6 +429,8 @@ def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str]) -> str:
         lines.append(f"| {arm} | " + " | ".join(
             f"{_fmt(r['diff_mean'], 4)} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]{_star(r)} ({r['n_pairs']}; "
             f"{_fmt(r['effect_over_noise'], 2)} σ)" for r in values) + " |")
+    lines += paired_tests_table(rows)
+    lines += list(extra)
     return "\n".join(lines + [""] + [f"- {note}" for note in notes]) + "\n"
 
 
@@ -402,10 +471,16 @@ def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[
 def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRICS, pair_key: str = PAIR_KEY,
             baseline: str | None = None, resamples: int = RESAMPLES, bootstrap_seed: int = BOOTSTRAP_SEED,
             allow_missing: bool = False, allow_unpaired: bool = False,
-            metrics_from: Path | None = None) -> dict[str, Any]:
-    """Read ``sweep``, write ``summary.{md,csv,png}`` into ``out`` (default: ``sweep``); return rows and paths."""
+            metrics_from: Path | None = None, criteria: Path | None = None) -> dict[str, Any]:
+    """Read ``sweep``, write ``summary.{md,csv,png}`` into ``out`` (default: ``sweep``); return rows and paths.
+
+    ``criteria``: a YAML file of success rules (:mod:`mta_plugin.cli._criteria`); its metrics are added to
+    ``metrics``, and the result's ``"criteria"`` holds one verdict per rule (also in ``summary.md``).
+    """
     if resamples < 1:
         raise MTAError(f"Expected `--resamples` to be a positive int, got {resamples}")
+    if criteria is not None:
+        metrics = list(dict.fromkeys([*metrics, *_criteria_metrics(criteria)]))
     runs, missing = read_sweep(sweep, allow_missing, metrics_from)
     if not runs:
         raise DataFormatError(f"Expected at least one run of {sweep} with a results.json, got none")
@@ -416,10 +491,28 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
     if not reported:
         raise DataFormatError(f"Expected the runs of {sweep} to report some of {list(metrics)}, got none")
     rows = summarise(arms, base, reported, resamples, bootstrap_seed, allow_unpaired)
+    extra: list[str] = []
+    verdicts: list[dict[str, Any]] | None = None
+    if criteria is not None:
+        from mta_plugin.cli import _criteria
+
+        arm_overrides = {arm.label: next(iter(arm.runs.values())).overrides for arm in arms}
+        parsed = _criteria.load_criteria(Path(criteria), arm_overrides, base.label, reported)
+        verdicts = _criteria.evaluate(parsed, rows)
+        extra = _criteria.markdown(parsed, verdicts)
     notes = [f"{len(runs)} runs in {len(arms)} arms, paired by `{pair_key}`; baseline: `{base.label}`.",
              f"Interval: percentile bootstrap of the mean paired difference, {resamples} resamples, "
              f"numpy default_rng({bootstrap_seed}).",
-             "std: sample standard deviation (ddof = 1)."]
+             "std: sample standard deviation (ddof = 1).",
+             f"Sign-flip p: exact (all 2^n sign patterns) up to n = {MAX_EXACT_PAIRS} pairs, else a Monte Carlo of "
+             f"{MONTE_CARLO_PATTERNS} patterns, numpy default_rng({MONTE_CARLO_SEED}), marked (MC). MDE: noncentral t "
+             "(exact), two-sided α = 0.05, power 0.80."]
+    if any(not row.get("p_exact", True) for row in rows):
+        notes.append("Some p-values are Monte Carlo estimates (more than 20 pairs): marked (MC).")
+    aside = set_aside_dirs(sweep)
+    if aside:
+        notes.append(f"{len(aside)} run folder(s) moved aside by a resumed sweep ignored: "
+                     f"{', '.join(p.name for p in aside)}.")
     threads = thread_counts(runs)
     if len(threads) > 1:
         spread = ", ".join(f"{n} at {'unrecorded' if t is None else t}" for t, n in threads.items())
@@ -441,7 +534,20 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
         handle.write(markdown(rows, notes))
     paths = {"md": out / "summary.md", "csv": write_csv(rows, out / "summary.csv"),
              "png": plot(arms, rows, reported, out / "summary.png")}
-    return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing]}
+    return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing],
+            "ignored": [str(p) for p in aside], "criteria": verdicts}
+
+
+def _criteria_metrics(path: Path) -> list[str]:
+    """The metrics a criteria file's rules name (its full check comes once the sweep is read)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return []  # load_criteria reports it with the file's name
+    rules = data.get("rules") if isinstance(data, dict) else None
+    return [str(r["metric"]) for r in rules or [] if isinstance(r, dict) and "metric" in r]
 
 
 def noise_floor_line(rows: Sequence[dict[str, Any]]) -> str:
@@ -466,6 +572,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="a results.json relative to each run folder whose metrics are used over the run's own "
                              "(e.g. eval/results.json of `mta-eval checkpoint=<run>/checkpoints/last.ckpt "
                              "hydra.run.dir=<run>/eval`)")
+    parser.add_argument("--criteria", type=Path, default=None,
+                        help="a YAML file of success rules written before the results (PASS / FAIL per rule; "
+                             "schema in docs/evaluating_mta.md); its metrics are added to --metrics")
     return parser.parse_args(argv)
 
 
@@ -473,9 +582,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of ``mta-compare``."""
     args = parse_args(argv)
     result = compare(args.sweep_dir, args.out, args.metrics, args.pair_key, args.baseline, args.resamples,
-                     args.bootstrap_seed, args.allow_missing, args.allow_unpaired, args.metrics_from)
+                     args.bootstrap_seed, args.allow_missing, args.allow_unpaired, args.metrics_from, args.criteria)
     print(result["paths"]["md"].read_text(encoding="utf-8"))
     print(noise_floor_line(result["rows"]))
+    if result["criteria"] is not None:
+        verdicts = result["criteria"]
+        print(f"criteria: {sum(v['passed'] for v in verdicts)}/{len(verdicts)} PASS (" + ", ".join(
+            f"{v['rule']} {'PASS' if v['passed'] else 'FAIL'}" for v in verdicts) + ")")
     print("\n".join(f"wrote {path}" for path in result["paths"].values()))
 
 

@@ -3,6 +3,11 @@
 ``mta-train ckpt_path=<run>/checkpoints/last.ckpt`` resumes a run (Lightning's ``ckpt_path``): global step,
 optimizer and scheduler state, MTA heads, counters and text-cache handle come from the checkpoint; the resumed
 run writes into a new run folder.
+
+A re-run of the same multirun (``mta-train -m ... hydra.sweep.dir=X``) skips the runs that completed with the same
+config and redoes the unfinished ones in fresh folders (the old ones moved aside, never deleted); a completed run
+whose config differs is an error naming the keys. ``skip_completed=false`` redoes every run. See
+:mod:`mta_plugin.cli._resume` and docs/evaluating_mta.md, "Resuming a sweep".
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from mta_plugin.cli import CONFIG_PATH, VERSION_BASE
-from mta_plugin.cli._app import run_reported
+from mta_plugin.cli._resume import run_resumable
 
 
 def run_train(cfg: DictConfig) -> dict[str, Any]:
@@ -200,7 +205,7 @@ def _print_summary(results: dict[str, Any], out: Path) -> None:
 
 @hydra.main(config_path=CONFIG_PATH, config_name="train", version_base=VERSION_BASE)
 def main(cfg: DictConfig) -> None:
-    run_reported(cfg, "mta-train", run_train)
+    run_resumable(cfg, "mta-train", run_train)  # a multirun re-run skips the runs that completed (cli._resume)
 
 if __name__ == "__main__":
     main()

@@ -28,6 +28,10 @@ mta:
 # cached preparation stages shared by every arm (experiment=paper_regime): stage 0 pretrains the LM on the
 # captions, stage 1 the detector; null: none (see mta_plugin.reference.stages)
 stages: null
+# a multirun (-m) re-run into the same hydra.sweep.dir skips the runs that completed with the same config and redoes
+# the unfinished ones (their folders moved aside to <run>.interrupted-<time>); false: redo every run (a completed
+# one moved aside to <run>.replaced-<time>). Single runs (no -m) always write a new folder (mta_plugin.cli._resume)
+skip_completed: true
 # a Lightning checkpoint (last.ckpt) to resume from: global step, optimizer, schedulers, MTA heads and counters
 ckpt_path: null
 loss_weights: {det: 10.0, lm: 1.0}   # (α, β)
