@@ -377,12 +377,17 @@ def _p(value: float) -> str:
     return "nan" if math.isnan(value) else f"{value:.4g}"
 
 
+def _signs(row: dict[str, Any]) -> str:
+    text = f"{row['n_positive']}/{row['n_pairs']} > 0"
+    return text + (f", {row['n_negative']} < 0" if row["n_negative"] else "")
+
+
 def paired_tests_table(rows: Sequence[dict[str, Any]]) -> list[str]:
     """``## Paired tests``: one line per (arm, metric) with the t-interval, exact p, d_z, signs and the MDE."""
     lines = ["", "## Paired tests arm − baseline (by seed)", "",
              "diff: mean paired difference in the metric's units (↓: lower is better, a negative diff is a gain). "
              "t-interval: 95 % Student-t. p: exact two-sided sign-flip p (floor 2/2^n). d_z: diff / sd of the "
-             "differences. σ_base: diff / the baseline's std over seeds. signs: pairs > 0 of all pairs. MDE: the "
+             "differences. σ_base: diff / the baseline's std over seeds. signs: pairs > 0 of all pairs (and those < 0). MDE: the "
              "effect a paired t-test with these n detects with 80 % power at α = 0.05 (d_z; metric units with the "
              "observed sd of the differences).", "",
              "| arm | metric | n | diff | 95 % t-interval | p (sign-flip) | d_z | σ_base | signs | MDE d_z (units) |",
@@ -394,7 +399,7 @@ def paired_tests_table(rows: Sequence[dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {r['arm']} | {_label(r['metric'])} | {r['n_pairs']} | {_fmt(r['diff_mean'])} | "
             f"[{_fmt(r['t_low'])}, {_fmt(r['t_high'])}] | {_p(r['p_signflip'])}{exact} (≥ {_p(r['p_floor'])}) | "
-            f"{_fmt(r['d_z'], 2)} | {_fmt(r['effect_over_noise'], 2)} | {r['n_positive']}/{r['n_pairs']} > 0 | "
+            f"{_fmt(r['d_z'], 2)} | {_fmt(r['effect_over_noise'], 2)} | {_signs(r)} | "
             f"{_fmt(r['mde_dz'], 2)} ({_fmt(r['mde_diff'])}) |")
     return lines
 
@@ -531,7 +536,7 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
     out = out or sweep
     out.mkdir(parents=True, exist_ok=True)
     with atomic_open(out / "summary.md") as handle:
-        handle.write(markdown(rows, notes))
+        handle.write(markdown(rows, notes, extra))
     paths = {"md": out / "summary.md", "csv": write_csv(rows, out / "summary.csv"),
              "png": plot(arms, rows, reported, out / "summary.png")}
     return {"rows": rows, "paths": paths, "baseline": base.label, "missing": [str(p) for p in missing],
