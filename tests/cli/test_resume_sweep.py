@@ -95,7 +95,7 @@ def test_a_completed_run_with_another_config_is_an_error_naming_the_key(tmp_path
     changed = _sweep(sweep, "value=2")
     assert changed.returncode == 1
     assert "1 differing key(s): `value`: 1 → 2" in changed.stdout
-    assert "HINT:" in changed.stdout and "skip_completed=false" in changed.stdout and "hydra.sweep.dir" in changed.stdout
+    assert all(text in changed.stdout for text in ("HINT:", "skip_completed=false", "hydra.sweep.dir"))
     assert _stamps(sweep / "seed=0") == before and _status(sweep / "seed=0") == "completed"  # not marked failed
     assert not any(is_set_aside(p) for p in sweep.iterdir())
 
@@ -160,9 +160,10 @@ def test_mta_compare_ignores_and_counts_folders_set_aside(tmp_path):
     from mta_plugin.cli.compare import compare
 
     sweep = tmp_path / "sweep"
-    for name, arm, seed, value in (("mta=disabled,seed=0", "disabled", 0, 0.1), ("mta=default,seed=0", "default", 0, 0.3),
-                                   ("mta=disabled,seed=1", "disabled", 1, 0.2), ("mta=default,seed=1", "default", 1, 0.3),
-                                   ("mta=default,seed=1.interrupted-20250101T120000Z", "default", 1, 9.0)):
+    runs = (("mta=disabled,seed=0", "disabled", 0, 0.1), ("mta=default,seed=0", "default", 0, 0.3),
+            ("mta=disabled,seed=1", "disabled", 1, 0.2), ("mta=default,seed=1", "default", 1, 0.3),
+            ("mta=default,seed=1.interrupted-20250101T120000Z", "default", 1, 9.0))
+    for name, arm, seed, value in runs:
         (sweep / name / ".hydra").mkdir(parents=True)
         (sweep / name / "results.json").write_text(json.dumps(
             {"mta": {"enabled": arm != "disabled"}, "overrides": [f"mta={arm}", f"seed={seed}"],

@@ -37,6 +37,7 @@ def test_packaged_configs_pass(name):
     ("train", "mta.bla.layer=zero", r"layer"),
     ("eval", "meteor=yes please", r"`meteor` to be bool"),
     ("train", "evaluate.gt_box_captions=maybe", r"`evaluate.gt_box_captions` to be bool"),
+    ("train", "skip_completed=sometimes", r"`skip_completed` to be bool"),
     ("train", "evaluate.gt_box_max_objects=0", r"`evaluate.gt_box_max_objects` to be a positive int or null"),
     ("train", "torch_threads=0", r"`torch_threads` to be a positive int or null"),
     ("eval", "gt_box_max_objects=-2", r"`gt_box_max_objects` to be a positive int or null"),

@@ -247,7 +247,8 @@ def evaluate_rule(rule: Rule, row: Mapping[str, Any]) -> dict[str, Any]:
         elif key == "max_p":
             side = direction is None or direction * diff > 0
             ok = p <= value and side
-            text = f"p {p:.4g} ≤ {value:g}" + ("" if direction is None else f", diff {'> 0' if direction > 0 else '< 0'}")
+            side_text = "" if direction is None else f", diff {'> 0' if direction > 0 else '< 0'}"
+            text = f"p {p:.4g} ≤ {value:g}{side_text}"
             results.append((text, ok))
         elif key == "all_pairs":
             count = int(row.get("n_positive" if value > 0 else "n_negative", 0))

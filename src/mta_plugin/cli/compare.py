@@ -387,9 +387,9 @@ def paired_tests_table(rows: Sequence[dict[str, Any]]) -> list[str]:
     lines = ["", "## Paired tests arm − baseline (by seed)", "",
              "diff: mean paired difference in the metric's units (↓: lower is better, a negative diff is a gain). "
              "t-interval: 95 % Student-t. p: exact two-sided sign-flip p (floor 2/2^n). d_z: diff / sd of the "
-             "differences. σ_base: diff / the baseline's std over seeds. signs: pairs > 0 of all pairs (and those < 0). MDE: the "
-             "effect a paired t-test with these n detects with 80 % power at α = 0.05 (d_z; metric units with the "
-             "observed sd of the differences).", "",
+             "differences. σ_base: diff / the baseline's std over seeds. signs: pairs > 0 of all pairs (and those "
+             "< 0). MDE: the effect a paired t-test with these n detects with 80 % power at α = 0.05 (d_z; metric "
+             "units with the observed sd of the differences).", "",
              "| arm | metric | n | diff | 95 % t-interval | p (sign-flip) | d_z | σ_base | signs | MDE d_z (units) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
