@@ -35,7 +35,7 @@ sweep moved aside (``<run>.interrupted-<time>``, see :mod:`mta_plugin.cli._resum
 Example:
     mta-train -m experiment=compare hydra.sweep.dir=multirun/compare
     mta-compare multirun/compare
-    mta-compare multirun/positive_control --criteria docs/criteria/positive_control.yaml \\
+    mta-compare multirun/positive_control --criteria criteria.yaml \\
         --metrics colour/accuracy colour/nll GT-CIDEr
 """
 
