@@ -1,0 +1,145 @@
+"""FactReadout and DetectionCaptionAgreement against hand counts; the probe against separable and shuffled data;
+the model's teacher-forced fact readout against a cross-entropy computed by hand from the same logits."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mta_plugin.errors import DataFormatError, MTAConfigError
+from mta_plugin.metrics import DetectionCaptionAgreement, FactReadout
+from mta_plugin.metrics.functional.readouts import fact_counts, fact_word, linear_probe_accuracy, scene_fold
+
+WORDS = ("red", "blue", "green", "yellow")
+
+
+def _pred(captions, target, forced, nll, probe=None):
+    out = {"gt_box_index": torch.arange(len(captions)), "gt_box_captions": captions,
+           "gt_box_fact_target": torch.tensor(target), "gt_box_fact_forced": torch.tensor(forced),
+           "gt_box_fact_nll": torch.tensor(nll, dtype=torch.float64)}
+    if probe is not None:
+        out["gt_box_probe"] = probe
+    return out
+
+
+def test_fact_word_reads_whole_words_only():
+    assert fact_word("A Red car", WORDS) == "red"
+    assert fact_word("A reddish car, bluebird", WORDS) is None
+    assert fact_word("a car, green and red", WORDS) == "green"  # the first one named
+
+
+def test_fact_counts_by_hand():
+    generated = ["A red car.", "A blue car.", "A car.", "A green bus.", "A red truck."]
+    references = ["A red car.", "A red car.", "A yellow car.", "A parked bus.", "A red truck."]
+    # the 4th reference names no colour: not counted; correct: 1st and 5th; named: 1st, 2nd, 5th
+    assert fact_counts(generated, references, WORDS) == {"total": 4, "correct": 2, "named": 3}
+    with pytest.raises(DataFormatError, match="as many"):
+        fact_counts(["a"], [], WORDS)
+
+
+def test_fact_readout_values_by_hand_and_merged_states_equal_one_pass():
+    preds = [_pred(["A red car.", "A car."], [0, 1], [0, 0], [0.25, 2.0]),
+             _pred(["A yellow bus.", "A green bus."], [3, -1], [3, -1], [0.5, math.nan])]
+    targets = [{"captions": ["A red car.", "A blue car."], "meta": {"scene_token": "a"}},
+               {"captions": ["A yellow bus.", "A bus."], "meta": {"scene_token": "b"}}]
+    one = FactReadout(WORDS, name="colour")
+    one.update(preds, targets)
+    got = {k: float(v) for k, v in one.compute().items()}
+    assert got["colour/accuracy"] == pytest.approx(2 / 3) and got["colour/named"] == pytest.approx(2 / 3)
+    assert got["colour/forced_accuracy"] == pytest.approx(2 / 3)  # rows with a fact: 3, forced right: 2
+    assert got["colour/nll"] == pytest.approx((0.25 + 2.0 + 0.5) / 3)
+    assert got["colour/count"] == 3 and got["colour/forced_count"] == 3
+    a, b = FactReadout(WORDS, name="colour"), FactReadout(WORDS, name="colour")
+    a.update(preds[:1], targets[:1])
+    b.update(preds[1:], targets[1:])
+    a.merge_state(b)
+    assert {k: float(v) for k, v in a.compute().items()} == got
+
+
+def test_linear_probe_on_separable_features_and_on_noise():
+    g = torch.Generator().manual_seed(0)
+    labels = torch.arange(200) % 4
+    centres = torch.randn(4, 16, generator=g) * 3
+    features = centres[labels] + 0.3 * torch.randn(200, 16, generator=g)
+    folds = (torch.arange(200) // 7) % 2
+    assert linear_probe_accuracy(features, labels, folds, 4) == 1.0
+    noise = torch.randn(200, 16, generator=g)
+    assert linear_probe_accuracy(noise, labels, folds, 4) < 0.45  # chance 0.25
+    assert math.isnan(linear_probe_accuracy(features, labels, torch.zeros(200, dtype=torch.long), 4))
+
+
+def test_fact_readout_probe_folds_by_scene():
+    g = torch.Generator().manual_seed(1)
+    centres = torch.randn(4, 8, generator=g) * 3
+    preds, targets = [], []
+    scenes = [f"scene-{i}" for i in range(12)]
+    assert {scene_fold(s) for s in scenes} == {0, 1}
+    for i, scene in enumerate(scenes):
+        labels = [(i + j) % 4 for j in range(4)]
+        feats = centres[torch.tensor(labels)] + 0.1 * torch.randn(4, 8, generator=g)
+        preds.append(_pred([f"A {WORDS[k]} car." for k in labels], labels, labels, [0.1] * 4, probe=feats))
+        targets.append({"captions": [f"A {WORDS[k]} car." for k in labels], "meta": {"scene_token": scene}})
+    metric = FactReadout(WORDS, name="colour", probe_dim=8)
+    metric.update(preds, targets)
+    assert float(metric.compute()["colour/probe_accuracy"]) == 1.0
+    bad = FactReadout(WORDS, name="colour", probe_dim=5)
+    with pytest.raises(DataFormatError, match="gt_box_probe"):
+        bad.update(preds, targets)
+
+
+def test_fact_readout_arguments_are_checked():
+    with pytest.raises(MTAConfigError, match="words"):
+        FactReadout(())
+    with pytest.raises(MTAConfigError, match="probe_dim"):
+        FactReadout(WORDS, probe_dim=-1)
+    with pytest.raises(DataFormatError, match="gt_box_fact_target"):
+        FactReadout(WORDS).update([{"gt_box_index": torch.arange(0), "gt_box_captions": []}], [{"captions": []}])
+
+
+def test_detection_caption_agreement_by_hand():
+    # GT: car, truck, construction_vehicle (indices 0, 1, 2); detections say car, construction_vehicle, truck
+    preds = [{"matched_gt_index": torch.tensor([0, 1, 2, 1]), "matched_labels": torch.tensor([0, 2, 1, 2]),
+              "matched_captions": ["A red car.", "A blue construction vehicle.", "A red truck.", "A bright thing."]}]
+    targets = [{"labels": torch.tensor([0, 1, 2])}]
+    metric = DetectionCaptionAgreement(classes=["truck", "construction_vehicle"])
+    metric.update(preds, targets)
+    got = {k: float(v) for k, v in metric.compute().items()}
+    # the 4th caption names no class: not checkable; the 3 others follow their detection, which is wrong twice
+    assert got["agreement/count"] == 3 and got["agreement/caption_follows_detector"] == 1.0
+    assert got["agreement/detector_errors"] == 2 and got["agreement/on_detector_errors"] == 1.0
+    assert got["agreement/caption_correct"] == pytest.approx(1 / 3)
+    assert got["agreement/detector_correct"] == pytest.approx(1 / 3)
+    assert got["agreement/subset_count"] == 2 and got["agreement/subset_caption_correct"] == 0.0
+    with pytest.raises(DataFormatError, match="matched_labels"):
+        metric.update([{"matched_gt_index": torch.tensor([0])}], targets)
+
+
+def test_model_fact_readout_matches_a_hand_cross_entropy():
+    from mta_plugin.reference import build_reference_stack
+
+    captions = [f"A {c} parked car about {d} meters away." for c in WORDS for d in (3, 7)]
+    torch.manual_seed(0)
+    model = build_reference_stack("demo", caption_corpus=captions, num_queries=16, bev_h=8, bev_w=8,
+                                  bev_token_stride=4, qformer_depth=2, llm_layers=1, adapter_layers=1)
+    model.fact_words = WORDS
+    model.probe_layer = 2
+    model.eval()
+    bev = torch.randn(1, 64, 8, 8)
+    codes = torch.randn(len(captions), 10)
+    sample = torch.zeros(len(captions), dtype=torch.long)
+    with torch.no_grad():
+        out = model._teacher_forced_nll(bev, codes, sample, captions)
+        ids, mask, lengths = model.tokenize_captions(captions, torch.ones(len(captions), dtype=torch.bool))
+        logits = model.caption_head(bev, codes, sample, ids, mask).logits
+    colour_ids = [model.tokenizer(w, add_special_tokens=False)["input_ids"][0] for w in WORDS]
+    prefix = model.caption_head.num_visual_tokens
+    for r, caption in enumerate(captions):
+        want = WORDS.index(caption.split()[1])
+        pos = prefix + 1  # logits after `<s> a` predict the colour (token 2 of the caption: "a", colour, ...)
+        assert out["fact_target"][r] == want
+        assert out["fact_forced"][r] == int(logits[r, pos, colour_ids].argmax())
+        hand = -torch.log_softmax(logits[r, pos].double(), -1)[colour_ids[want]]
+        assert float(out["fact_nll"][r]) == pytest.approx(float(hand), rel=1e-5)
+    assert out["probe_features"].shape == (len(captions), model.caption_head.box_proj.out_features)
