@@ -78,6 +78,15 @@ class TinyStack(BaseModel):
         return {"loss_det": loss_det, "loss_lm": loss_lm}
 
 
+@MODELS.register_module(name="MTATinyDropoutStack", force=True)
+class TinyDropoutStack(TinyStack):
+    """TinyStack with dropout on the query features: every training step draws from the torch stream."""
+
+    def detect(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = F.dropout(torch.tanh(self.encoder(inputs)), p=0.3, training=self.training)
+        return h, self.cls_head(h), self.box_head(h)
+
+
 # a downstream project's registry, as mmdet3d's: a child of mmengine's MODELS with its own scope
 SCOPED_MODELS = Registry("model", parent=MODELS, scope="mta_test_scope")
 SCOPED_MODELS.register_module(name="ScopedTinyStack", module=TinyStack, force=True)

@@ -92,6 +92,31 @@ def test_resume_is_bitwise_equal_to_training_straight(straight, work_dir, monkey
     assert resumed.model.mta.stats == straight.model.mta.stats  # the counters came back through _extra_state
 
 
+def test_resume_with_dropout_is_bitwise_with_the_random_state_hook(work_dir, monkeypatch):
+    """Dropout draws every step: the hook's saved streams make the resume bitwise; without it the run drifts."""
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # mmengine's own resume (see the test above)
+    model = S.wrapper_config(model={"type": "MTATinyDropoutStack"})
+    hooks = {"custom_hooks": [{"type": "MTARandomStateHook"}]}
+    straight = _train(work_dir, "dropout_straight", model, **hooks)
+    _train(work_dir, "dropout_half", model, max_iters=2, **hooks)
+    checkpoint = work_dir / "dropout_half" / "iter_2.pth"
+    assert torch.load(checkpoint, weights_only=False)["mta_rng_state"]["torch"].dtype == torch.uint8
+    resumed = _train(work_dir, "dropout_resumed", model, load_from=str(checkpoint), resume=True, **hooks)
+    _assert_bitwise(_state(resumed.model), _state(straight.model))
+    control = _train(work_dir, "dropout_resumed_without_hook", model, load_from=str(checkpoint), resume=True)
+    assert any(not torch.equal(a, b) for a, b in zip(_state(control.model).values(), _state(straight.model).values()))
+
+
+def test_random_state_hook_leaves_a_load_from_without_resume_alone(work_dir):
+    """A new run from old weights (iteration 0) keeps its own seeded streams."""
+    from mta_plugin.integrations.mmengine import MTARandomStateHook
+
+    hook = MTARandomStateHook()
+    hook.after_load_checkpoint(None, {"mta_rng_state": {"torch": torch.zeros(0)}})  # would fail if restored
+    hook.before_train(type("R", (), {"iter": 0, "epoch": 0, "train_loop": None})())
+    assert hook._pending is None
+
+
 def test_disabled_mta_trains_bitwise_as_the_bare_model(work_dir, bare_run):
     bare = bare_run
     off = _train(work_dir, "off", S.wrapper_config(S.mta_config(enabled=False)))

@@ -423,3 +423,21 @@ def train_detector(model: nn.Module, cfg: mmcv.Config, distributed: bool = False
         runner.resume(resume_from)
     runner.run([loader], cfg.workflow)
     return runner
+
+
+def ddp_worker(rank: int, world_size: int, port: int, work_dir: str, resume_from: str | None) -> None:
+    """One rank of a gloo run of TOD3Cap's entry with MMDistributedDataParallel(find_unused_parameters=True)."""
+    torch.set_num_threads(1)
+    torch.distributed.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
+                                         world_size=world_size)
+    try:
+        cfg = load_config(work_dir=work_dir)
+        detector = build_detector(cfg.model, seed=rank)  # each rank initialises differently: DDP broadcasts rank 0's
+        start = {k: v.detach().clone() for k, v in detector.named_parameters()}
+        runner = train_detector(detector, cfg, distributed=True, resume_from=resume_from)
+        torch.save({"start": start, "end": {k: v.detach().clone() for k, v in detector.named_parameters()},
+                    "buffers": {k: v.detach().clone() for k, v in detector.named_buffers()},
+                    "wrapper": type(runner.model).__name__, "log": dict(runner.log_buffer.output)},
+                   Path(work_dir) / f"rank{rank}.pt")
+    finally:
+        torch.distributed.destroy_process_group()

@@ -1,4 +1,4 @@
-"""MTA for mmengine stacks: the model wrapper ``MTAModel``, ``MTACheckpointHook`` and ``MTAOptimWrapperConstructor``.
+"""MTA for mmengine stacks: ``MTAModel``, ``MTACheckpointHook``, ``MTARandomStateHook``, ``MTAOptimWrapperConstructor``.
 
 mmengine's ``BaseModel.train_step`` runs the forward, ``parse_losses`` (the sum of every
 returned key containing ``loss``) and the optimizer update in one call, and the runner
@@ -8,8 +8,8 @@ heads then exist when the optimizer and DDP see the model) and adds the alignmen
 to the loss dict that its own ``forward(mode="loss")`` returns.
 
 Importing this module registers ``MTAModel`` in ``mmengine.registry.MODELS``,
-``MTACheckpointHook`` in ``HOOKS`` and ``MTAOptimWrapperConstructor`` in
-``OPTIM_WRAPPER_CONSTRUCTORS``; in a config file::
+``MTACheckpointHook`` and ``MTARandomStateHook`` in ``HOOKS`` and ``MTAOptimWrapperConstructor`` in
+``OPTIM_WRAPPER_CONSTRUCTORS``; in a config file (the guide: ``docs/guide_mmengine.md``)::
 
     custom_imports = dict(imports=["mta_plugin.integrations.mmengine"], allow_failed_imports=False)
     model = dict(
@@ -20,7 +20,8 @@ Importing this module registers ``MTAModel`` in ``mmengine.registry.MODELS``,
         targets="my_project.mta_targets:targets",  # or a callable
         text_encoder=dict(kind="minilm"),          # optional: default `mta.text_encoder`
     )
-    custom_hooks = [dict(type="MTACheckpointHook")]  # bare checkpoints beside the runner's
+    custom_hooks = [dict(type="MTACheckpointHook"),   # bare checkpoints beside the runner's
+                    dict(type="MTARandomStateHook")]  # random streams saved, so a resume with dropout is bitwise
     # with clip_grad: clip the heads apart from the model (one norm over both would let the heads set it)
     optim_wrapper = dict(constructor="MTAOptimWrapperConstructor", clip_grad=dict(max_norm=35), optimizer=...)
 
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import warnings
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
@@ -43,11 +45,12 @@ import torch
 from torch import nn
 
 try:
-    from mmengine.dist import is_main_process
+    from mmengine.dist import get_dist_info, is_main_process
     from mmengine.hooks import Hook
     from mmengine.model import BaseModel, is_model_wrapper
     from mmengine.optim import DefaultOptimWrapperConstructor, OptimWrapper
     from mmengine.registry import HOOKS, MODELS, OPTIM_WRAPPER_CONSTRUCTORS
+    from mmengine.runner import IterBasedTrainLoop
 except ImportError as err:  # pragma: no cover - exercised only without mmengine
     raise ModuleNotFoundError(
         "`mta_plugin.integrations.mmengine` requires mmengine. HINT: pip install \"mta-plugin[mmengine]\""
@@ -55,8 +58,9 @@ except ImportError as err:  # pragma: no cover - exercised only without mmengine
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, AlignmentOutput
-from mta_plugin.errors import MTAConfigError, MTAError
+from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
+from mta_plugin.integrations._rng import rng_state, set_rng_state
 from mta_plugin.objectives import dimension_keys
 
 LOSS_PREFIX = "loss_mta"
@@ -278,6 +282,64 @@ class MTACheckpointHook(Hook):
         with atomic_open(path, "wb") as handle:
             torch.save(payload, handle)
         return path
+
+
+RNG_CHECKPOINT_KEY = "mta_rng_state"
+"""Key of the runner's checkpoint dict that :class:`MTARandomStateHook` writes the random streams under."""
+
+
+@HOOKS.register_module()
+class MTARandomStateHook(Hook):
+    """Saves the random streams with every checkpoint and puts them back when the run resumes.
+
+    mmengine 0.10 saves no random state: a resumed run draws other dropout masks (and other random
+    numbers anywhere in the model or the data pipeline) than the run that was not interrupted, with MTA
+    or without, and ends elsewhere. With this hook in ``custom_hooks`` the checkpoint holds the torch
+    (CPU and initialised CUDA), NumPy and Python states (``mta_rng_state``; plain tensors and numbers,
+    so the checkpoint still loads with ``weights_only=True``), and a resume continues bitwise. Any model
+    works (the bare baseline too), not only an :class:`MTAModel`.
+
+    When they come back: before the first step of an ``IterBasedTrainLoop``, after it has skipped the
+    batches already seen (that skipping opens the data loader again, which draws a seed), and at
+    ``before_train`` for an ``EpochBasedTrainLoop``, before the next epoch opens its loader. Not restored:
+    a ``load_from`` without ``resume`` (a new run from old weights, iteration 0); under DDP the ranks
+    other than 0 (mmengine saves checkpoints on rank 0 alone, so only its streams are in the file; the
+    other ranks keep their seeded streams and say so once). An iteration-based resume exactly at the
+    end of a pass over the data, or with loader workers (they are seeded from the loader's draw), is
+    not bitwise either.
+    """
+
+    priority = "VERY_LOW"
+
+    def __init__(self) -> None:
+        self._pending: dict[str, Any] | None = None
+
+    def before_save_checkpoint(self, runner: Any, checkpoint: dict) -> None:
+        """Add this process's random streams to the checkpoint the runner is saving."""
+        checkpoint[RNG_CHECKPOINT_KEY] = rng_state()
+
+    def after_load_checkpoint(self, runner: Any, checkpoint: dict) -> None:
+        """Keep the streams of a loaded checkpoint until the resumed loop is about to draw."""
+        self._pending = checkpoint.get(RNG_CHECKPOINT_KEY)
+
+    def before_train(self, runner: Any) -> None:
+        if not isinstance(runner.train_loop, IterBasedTrainLoop):
+            self._restore(runner)
+
+    def before_train_iter(self, runner: Any, batch_idx: int, data_batch: Any = None) -> None:
+        self._restore(runner)
+
+    def _restore(self, runner: Any) -> None:
+        state, self._pending = self._pending, None
+        if state is None or (runner.iter == 0 and runner.epoch == 0):  # nothing saved, or load_from: a new run
+            return
+        rank, world_size = get_dist_info()
+        if rank != 0:
+            warnings.warn(f"Rank {rank} of {world_size}: the checkpoint holds rank 0's random streams only "
+                          "(mmengine saves on rank 0); this rank keeps its seeded streams after the resume",
+                          MTAWarning, stacklevel=2)
+            return
+        set_rng_state(state)
 
 
 @OPTIM_WRAPPER_CONSTRUCTORS.register_module()
