@@ -24,11 +24,14 @@ build() {
   local pip=("$VENV/bin/python" -m pip install -q -c "$PINS")
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "${pip[@]}" torch torchvision
-  # mmcv 1.7.2's setup.py needs setuptools < 70 (and wheel) in the building environment itself
+  # mmcv 1.7.2's setup.py needs setuptools < 70 (and wheel) in the building environment itself; pip then reports
+  # torch's setuptools>=77 as a conflict, which the step after the build resolves (pip check below)
+  echo "tests/mmcv1: setuptools<70 for mmcv's build (pip's conflict report about torch's setuptools is expected)"
   "$VENV/bin/python" -m pip install -q "setuptools<70" "wheel==0.48.0"
   MMCV_WITH_OPS=0 "${pip[@]}" --no-build-isolation mmcv
   "$VENV/bin/python" -m pip install -q "setuptools>=77"  # what torch asks for, once mmcv is built
   "${pip[@]}" -e "$ROOT" pytest
+  "$VENV/bin/python" -m pip check
   "$VENV/bin/python" -c "import mmcv, mmcv.runner, torch, torchvision, mta_plugin; print('tests/mmcv1: mmcv', \
 mmcv.__version__, '| torch', torch.__version__, '| torchvision', torchvision.__version__)"
   echo "$WANT" > "$STAMP"
