@@ -7,8 +7,9 @@ bla:
   layer: 4
   tap: {module: "caption_head.qformer.layers.{layer_index}", select: "[:, 0]"}
 dca:
-  cls_tap: {module: pts_bbox_head, select: "['all_cls_scores'][-1]"}
-  box_tap: {module: pts_bbox_head, select: "['all_bbox_preds'][-1]"}
+  # double quotes inside the select: mmcv 1.x's Config.pretty_text cannot print a string holding a single quote
+  cls_tap: {module: pts_bbox_head, select: '["all_cls_scores"][-1]'}
+  box_tap: {module: pts_bbox_head, select: '["all_bbox_preds"][-1]'}
   caption_tap: {module: caption_head.lm, select: ".logits"}
   num_classes: 10
   box_dim: 10

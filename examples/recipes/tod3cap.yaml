@@ -25,8 +25,9 @@ dca:
   objective: clip
   num_prompts: 16
   dim: 256
-  cls_tap: {module: pts_bbox_head, select: "['all_cls_scores'][-1]"}
-  box_tap: {module: pts_bbox_head, select: "['all_bbox_preds'][-1]"}
+  # double quotes inside the select: mmcv 1.x's Config.pretty_text cannot print a string holding a single quote
+  cls_tap: {module: pts_bbox_head, select: '["all_cls_scores"][-1]'}
+  box_tap: {module: pts_bbox_head, select: '["all_bbox_preds"][-1]'}
   caption_tap: {module: llama_adapter.llama.output, select: "", call: all}
   num_classes: 10
   box_dim: 10

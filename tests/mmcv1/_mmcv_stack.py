@@ -86,8 +86,8 @@ class TinyBEVFormerHead(BaseModule):
         self.cls_branches = nn.ModuleList(nn.Linear(BEV_DIM, NUM_CLASSES) for _ in range(DEC_LAYERS))
         self.reg_branches = nn.ModuleList(nn.Linear(BEV_DIM, CODE) for _ in range(DEC_LAYERS))
 
-    def forward(self, img_feats: torch.Tensor, img_metas: Any = None, prev_bev: torch.Tensor | None = None,
-                only_bev: bool = False) -> Any:
+    def forward(self, img_feats: torch.Tensor, pts_feats: Any = None, img_metas: Any = None,
+                prev_bev: torch.Tensor | None = None, only_bev: bool = False) -> Any:
         cells = F.adaptive_avg_pool2d(img_feats, BEV).flatten(2).transpose(1, 2)  # [B, H*W, C]
         bev = torch.tanh(self.encoder(cells + self.bev_embedding))
         if prev_bev is not None:
@@ -263,7 +263,7 @@ class TinyBEVFormer(BaseModule):
                       gt_captiontexts_3d=None):
         img_feats = self.img_backbone(img)
         with torch.no_grad():  # obtain_history_bev: the head once more, without grad (MTA ignores it)
-            prev_bev = self.pts_bbox_head(img_feats.detach(), img_metas, only_bev=True)
+            prev_bev = self.pts_bbox_head(img_feats.detach(), None, img_metas, only_bev=True)
         return self.forward_pts_train(img_feats, None, gt_bboxes_3d, gt_labels_3d, gt_captions_3d, gt_caplabels_3d,
                                       img_metas, prev_bev=prev_bev, gt_captiontexts_3d=gt_captiontexts_3d)
 
@@ -272,7 +272,7 @@ class TinyBEVFormer(BaseModule):
                           gt_captiontexts_3d=None):
         mta = self.mta_controller if self.training_stage != 1 else None  # MTA
         with mta.step() if mta is not None else nullcontext():  # MTA
-            outs = self.pts_bbox_head(img_feats, img_metas, prev_bev)
+            outs = self.pts_bbox_head(img_feats, pts_feats, img_metas, prev_bev)
             loss_inputs = [gt_bboxes_3d, gt_labels_3d, outs]
             losses, sampling_results = self.pts_bbox_head.loss(*loss_inputs, img_metas=img_metas)
             if self.training_stage == 1:
@@ -306,7 +306,7 @@ class TinyBEVFormer(BaseModule):
         return torch.stack(loss, dim=0).mean(), rows  # MTA
 
     def forward_test(self, img_metas, img, **kwargs: Any) -> dict[str, torch.Tensor]:
-        outs = self.pts_bbox_head(self.img_backbone(img), img_metas)
+        outs = self.pts_bbox_head(self.img_backbone(img), None, img_metas)
         return {"cls_scores": outs["all_cls_scores"][-1], "bbox_preds": outs["all_bbox_preds"][-1]}
 
 

@@ -94,6 +94,10 @@ def test_the_config_prints_and_round_trips_the_single_quoted_select_does_not(tmp
     cfg.model.mta.dca.cls_tap.select = single
     with pytest.raises(Exception, match="invalid syntax"):
         _ = cfg.pretty_text
+    cfg.model.mta.dca.cls_tap.select = '["all_cls_scores"][-1]'
+    cfg.model.mta.exclude_captions = ["The object's ignored"]  # a string in a list is printed with repr: fine
+    assert "The object's ignored" in cfg.pretty_text
+    cfg.model.mta.dca.cls_tap.select = single
     # both forms select the same thing
     assert Selector(single).steps == Selector('["all_cls_scores"][-1]').steps
     with pytest.warns(MTAWarning, match=r"`mta\.dca\.cls_tap\.select`.*double quotes"):
@@ -184,11 +188,11 @@ def test_bare_checkpoints_load_strictly_into_the_detector_built_without_mta(stra
 def test_iter_based_runner_trains_logs_and_writes_bare_checkpoints(work):
     folder = work / "iters"
     runner = _run(folder, **{"runner": dict(_delete_=True, type="IterBasedRunner", max_iters=3),
-                             "checkpoint_config.by_epoch": False, "checkpoint_config.interval": 2,
-                             "workflow": [("train", 1)]})
+                             "checkpoint_config.by_epoch": False, "checkpoint_config.interval": 1,
+                             "checkpoint_config.max_keep_ckpts": 1, "workflow": [("train", 1)]})
     assert runner.iter == 3
-    assert {p.name for p in folder.glob("*iter_*.pth")} == {"iter_2.pth", "iter_3.pth", "bare_iter_2.pth",
-                                                            "bare_iter_3.pth"}
+    # a bare file beside each checkpoint, and max_keep_ckpts removes the old bare files with the old checkpoints
+    assert {p.name for p in folder.glob("*iter_*.pth")} == {"iter_3.pth", "bare_iter_3.pth"}
     assert [line["iter"] for line in _log(folder)] == [1, 2, 3]
     assert all(set(MTA_LOG_KEYS) <= set(line) for line in _log(folder))
     bare = S.DETECTORS.build(_bare_model_cfg())
@@ -262,8 +266,8 @@ def test_fp16_hook_clips_apart_too(work):
     fp16 = dict(grad_clip=dict(max_norm=MAX_NORM, norm_type=2), loss_scale=512.0, distributed=False)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
-        bare = _run(work / "bare_fp16", model=_bare_model_cfg(), optimizer_config=dict(type="Fp16OptimizerHook", **fp16),
-                    **CLIP)
+        bare = _run(work / "bare_fp16", model=_bare_model_cfg(),
+                    optimizer_config=dict(type="Fp16OptimizerHook", **fp16), **CLIP)
         zero = _run(work / "zero_fp16", model=_zero_weights(S.load_config().model),
                     optimizer_config=dict(type="MTAFp16OptimizerHook", **fp16), **CLIP)
     hook = next(h for h in zero.hooks if type(h).__name__ == "MTAFp16OptimizerHook")

@@ -1,9 +1,11 @@
-"""The mmcv 1.x / TOD3Cap recipe (docs/recipes/tod3cap_mmcv.md) on a tiny stack of TOD3Cap's shape.
+"""The mmcv 1.x / TOD3Cap recipe (docs/recipes/tod3cap_mmcv.md) on a plain-torch stack of TOD3Cap's shape.
 
-No mmcv here: the stack is plain torch with TOD3Cap's module names and call pattern (read from
-jxbbb/TOD3Cap: ``BEVFormer.forward_pts_train`` / ``caption_head``, ``BEVFormerHead.loss``,
-``LLaMA_adapter``), wrapped with exactly the lines the recipe tells a user to add (the lines tagged
-``# MTA`` in the doc and its two helper functions are checked to appear here verbatim):
+The recipe under mmcv 1.7.2's own runner is tested in tests/mmcv1 (its own environment,
+``bash tests/mmcv1/run.sh``); the first test here checks, without mmcv, that every line the recipe tags
+``# MTA`` is a line those tests run. This file needs no mmcv: the stack is plain torch with TOD3Cap's
+module names and call pattern (read from jxbbb/TOD3Cap: ``BEVFormer.forward_pts_train`` /
+``caption_head``, ``BEVFormerHead.loss``, ``LLaMA_adapter``), wrapped with the recipe's lines and the
+library's helpers (``mta_plugin.integrations.mmcv`` imports without mmcv):
 
 * ``pts_bbox_head`` returns BEVFormer's dict (``bev_embed`` [H·W, B, C], ``all_cls_scores`` [L, B, Q, 10],
   ``all_bbox_preds`` [L, B, Q, 10]); it is also called once under ``no_grad`` for the history BEV, as
@@ -23,7 +25,6 @@ one of the same stack calling the adapter once on the batched rows; (iii) DDP on
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import re
@@ -41,12 +42,15 @@ from scipy.optimize import linear_sum_assignment
 from torch import nn
 from torch.nn import functional as F
 
-from mta_plugin import MTA, caption_mask_from_labels, compare_to_bare, inference_state_dict
+from mta_plugin import compare_to_bare, inference_state_dict
+from mta_plugin.integrations.mmcv import attach_mta, mta_loss_dict, mta_step_inputs
 from mta_plugin.text import HashingTextEncoder
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "recipes" / "tod3cap_mmcv.md"
 RECIPE = ROOT / "examples" / "recipes" / "tod3cap.yaml"
+# the files the real mmcv 1.7.2 runner runs the recipe's lines from (tests/mmcv1, their own environment)
+MMCV_RUN = (ROOT / "tests" / "mmcv1" / "_mmcv_stack.py", ROOT / "tests" / "mmcv1" / "tod3cap_stage3_mta.py")
 
 NUM_CLASSES, CODE, NUM_QUERY, DEC_LAYERS = 10, 10, 16, 2  # TOD3Cap: 10 classes, 10-d codes, 900 queries, 6 layers
 BEV, BEV_DIM = 10, 16  # a 10 x 10 BEV (TOD3Cap: 50 x 50 x 256); Conv3d stride 5 -> 2 x 2 = 4 BEV tokens
@@ -239,50 +243,6 @@ class LLaMAAdapter(nn.Module):
         return self.criterion(output.reshape(-1, VOCAB), labels[:, 1:].flatten())
 
 
-def first_occurrences(index: torch.Tensor) -> torch.Tensor:
-    """True where an index appears for the first time: TOD3Cap repeats positives when a sample has fewer than 8."""
-    seen: set[int] = set()
-    flags = []
-    for i in index.tolist():
-        flags.append(i not in seen)
-        seen.add(i)
-    return torch.tensor(flags, dtype=torch.bool, device=index.device)
-
-
-def mta_step_inputs(rows: list, captions: list[list[str]]) -> dict[str, Any]:
-    """``MTA.compute``'s inputs from the rows ``caption_head`` built, in its loop's order (sample 0's rows, then 1's).
-
-    Args:
-        rows: one ``(sample, queries, gt_index, labels)`` per adapter call: the sample's index in the batch,
-            the matched queries ``pos_inds[sampled_indices]``, their GT indices
-            ``pos_assigned_gt_inds[sampled_indices]`` and the LM labels ``[K, T]`` (0 = ignored).
-        captions: per sample, the caption string of each GT object (BLA's text targets).
-    """
-    query_index, texts, valid, masks = [], [], [], []
-    for sample, queries, gt_index, labels in rows:
-        query_index.append(torch.stack([torch.full_like(queries, sample), queries], dim=1))  # [K, 2] (sample, query)
-        texts += [captions[sample][i] for i in gt_index.tolist()]
-        valid.append(first_occurrences(queries))  # a repeated positive is no new object (nor its own negative)
-        masks.append(caption_mask_from_labels(labels, ignore_index=0))  # logits[t] predicts labels[t + 1]
-    width = max(m.shape[1] for m in masks)  # `call: all` right-pads shorter calls' logits the same way
-    mask = torch.cat([F.pad(m, (0, width - m.shape[1])) for m in masks])
-    return {"captions": texts, "query_index": torch.cat(query_index), "caption_mask": mask, "valid": torch.cat(valid)}
-
-
-def mta_loss_dict(out: Any) -> dict[str, torch.Tensor]:
-    """MTA's entries of the detector's loss dict, the same keys on every rank and step.
-
-    ``loss_mta`` contains ``loss``: mmdet's ``_parse_losses`` sums it into the loss that is back-propagated.
-    ``mta_bla`` / ``mta_dca`` (the unweighted terms, detached) do not: they are only logged.
-    """
-    zero = out.loss.detach() * 0
-    return {
-        "loss_mta": out.loss,
-        "mta_bla": (out.bla if out.bla is not None else zero).detach(),
-        "mta_dca": (out.dca if out.dca is not None else zero).detach(),
-    }
-
-
 class TinyBEVFormer(nn.Module):
     """``BEVFormer(MVXTwoStageDetector)`` in miniature, with the recipe's lines added (tagged ``# MTA``)."""
 
@@ -294,7 +254,7 @@ class TinyBEVFormer(nn.Module):
         self.pts_bbox_head = TinyBEVFormerHead()
         if self.training_stage != 1:
             self.llama_adapter = LLaMAAdapter()
-        self.mta_controller = MTA.attach(self, mta, text_encoder=mta_text_encoder) if mta else None  # MTA
+        self.mta_controller = attach_mta(self, mta, text_encoder=mta_text_encoder)  # MTA
 
     def forward(self, img: torch.Tensor | None = None, return_loss: bool = True, **kwargs: Any) -> Any:
         return self.forward_train(img, **kwargs) if return_loss else self.forward_test(img)
@@ -325,7 +285,7 @@ class TinyBEVFormer(nn.Module):
             losses.update({"loss_cap": caploss * 2})
             if mta is not None:  # MTA
                 out = mta.compute(**mta_step_inputs(cap_rows, gt_captiontexts_3d))  # MTA
-                losses.update(mta_loss_dict(out))  # MTA
+                losses.update(mta_loss_dict(mta, out))  # MTA
         return losses
 
     def caption_head(self, outs, pts_feats, sampling_results, gt_captions_3d, gt_caplabels_3d):
@@ -436,17 +396,22 @@ def _tagged(text: str) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------------------- tests
-def test_the_recipe_lines_are_the_lines_tested_here():
+def test_the_recipe_lines_are_the_lines_the_mmcv_runner_tests_run():
+    """Every line the recipe tags `# MTA` is a line of tests/mmcv1's detector or config (mmcv 1.7.2's runner)."""
     doc = DOC.read_text()
-    source = Path(__file__).read_text()
-    ours = set(_tagged(source))
+    ran = {_code(line) for path in MMCV_RUN for line in path.read_text().splitlines() if "# MTA" in line}
     tagged = _tagged(doc)
-    assert len(tagged) >= 8
-    assert [t for t in tagged if t not in ours] == []
-    for helper in (first_occurrences, mta_step_inputs, mta_loss_dict):
-        assert inspect.getsource(helper) in doc, f"{helper.__name__} differs from the doc's"
+    assert len(tagged) >= 15
+    assert [t for t in tagged if t not in ran] == []
     for path in ("llama_adapter.visual_blocks.{layer_index}", "llama_adapter.llama.output", "pts_bbox_head"):
         assert path in RECIPE.read_text() and path in doc
+
+
+def test_the_recipe_yaml_prints_through_mmcv_config():
+    """Its strings hold no single quote: mmcv 1.x's Config.pretty_text could not print them (see attach_mta)."""
+    from mta_plugin.integrations.mmcv import unprintable_strings
+
+    assert unprintable_strings(yaml.safe_load(RECIPE.read_text())) == []
 
 
 def test_attach_takes_the_config_dict_of_a_registry_build():

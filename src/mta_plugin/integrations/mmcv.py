@@ -69,14 +69,19 @@ def _hooks_unavailable() -> str | None:
 
 _UNAVAILABLE = _hooks_unavailable()
 if _UNAVAILABLE is None:  # mmcv 1.x: define and register the hooks (an mmcv 1.x that fails to import raises here)
-    from mta_plugin.integrations._mmcv_hooks import MTACheckpointHook, MTAFp16OptimizerHook, MTAOptimizerHook
+    from mta_plugin.integrations._mmcv_hooks import (  # noqa: F401  (re-exported; importing registers them)
+        MTACheckpointHook,
+        MTAFp16OptimizerHook,
+        MTAOptimizerHook,
+    )
 
 
 def __getattr__(name: str) -> Any:
     if name in _HOOK_NAMES:
         raise ModuleNotFoundError(
-            f"`mta_plugin.integrations.mmcv.{name}` needs mmcv 1.x: {_UNAVAILABLE}. HINT: pip install \"setuptools<70\" "
-            "&& MMCV_WITH_OPS=0 pip install --no-build-isolation mmcv==1.7.2 (or your stack's mmcv-full 1.x)"
+            f"`mta_plugin.integrations.mmcv.{name}` needs mmcv 1.x: {_UNAVAILABLE}. HINT: pip install "
+            "\"setuptools<70\" && MMCV_WITH_OPS=0 pip install --no-build-isolation mmcv==1.7.2 (or your stack's "
+            "mmcv-full 1.x)"
         )
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
