@@ -101,10 +101,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--layer", type=int, default=4)
     parser.add_argument("--max-batches", type=int, default=40)
     args = parser.parse_args(argv)
-    from mta_plugin.cli._common import build_datamodule
-
     from omegaconf import OmegaConf
 
+    from mta_plugin.cli._common import build_datamodule
     from mta_plugin.cli._load import run_dir_of
 
     module = load_reference_module(args.checkpoint)

@@ -143,3 +143,14 @@ def test_model_fact_readout_matches_a_hand_cross_entropy():
         hand = -torch.log_softmax(logits[r, pos].double(), -1)[colour_ids[want]]
         assert float(out["fact_nll"][r]) == pytest.approx(float(hand), rel=1e-5)
     assert out["probe_features"].shape == (len(captions), model.caption_head.box_proj.out_features)
+
+
+@pytest.mark.parametrize("module", ["mta_plugin.metrics.readouts", "mta_plugin.metrics.functional.readouts",
+                                    "mta_plugin.data.synthetic.paint", "mta_plugin.reference.visual_adapter",
+                                    "mta_plugin.objectives.bla"])
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0

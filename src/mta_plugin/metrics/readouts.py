@@ -48,8 +48,10 @@ class FactReadout(TypedListStateMetric):
         ...                 "gt_box_fact_target": torch.tensor([0, 1]), "gt_box_fact_forced": torch.tensor([0, 0]),
         ...                 "gt_box_fact_nll": torch.tensor([0.5, 1.5], dtype=torch.float64)}],
         ...               [{"captions": ["A red car.", "A blue car."], "meta": {"scene_token": "s"}}])
-        >>> {k: round(float(v), 3) for k, v in metric.compute().items() if "probe" not in k}
-        {'colour/accuracy': 0.5, 'colour/named': 0.5, 'colour/forced_accuracy': 0.5, 'colour/nll': 1.0, 'colour/count': 2.0, 'colour/forced_count': 2.0}
+        >>> values = {k: round(float(v), 3) for k, v in metric.compute().items()}
+        >>> values  # doctest: +NORMALIZE_WHITESPACE
+        {'colour/accuracy': 0.5, 'colour/named': 0.5, 'colour/forced_accuracy': 0.5, 'colour/nll': 1.0,
+         'colour/count': 2.0, 'colour/forced_count': 2.0}
     """
 
     is_differentiable = False

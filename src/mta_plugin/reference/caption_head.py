@@ -19,16 +19,22 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
    token 0 is the object token (the BLA tap).
 4. The first ``num_visual_tokens`` tokens → ``visual_proj`` Linear(D → llm_dim) +
    ``visual_proj_norm`` LayerNorm → the visual prefix.
-5. ``llm``: a PEFT LLaMA-Adapter wrapped Llama. **Difference to TOD3Cap:** TOD3Cap adds the
-   visual tokens to its ``adapter_query`` and injects them with zero-init gates inside the last
-   LLaMA layers. PEFT's adaption prompts are static (one learned prompt per layer, not
-   conditioned on the input), so here the visual prefix is fed as ``inputs_embeds`` *before*
-   the caption tokens, ``[visual prefix; <s>; caption; </s>]``, and the adaption prompts and
-   gates are the LLM's only trainable parameters. The LLM output object (``.logits``
-   ``[R, P + S, V]``) is what :meth:`LLaMAAdapterCaptioner.forward` returns.
+5. ``llm``: a PEFT LLaMA-Adapter wrapped Llama. TOD3Cap adds the visual tokens to its
+   ``adapter_query`` and injects them with zero-init gates inside the last LLaMA layers; PEFT's
+   adaption prompts are static (one learned prompt per layer, not conditioned on the input). Two
+   ways in (``visual_injection``): ``"prefix"`` (default) feeds the visual tokens as
+   ``inputs_embeds`` *before* the caption tokens, ``[visual prefix; <s>; caption; </s>]``;
+   ``"adapter"`` injects them as TOD3Cap does, through zero-init gated attention in the last
+   ``adapter_layers`` layers (:class:`~mta_plugin.reference.visual_adapter.VisualAdapter`, its gates
+   trainable), and the LLM reads ``[<s>; caption; </s>]`` alone. A frozen pretrained LM hardly
+   reads a prefix (measured: the adapter module's docstring). The LLM output object (``.logits``
+   ``[R, P + S, V]``, ``P`` = :attr:`LLaMAAdapterCaptioner.prefix_len`) is what
+   :meth:`LLaMAAdapterCaptioner.forward` returns.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -36,9 +42,10 @@ from torch import nn
 
 from mta_plugin.boxes import BOX_CODE_SIZE
 from mta_plugin.errors import MTAConfigError, ShapeError
-
+from mta_plugin.reference.visual_adapter import VisualAdapter
 
 OBJECT_TOKENS = ("box", "box+bev")
+VISUAL_INJECTIONS = ("prefix", "adapter")
 
 
 class RelationBlock(nn.Module):
@@ -85,6 +92,9 @@ class LLaMAAdapterCaptioner(nn.Module):
         object_token: ``"box"`` (TOD3Cap) or ``"box+bev"`` (plus the BEV feature at the box centre).
         point_cloud_range: the BEV grid's ``(x_min, y_min, z_min, x_max, y_max, z_max)``, for ``"box+bev"``.
         num_facts: size of the oracle fact vocabulary (0: no fact embedding).
+        visual_injection: ``"prefix"`` (visual tokens before the caption) or ``"adapter"`` (TOD3Cap's zero-init
+            gated attention in the LLM's last ``adapter_layers`` layers).
+        adapter_layers: the layers ``"adapter"`` injects into.
     """
 
     def __init__(
@@ -102,8 +112,14 @@ class LLaMAAdapterCaptioner(nn.Module):
         object_token: str = "box",
         point_cloud_range: tuple[float, ...] | list[float] | None = None,
         num_facts: int = 0,
+        visual_injection: str = "prefix",
+        adapter_layers: int = 1,
     ) -> None:
         super().__init__()
+        if visual_injection not in VISUAL_INJECTIONS:
+            raise MTAConfigError(
+                f"Expected `visual_injection` to be one of {VISUAL_INJECTIONS}, got {visual_injection!r}"
+            )
         if object_token not in OBJECT_TOKENS:
             raise MTAConfigError(f"Expected `object_token` to be one of {OBJECT_TOKENS}, got {object_token!r}")
         if object_token == "box+bev" and (point_cloud_range is None or len(point_cloud_range) != 6):
@@ -145,6 +161,22 @@ class LLaMAAdapterCaptioner(nn.Module):
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range) if point_cloud_range else None
         self.object_bev_proj = nn.Linear(bev_dims, qformer_dim) if object_token == "box+bev" else None
         self.fact_embed = nn.Embedding(1 + num_facts, qformer_dim) if num_facts else None
+        self.visual_injection = visual_injection
+        self.visual_adapter = VisualAdapter(llm, adapter_layers) if visual_injection == "adapter" else None
+
+    @property
+    def prefix_len(self) -> int:
+        """Positions before ``<s>`` in the LLM's input and logits: the visual prefix, 0 with ``"adapter"``."""
+        return self.num_visual_tokens if self.visual_adapter is None else 0
+
+    def _llm(self, prefix: torch.Tensor, embeds: torch.Tensor, mask: torch.Tensor, call: Any) -> Any:
+        """Run ``call(inputs_embeds, attention_mask)`` with the visual tokens before the text or injected."""
+        if self.visual_adapter is None:
+            embeds = torch.cat([prefix.to(embeds.dtype), embeds], dim=1)
+            mask = torch.cat([mask.new_ones(prefix.shape[:2]), mask], dim=1)
+            return call(embeds, mask)
+        with self.visual_adapter.injecting(prefix):
+            return call(embeds, mask)
 
     def object_tokens(
         self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor, facts: torch.Tensor | None
@@ -219,9 +251,7 @@ class LLaMAAdapterCaptioner(nn.Module):
         """
         prefix = self.encode_visual(bev, box_codes, sample_index, facts)
         text = self.llm.get_input_embeddings()(input_ids)
-        embeds = torch.cat([prefix.to(text.dtype), text], dim=1)
-        mask = torch.cat([attention_mask.new_ones(prefix.shape[:2]), attention_mask], dim=1)
-        return self.llm(inputs_embeds=embeds, attention_mask=mask)
+        return self._llm(prefix, text, attention_mask, lambda e, m: self.llm(inputs_embeds=e, attention_mask=m))
 
     @torch.no_grad()
     def generate(
@@ -247,7 +277,7 @@ class LLaMAAdapterCaptioner(nn.Module):
 
         prefix = self.encode_visual(bev, box_codes, sample_index, facts)
         bos = torch.full((prefix.shape[0], 1), bos_token_id, dtype=torch.long, device=prefix.device)
-        embeds = torch.cat([prefix, self.llm.get_input_embeddings()(bos).to(prefix.dtype)], dim=1)
+        text = self.llm.get_input_embeddings()(bos).to(prefix.dtype)
         sample = top_p is not None
         config = GenerationConfig(
             max_new_tokens=max_new_tokens,
@@ -259,5 +289,6 @@ class LLaMAAdapterCaptioner(nn.Module):
             pad_token_id=pad_token_id,
             bos_token_id=bos_token_id,
         )
-        mask = torch.ones(embeds.shape[:2], dtype=torch.long, device=embeds.device)
-        return self.llm.generate(inputs_embeds=embeds, attention_mask=mask, generation_config=config)
+        mask = torch.ones(text.shape[:2], dtype=torch.long, device=text.device)
+        return self._llm(prefix, text, mask, lambda e, m: self.llm.generate(inputs_embeds=e, attention_mask=m,
+                                                                             generation_config=config))

@@ -60,6 +60,9 @@ _DEMO: dict[str, Any] = {
     # the box centre to the object token; oracle_colour hands the caption head each object's paint colour
     "object_token": "box",
     "oracle_colour": False,
+    # how the visual tokens reach the LLM: "prefix" (inputs_embeds before the caption) or "adapter" (TOD3Cap's
+    # zero-init gated attention in the last adapter_layers layers; reference/visual_adapter.py)
+    "visual_injection": "prefix",
     # language model
     "llm_path": None,
     "llm_hidden_size": 128,
@@ -245,6 +248,8 @@ def _build_caption_head(cfg: dict[str, Any], tokenizer: Any) -> LLaMAAdapterCapt
         object_token=cfg["object_token"],
         point_cloud_range=cfg["point_cloud_range"],
         num_facts=_num_facts(cfg),
+        visual_injection=cfg["visual_injection"],
+        adapter_layers=cfg["adapter_layers"],
     )
 
 

@@ -29,7 +29,7 @@ from mta_plugin.reference.factory import build_reference_stack
 from mta_plugin.reference.init_from import init_from_checkpoint
 
 DEFAULT_LOSS_WEIGHTS = {"det": 10.0, "lm": 1.0}  # (α, β) of the paper
-DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0}
+DEFAULT_OPTIMIZER = {"lr": 2e-4, "weight_decay": 0.01, "scheduler": "cosine", "warmup_steps": 0, "gate_lr": None}
 DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
 DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True,
                    "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True, "colour": False,
@@ -71,7 +71,9 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         tokenizer: tokenizer folder (the training command writes one next to the checkpoints).
         caption_corpus: captions to build a word-level tokenizer from when no ``tokenizer`` is given.
         loss_weights: ``{"det": α, "lm": β}``.
-        optimizer: ``lr``, ``weight_decay``, ``scheduler`` (``cosine`` | ``none``), ``warmup_steps``.
+        optimizer: ``lr``, ``weight_decay``, ``scheduler`` (``cosine`` | ``none``), ``warmup_steps``, ``gate_lr``
+            (null: the zero-init gates of ``visual_injection: adapter`` train at ``lr``; else their own learning rate
+            without weight decay, as LLaMA-Adapter trains its gates and prompts at ~1e-2).
         generation: ``max_new_tokens``, ``top_p`` (None = greedy), ``temperature`` for captions at eval.
         metrics: ``iou_thresholds``, ``meteor`` (needs Java), ``mode`` (``paper`` | ``tod3cap_compat``),
             ``detection`` (compute nuScenes detection metrics at validation), ``gt_box_captions``
@@ -223,6 +225,22 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             metrics["agreement"] = DetectionCaptionAgreement(classes=cfg["agreement_classes"])
         return metrics
 
+    def _param_groups(self) -> list[dict[str, Any]]:
+        """MTA's groups (the model, then the heads); the visual-adapter gates apart with ``optimizer.gate_lr``."""
+        cfg = self.optim_cfg
+        groups = self.mta_optimizer_param_groups(cfg["lr"], cfg["weight_decay"])
+        adapter = getattr(self.stack.caption_head, "visual_adapter", None)
+        if cfg["gate_lr"] is None or adapter is None:
+            return groups
+        gate_lr = cfg["gate_lr"]
+        if isinstance(gate_lr, bool) or not isinstance(gate_lr, int | float) or gate_lr <= 0:
+            raise MTAConfigError(f"Expected `optimizer.gate_lr` to be null or a positive number, got {gate_lr!r}")
+        gates = {id(p) for p in adapter.parameters()}
+        for group in groups:
+            group["params"] = [p for p in group["params"] if id(p) not in gates]
+        return [*[g for g in groups if g["params"]],
+                {"params": list(adapter.parameters()), "lr": float(gate_lr), "weight_decay": 0.0}]
+
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
         g, m = self.generation, self.metrics_cfg
         return self.stack.predict(dict(batch), max_new_tokens=g["max_new_tokens"], top_p=g["top_p"],
@@ -257,7 +275,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
     # ------------------------------------------------------------- optimizer
     def configure_optimizers(self) -> Any:
         cfg = self.optim_cfg
-        optimizer = torch.optim.AdamW(self.mta_optimizer_param_groups(cfg["lr"], cfg["weight_decay"]), lr=cfg["lr"])
+        optimizer = torch.optim.AdamW(self._param_groups(), lr=cfg["lr"])
         if cfg["scheduler"] in (None, "none"):
             return optimizer
         if cfg["scheduler"] != "cosine":

@@ -372,7 +372,7 @@ class TOD3CapLite(nn.Module):
         self, input_ids: torch.Tensor, lengths: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``caption_mask`` and ``target_ids`` ``[R, P + S]`` aligned with the LLM logits."""
-        prefix = self.caption_head.num_visual_tokens
+        prefix = self.caption_head.prefix_len
         rows, width = input_ids.shape
         positions = torch.arange(prefix + width, device=input_ids.device)
         text_pos = positions - prefix

@@ -308,8 +308,8 @@ def pretrain_caption_lm(
 
 
 # ------------------------------------------------------------------------------------------- stage 1
-CAPTIONER_ONLY_DEFAULTS: dict[str, Any] = {"object_token": "box", "oracle_colour": False}
-"""Build keys of the caption head alone, reset in stage 1 (a detector run with the LM loss weight 0)."""
+CAPTIONER_ONLY_KEYS = ("object_token", "oracle_colour", "visual_injection", "llm_trainable")
+"""Build keys of the caption head alone, left out of stage 1 (a detector run with the LM loss weight 0)."""
 
 
 def detector_stage_config(cfg: DictConfig, settings: Mapping[str, Any], folder: Path) -> DictConfig:
@@ -333,15 +333,16 @@ def detector_stage_config(cfg: DictConfig, settings: Mapping[str, Any], folder: 
                 "dirpath": "${paths.output_dir}/checkpoints", "save_last": True}}
         stage.model.init_from = None
         stage.model.init_from_modules = None
-        if "bla_targets" in stage.model:  # what BLA aligns with: MTA is off in stage 1
-            stage.model.bla_targets = "caption"
+        stage.model.pop("bla_targets", None)  # what BLA aligns with: MTA is off in stage 1
+        if stage.get("optimizer") is not None:
+            stage.optimizer.pop("gate_lr", None)  # the caption head's gates: stage 1 does not caption
         if stage.model.get("stack") is not None:
             stage.model.stack.llm_path = None
-            # caption-head options: stage 1 trains the detector alone and the run loads only `modules` from it,
-            # so every arm of a comparison (the oracle's fact embedding included) shares one stage 1
-            for key, value in CAPTIONER_ONLY_DEFAULTS.items():
-                if key in stage.model.stack:
-                    stage.model.stack[key] = value
+            # caption-head options: stage 1 trains the detector alone and the run loads only `modules` from it, so
+            # every arm of a comparison (the oracle's fact embedding included) shares one stage 1: the keys go, and
+            # the stage builds the preset's caption head
+            for key in CAPTIONER_ONLY_KEYS:
+                stage.model.stack.pop(key, None)
         stage.paths.output_dir = str(folder)
         stage.ckpt_path = None
         stage.evaluate.gt_box_captions = False

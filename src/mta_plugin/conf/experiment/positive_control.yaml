@@ -26,6 +26,8 @@ data:
 model:
   stack:
     object_token: box+bev
+    # TOD3Cap's injection: zero-init gated attention in the LLM's last layers (a frozen LM ignores a prefix)
+    visual_injection: adapter
   metrics:
     colour: true
     probe_layer: ${mta.bla.layer}

@@ -41,7 +41,8 @@ FACES: tuple[tuple[tuple[int, int, int, int], float], ...] = (
 )
 
 SIDE_FACES = 4
-"""The first four :data:`FACES` are the sides: corners ``(b0, b1, t1, t0)``, ``t0`` above ``b0``, ``t1`` above ``b1``."""
+"""The first four :data:`FACES` are the sides: corners ``(b0, b1, t1, t0)``, ``t0`` above ``b0``, ``t1`` above
+``b1``."""
 
 NEAR_PLANE = 0.1
 """Metres; face polygons are clipped to camera depth >= this before projection."""
