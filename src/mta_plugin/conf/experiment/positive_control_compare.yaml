@@ -19,6 +19,6 @@ hydra:
   sweep:
     subdir: arm=${hydra:runtime.choices.arm},seed=${seed}
   sweeper:
-    params:
-      arm: baseline,mta,bla,dca,dca_balanced,bla_permuted,bla_no_colour,bla_ideal,oracle
+    params:  # seed first: the sweep runs every arm of seed 0, then of seed 1, ... so a partial sweep holds pairs
       seed: 0,1,2,3,4,5
+      arm: baseline,mta,bla,dca,dca_balanced,bla_permuted,bla_no_colour,bla_ideal,oracle
