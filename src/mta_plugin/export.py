@@ -9,7 +9,7 @@ When no MTA controller is attached they simply export the model as it is.
 * :func:`export_program` — ``torch.export.export`` of the bare model.
 * :func:`export_onnx` — ONNX file of the bare model, written atomically.
 * :func:`graph_signature` / :func:`compare_to_bare` — the proof: graph nodes,
-  state_dict keys and shapes, parameter count and outputs against the bare model.
+  state_dict keys, shapes and values, parameter count and outputs against the bare model.
 """
 
 from __future__ import annotations
@@ -143,8 +143,9 @@ class ExportReport:
             )
         if self.ok:
             return (
-                f"identical to the bare model: {self.num_graph_nodes} graph nodes, state_dict keys and shapes, "
-                f"{self.num_parameters:,} parameters, {self.num_output_tensors} output tensor(s) bitwise equal"
+                f"identical to the bare model: {self.num_graph_nodes} graph nodes, state_dict keys, shapes and "
+                f"values, {self.num_parameters:,} parameters, {self.num_output_tensors} output tensor(s) bitwise "
+                "equal"
             )
         parts = [d for d in (self.graph_difference, self.state_dict_difference, self.output_difference,
                              self.module_tree_difference) if d]
@@ -317,6 +318,11 @@ def compare_to_bare(
     be any pytree (tensors in tuples, lists, dicts, dataclasses, NamedTuples, Hugging
     Face ``ModelOutput``s, nested); the report names the first difference of each part.
 
+    The state_dict is compared by value on every path: each parameter and buffer of the detached model
+    equals the bare model's bit for bit (a weight changed outside the inference graph's outputs, e.g. in a
+    tapped captioner block, leaves the outputs equal but not the model), and so do the tensors the exported
+    program carries (``program.state_dict`` and ``program.constants``).
+
     Many BEV stacks cannot be traced by ``torch.export`` (a grid sized from a tensor's
     values, Python control flow on data). Then the report holds the **eager proof**
     (``proof == "eager"``, ``export_error`` = the first line of torch's error, never
@@ -352,7 +358,8 @@ def compare_to_bare(
             eager = bare(*args)
         _, eager_diff, _, _ = compare_outputs(exported, eager)
     graph_diff = _graph_difference(program, bare_program)
-    sd_diff = _state_dict_difference(sd, bare_sd)
+    sd_diff = (_state_dict_difference(sd, bare_sd) or _state_dict_value_difference(sd, bare_sd)
+               or _program_tensor_difference(program, bare_program))
     return ExportReport(
         graph_identical=graph_diff is None,
         state_dict_identical=sd_diff is None,
@@ -417,8 +424,28 @@ def _module_tree_difference(model: nn.Module, bare: nn.Module) -> str | None:
     return None
 
 
-def _state_dict_value_difference(sd: Mapping[str, torch.Tensor], bare_sd: Mapping[str, torch.Tensor]) -> str | None:
+def _state_dict_value_difference(sd: Mapping[str, torch.Tensor], bare_sd: Mapping[str, torch.Tensor],
+                                 where: str = "state_dict") -> str | None:
+    """None when every tensor of ``sd`` equals (``torch.equal``) the one of the same key in ``bare_sd``."""
     for key, value in sd.items():
-        if not torch.equal(value, bare_sd[key]):
-            return f"state_dict `{key}`: values differ from the bare model's"
+        other = bare_sd.get(key)
+        if not isinstance(value, torch.Tensor) or not isinstance(other, torch.Tensor):
+            continue  # keys and kinds are compared by _state_dict_difference / the program's graph
+        if value.shape != other.shape or value.dtype != other.dtype or not torch.equal(value, other):
+            return f"{where} `{key}`: values differ from the bare model's"
+    return None
+
+
+def _program_tensor_difference(program: torch.export.ExportedProgram,
+                               bare: torch.export.ExportedProgram) -> str | None:
+    """The first tensor the exported program carries (parameters, buffers, constants) that differs from the bare
+    program's, by key and value; None when all are equal."""
+    for where, mine, theirs in (("exported state_dict", program.state_dict, bare.state_dict),
+                                ("exported constant", program.constants, bare.constants)):
+        missing = sorted(set(mine) ^ set(theirs))
+        if missing:
+            return f"{where} `{missing[0]}` is in one program only"
+        diff = _state_dict_value_difference(mine, theirs, where)
+        if diff:
+            return diff
     return None

@@ -85,7 +85,8 @@ def test_a_changed_weight_is_reported_at_its_output_leaf(kind):
     with torch.no_grad():
         bare.box.bias[1] += 0.25
     report = compare_to_bare(model, bare, (torch.randn(5, 4),))
-    assert not report.ok and report.graph_identical and report.state_dict_identical
+    assert not report.ok and report.graph_identical
+    assert report.state_dict_difference == "state_dict `box.bias`: values differ from the bare model's"
     leaf = {"dataclass": "out.boxes", "namedtuple": "out.second", "modeloutput": "out.boxes",
             "nested": "out['det'][1][0]"}[kind]
     assert report.output_difference == f"output `{leaf}`: max abs difference 0.25"
@@ -234,3 +235,44 @@ def test_a_traceable_stack_reports_export_against_eager():
     report = compare_to_bare(model, bare, (torch.randn(3, 4),))
     assert report.ok and report.proof == "export" and report.export_error is None
     assert report.export_vs_eager_max_abs_diff is not None and report.export_vs_eager_max_abs_diff < 1e-5
+
+
+def test_a_weight_outside_the_inference_outputs_is_compared_by_value():
+    """A tapped captioner block is in the state_dict but not in the detection graph's outputs: a changed weight
+    there leaves graph, keys, shapes and outputs equal, and must still fail the proof on the export path."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _stacks import DictStack, make_step_inputs, mta_config
+
+    torch.manual_seed(0)
+    model = DictStack()
+    bare = copy.deepcopy(model)
+    MTA.attach(model, mta_config(DictStack), text_encoder=HashingTextEncoder(12))
+    x = make_step_inputs()[0]
+    assert compare_to_bare(model, bare, (x,)).ok
+    with torch.no_grad():
+        model.caption_head.visual_blocks[1].linear1.weight[0, 0] += 1e-3
+    report = compare_to_bare(model, bare, (x,))
+    assert report.proof == "export" and report.graph_identical and report.outputs_bitwise_equal
+    assert not report.ok and not report.state_dict_identical
+    assert report.state_dict_difference == (
+        "state_dict `caption_head.visual_blocks.1.linear1.weight`: values differ from the bare model's")
+    assert report.state_dict_difference in report.summary
+
+
+def test_the_exported_programs_tensors_are_compared_by_value():
+    """A program given with `program=` that carries other weights than the bare model's is reported, even where
+    the detached model itself equals the bare one."""
+    from mta_plugin import export_program
+
+    model, bare = _attached("namedtuple")
+    x = torch.randn(5, 4)
+    other = copy.deepcopy(bare)
+    with torch.no_grad():
+        other.block[1].running_var.mul_(2.0)  # a buffer: eval-mode outputs change too, the check names the key
+    program = export_program(other, (x,))
+    report = compare_to_bare(model, bare, (x,), program=program)
+    assert not report.ok and report.state_dict_difference == (
+        "exported state_dict `block.1.running_var`: values differ from the bare model's")
