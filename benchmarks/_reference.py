@@ -74,7 +74,9 @@ def devkit_detection(preds: Sequence[Mapping], targets: Sequence[Mapping],
     Args:
         preds: as for :func:`~mta_plugin.metrics.functional.nuscenes_detection`.
         targets: as for :func:`~mta_plugin.metrics.functional.nuscenes_detection`.
-        config: settings (default ``detection_cvpr_2019``).
+        config: settings of this package to evaluate with instead; default: the devkit's own
+            ``config_factory("detection_cvpr_2019")``, so that the reference never takes its settings from
+            the package it checks.
 
     Returns:
         The devkit's numbers under this package's key names.
@@ -84,28 +86,32 @@ def devkit_detection(preds: Sequence[Mapping], targets: Sequence[Mapping],
     """
     try:
         from nuscenes.eval.common.loaders import filter_eval_boxes
+        from nuscenes.eval.detection.config import config_factory
         from nuscenes.eval.detection.data_classes import DetectionConfig as DevkitConfig
         from nuscenes.eval.detection.evaluate import DetectionEval
     except ImportError as exc:
         raise ModuleNotFoundError(f"nuscenes-devkit is needed for the reference: {_DEVKIT_HINT}") from exc
-    cfg = config or DetectionConfig()
-    devkit_cfg = DevkitConfig(dict(cfg.class_range), "center_distance", list(cfg.dist_ths), cfg.dist_th_tp,
-                              cfg.min_recall, cfg.min_precision, cfg.max_boxes_per_sample,
-                              cfg.mean_ap_weight)
+    if config is None:
+        devkit_cfg = config_factory("detection_cvpr_2019")
+    else:
+        devkit_cfg = DevkitConfig(dict(config.class_range), "center_distance", list(config.dist_ths),
+                                  config.dist_th_tp, config.min_recall, config.min_precision,
+                                  config.max_boxes_per_sample, config.mean_ap_weight)
     evaluator = DetectionEval.__new__(DetectionEval)  # skips the file loading of __init__
     evaluator.cfg, evaluator.verbose = devkit_cfg, False
+
     def filtered(boxes):
         # the devkit's filter cannot tell the box type of a set without any box (and need not filter it)
-        return filter_eval_boxes(_NoBikeRacks(), boxes, cfg.class_range) if boxes.all else boxes
+        return filter_eval_boxes(_NoBikeRacks(), boxes, devkit_cfg.class_range) if boxes.all else boxes
 
     evaluator.pred_boxes = filtered(_devkit_boxes(preds, True))
     evaluator.gt_boxes = filtered(_devkit_boxes(targets, False))
     metrics, _ = evaluator.evaluate()
     out = {"mAP": metrics.mean_ap, "NDS": metrics.nd_score}
     out.update({f"m{TP_METRIC_KEYS[m]}": v for m, v in metrics.tp_errors.items()})
-    for c in cfg.class_range:
+    for c in devkit_cfg.class_range:
         out[f"AP/{c}"] = float(metrics.mean_dist_aps[c])
-        for th in cfg.dist_ths:
+        for th in devkit_cfg.dist_ths:
             out[f"AP/{c}@{th:g}"] = metrics.get_label_ap(c, th)
         for m, key in TP_METRIC_KEYS.items():
             out[f"{key}/{c}"] = metrics.get_label_tp(c, m)

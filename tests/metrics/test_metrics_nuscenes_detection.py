@@ -32,6 +32,22 @@ def _scenes(seed: int, n: int, max_gt: int = 40, max_pred: int = 120):
     return [p for p, _ in pairs], [t for _, t in pairs]
 
 
+def test_the_default_settings_are_the_devkits_detection_cvpr_2019():
+    """The package's defaults against the devkit's own config (the parity tests below evaluate the reference
+    with that config, not with the package's settings)."""
+    from nuscenes.eval.detection.config import config_factory
+
+    from mta_plugin.metrics.functional.nuscenes_detection import DetectionConfig
+
+    devkit, ours = config_factory("detection_cvpr_2019"), DetectionConfig()
+    assert devkit.dist_fcn == "center_distance"
+    assert dict(ours.class_range) == devkit.class_range and list(ours.class_range) == list(devkit.class_range)
+    assert list(ours.dist_ths) == devkit.dist_ths and ours.dist_th_tp == devkit.dist_th_tp
+    assert (ours.min_recall, ours.min_precision) == (devkit.min_recall, devkit.min_precision)
+    assert ours.max_boxes_per_sample == devkit.max_boxes_per_sample
+    assert ours.mean_ap_weight == devkit.mean_ap_weight
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_scenes_equal_the_devkit(seed):
     preds, targets = _scenes(seed, 30)
