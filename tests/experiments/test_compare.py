@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _bootstrap_reference import exact_percentile_interval
 
 from mta_plugin.cli.compare import METRICS, RESAMPLES, bootstrap_ci, compare, main
 from mta_plugin.errors import DataFormatError, MTAError
@@ -56,11 +57,9 @@ def test_means_stds_and_paired_differences_match_a_hand_computation(tmp_path):
     assert mta["diff_mean"] == pytest.approx((0.06 + 0.01 + 0.03) / 3) and mta["n_pairs"] == 3
     cider = rows[("mta=default", "CIDEr@0.5")]
     assert cider["diff_mean"] == pytest.approx((0.10 + 0.30 - 0.10) / 3)
-    # the percentile bootstrap of the mean of the paired differences, computed here with numpy
-    d = np.array([0.06, 0.01, 0.03])
-    idx = np.random.default_rng(0).integers(0, 3, size=(RESAMPLES, 3))
-    low, high = np.percentile(d[idx].mean(axis=1), [2.5, 97.5])
-    assert (mta["ci_low"], mta["ci_high"]) == pytest.approx((low, high))
+    # the percentile bootstrap of the mean of the paired differences, computed exactly by enumeration
+    # (test_compare_bootstrap.py): with three pairs the lowest and highest means have probability 1/27 > 2.5 %
+    assert (mta["ci_low"], mta["ci_high"]) == pytest.approx(exact_percentile_interval([0.06, 0.01, 0.03]))
     assert 0.01 <= mta["ci_low"] <= mta["diff_mean"] <= mta["ci_high"] <= 0.06
     assert "diff_mean" not in base and rows[("mta=default", "NDS")]["diff_mean"] == pytest.approx(mta["diff_mean"])
 
