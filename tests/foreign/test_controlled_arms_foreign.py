@@ -170,6 +170,31 @@ def test_zero_weight_mta_trains_a_batchnorm_dropout_stack_bitwise_as_the_bare_on
     assert any(not torch.equal(want[k], v) for k, v in _stack_state(on).items())
 
 
+class _ExtraDraw(pl.Callback):
+    """One extra draw from the global torch stream before every step: what the tests below must be able to see."""
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        torch.rand(())
+
+
+def test_disabled_mta_trains_a_batchnorm_dropout_stack_bitwise_as_the_bare_one(tmp_path):
+    """``mta.enabled: false`` with the callback given, ``mta_loss`` called every step and the optimizer built from
+    ``mta_optimizer_param_groups``: the same shuffled batches, dropout masks and weights as the bare stack."""
+    bare = LitLSS(mta_on=False)
+    _fit(tmp_path / "bare", bare, [])
+    off = LitLSS(mta_on=True)
+    _fit(tmp_path / "off", off, [MTACallback({**CONFIG, "enabled": False})])
+    assert not hasattr(off, "mta") and not any(m._forward_hooks for m in off.modules())
+    want, got = bare.state_dict(), off.state_dict()
+    assert list(want) == list(got)
+    differ = [k for k in want if not torch.equal(want[k], got[k])]
+    assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
+    # the check can fail: one extra draw from the global stream per step moves the masks and the order
+    drawn = LitLSS(mta_on=False)
+    _fit(tmp_path / "drawn", drawn, [_ExtraDraw()])
+    assert any(not torch.equal(want[k], v) for k, v in drawn.state_dict().items())
+
+
 class RecordingLit(LitLSS):
     """Records the gradients just before and just after Lightning's clipping."""
 
