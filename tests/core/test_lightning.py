@@ -156,8 +156,10 @@ def test_disabled_is_the_exact_baseline(tmp_path):
     off = LitStack()
     _trainer(tmp_path / "b", [MTACallback({"enabled": False})], steps=5).fit(off, _loader())
     assert not hasattr(off, "mta") and not any(m._forward_hooks for m in off.modules())
-    for (k, v), (k2, v2) in zip(base.state_dict().items(), off.state_dict().items()):
-        assert k == k2 and torch.equal(v, v2), k
+    want, got = base.state_dict(), off.state_dict()
+    assert list(want) == list(got)
+    for k, v in want.items():
+        assert torch.equal(v, got[k]), k
 
 
 def test_checkpoint_resume_and_inference_checkpoint(tmp_path):
@@ -200,8 +202,14 @@ def test_resume_continues_exactly(tmp_path):
     second = LitStack()
     t2 = _trainer(tmp_path / "g", [MTACallback(cfg, text_encoder=HashTextEncoder(12))], steps=6)
     t2.fit(second, _loader(), ckpt_path=tmp_path / "mid.ckpt")
-    for k, v in straight.state_dict().items():
-        torch.testing.assert_close(second.state_dict()[k], v, rtol=0, atol=1e-6, msg=k)
+    want, got = straight.state_dict(), second.state_dict()
+    assert list(got) == list(want) and any(k.startswith("mta.") for k in want)
+    differ = [k for k, v in want.items() if not torch.equal(got[k], v)]
+    assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
+    # not trivial: the second half of the run moved the stack and the heads
+    mid = torch.load(tmp_path / "mid.ckpt", weights_only=False)["state_dict"]
+    moved = [k for k in want if not torch.equal(mid[k], want[k])]
+    assert any(k.startswith("stack.") for k in moved) and any(k.startswith("mta.") for k in moved)
 
 
 def test_to_onnx_exports_the_bare_model(tmp_path):

@@ -119,7 +119,7 @@ def test_ngram_ids_follow_the_token_order_on_both_relabel_paths(monkeypatch):
     assert len(bigram_ids) == len(grams) and bigram_ids == sorted(bigram_ids)
 
 
-def test_large_vocabulary_takes_the_sort_relabelling_and_stays_exact():
+def test_large_vocabulary_takes_the_sort_relabelling_and_still_equals_pycocoevalcap():
     rng = random.Random(9)
     vocab = [f"w{i}" for i in range(60000)]  # bigram space 60000 * 60001 > the lookup-table limit
     preds = [short_sentence(rng, vocab[:50], 10, 1) for _ in range(60)] + [" ".join(vocab[:30000])]
