@@ -212,21 +212,51 @@ def test_resume_continues_exactly(tmp_path):
     assert any(k.startswith("stack.") for k in moved) and any(k.startswith("mta.") for k in moved)
 
 
+def _onnx_outputs(path: Path, x: torch.Tensor) -> list:
+    """Run an ONNX file on ``x`` with onnx's own reference evaluator (and onnxruntime as well when installed)."""
+    from onnx.reference import ReferenceEvaluator
+
+    feeds = {"input": x.numpy()}
+    runs = [ReferenceEvaluator(str(path)).run(None, feeds)]
+    try:
+        import onnxruntime
+    except ImportError:
+        return runs
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return [*runs, session.run(None, feeds)]
+
+
 def test_to_onnx_exports_the_bare_model(tmp_path):
     pytest.importorskip("onnx")
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
     model = LitStack()
     trainer = _trainer(tmp_path, [MTACallback(_cfg(), text_encoder=HashTextEncoder(12))], steps=1)
     trainer.fit(model, _loader())
     bare = copy.deepcopy(model)
     get_mta(bare).remove()
     x = make_step_inputs()[0]
-    model.to_onnx(tmp_path / "with.onnx", x, dynamo=False)
-    bare.to_onnx(tmp_path / "bare.onnx", x, dynamo=False)
-    import onnx
-
+    names = {"input_names": ["input"], "dynamo": False}
+    model.to_onnx(tmp_path / "with.onnx", x, **names)
+    bare.to_onnx(tmp_path / "bare.onnx", x, **names)
     a, b = onnx.load(tmp_path / "with.onnx"), onnx.load(tmp_path / "bare.onnx")
     assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node]
-    assert sorted(i.name for i in a.graph.initializer) == sorted(i.name for i in b.graph.initializer)
+    weights = {i.name: numpy_helper.to_array(i) for i in a.graph.initializer}
+    bare_weights = {i.name: numpy_helper.to_array(i) for i in b.graph.initializer}
+    assert sorted(weights) == sorted(bare_weights) and not any(k.startswith("mta.") for k in weights)
+    assert all(np.array_equal(weights[k], bare_weights[k]) for k in weights)
+    # by outputs: both files on the same input give the same numbers, and those of the bare model run eagerly
+    model.eval(), bare.eval()
+    with torch.no_grad():
+        eager = bare(x)
+    ours, theirs = _onnx_outputs(tmp_path / "with.onnx", x), _onnx_outputs(tmp_path / "bare.onnx", x)
+    assert len(ours[0]) == len(eager) == 3  # bev_embed, all_cls_scores, all_bbox_preds
+    for mine, bare_run in zip(ours, theirs):
+        for got, want, ref in zip(mine, bare_run, eager.values()):
+            assert np.array_equal(got, want)
+            np.testing.assert_allclose(got, ref.numpy(), rtol=1e-5, atol=1e-6)
     assert model.mta is get_mta(model).heads  # restored after export
 
 
