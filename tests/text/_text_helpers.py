@@ -58,17 +58,20 @@ class SlowLoggingEncoder:
     """Hashing vectors, ``delay`` seconds per caption, each encoded caption appended to ``log``.
 
     Built by ``mta-cache-text`` from a ``_target_`` node in a subprocess that the test kills:
-    the log says what was encoded, the cache's shards what survived.
+    the log says what was encoded, the cache's shards what survived. With ``hold_after`` the encoder, once it
+    has encoded more than that many captions, logs the batch and then waits forever instead of returning it:
+    the process is then certainly still running, with that batch in flight, when the test kills it.
     """
 
-    def __init__(self, log: str, delay: float = 0.0, dim: int = 16) -> None:
+    def __init__(self, log: str, delay: float = 0.0, dim: int = 16, hold_after: int | None = None) -> None:
         from mta_plugin.text import HashingTextEncoder
 
         self._inner = HashingTextEncoder(dim=dim)
         self.identity = self._inner.identity
         self.dim = dim
         self.batch_invariant = True
-        self.log, self.delay = log, delay
+        self.log, self.delay, self.hold_after = log, delay, hold_after
+        self.encoded = 0
 
     def encode(self, captions):
         import time
@@ -77,4 +80,7 @@ class SlowLoggingEncoder:
         out = self._inner.encode(captions)
         with open(self.log, "a", encoding="utf-8") as handle:
             handle.writelines(caption.replace("\n", " ") + "\n" for caption in captions)
+        self.encoded += len(captions)
+        while self.hold_after is not None and self.encoded > self.hold_after:
+            time.sleep(3600)  # the batch in flight: never returned, until the test kills the process
         return out

@@ -90,15 +90,22 @@ def test_a_killed_mta_cache_text_loses_at_most_one_chunk_and_a_rerun_continues(t
     first_log, second_log = tmp_path / "killed.log", tmp_path / "rerun.log"
     encoder = ["~mta.text_encoder.kind", "+mta.text_encoder._target_=_text_helpers.SlowLoggingEncoder",
                f"chunk_size={chunk}", "progress=false"]
+    every = set(datamodule.all_captions("train")) | set(datamodule.all_captions("val"))
+    assert len(every) > chunk  # the premise: a second chunk exists, in flight when the process is killed
+    # the encoder returns the first chunk, then holds the second (logged, never returned) until killed: no race
     command = [sys.executable, "-m", "mta_plugin.cli.cache_text", *DATA, f"data.data_root={dataset}",
                f"mta.text_cache_dir={cache}", *encoder, f"+mta.text_encoder.log={first_log}",
-               "+mta.text_encoder.delay=0.02", f"hydra.run.dir={tmp_path / 'hydra'}"]
+               f"+mta.text_encoder.hold_after={chunk}", f"hydra.run.dir={tmp_path / 'hydra'}"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), str(HERE)]), "OMP_NUM_THREADS": "1"}
     child = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 240
-    while not _committed(cache) and child.poll() is None and time.monotonic() < deadline:
+
+    def logged() -> int:
+        return len(first_log.read_text().splitlines()) if first_log.exists() else 0
+
+    while logged() <= chunk and child.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert child.poll() is None, child.communicate()[0].decode()[-2000:]  # still encoding: kill it
+    assert child.poll() is None, child.communicate()[0].decode()[-2000:]  # held in the second chunk: kill it
     child.send_signal(signal.SIGKILL)
     child.wait(timeout=60)
     assert child.returncode == -signal.SIGKILL
@@ -111,8 +118,8 @@ def test_a_killed_mta_cache_text_loses_at_most_one_chunk_and_a_rerun_continues(t
     summary = run_cache_text(_cfg(dataset, cache, encoder + [f"+mta.text_encoder.log={second_log}"]))
     rerun = second_log.read_text().splitlines()
     assert summary["newly_encoded"] == len(rerun) == summary["unique"] - len(saved)
-    every = set(datamodule.all_captions("train")) | set(datamodule.all_captions("val"))
     assert not set(rerun) & set(saved) and set(rerun) | set(saved) == every
+    assert len(saved) == chunk and len(encoded) == min(2 * chunk, len(every))  # the chunk in flight was lost
     assert saved == sorted(saved) and max(saved) < min(rerun)  # the fill continued where it stopped
 
 
