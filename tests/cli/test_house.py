@@ -66,7 +66,7 @@ def test_plain_train_is_the_demo():
 def test_callbacks_group_builds_mta_and_checkpoint_and_takes_user_callbacks(tmp_path):
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 
-    from mta_plugin.cli._common import RunConfigCallback, build_callbacks
+    from mta_plugin.cli._common import RandomStateCallback, RunConfigCallback, build_callbacks
     from mta_plugin.lightning import MTACallback
 
     cfg = _compose("train", ["+callbacks.lr_monitor._target_=lightning.pytorch.callbacks.LearningRateMonitor",
@@ -75,7 +75,8 @@ def test_callbacks_group_builds_mta_and_checkpoint_and_takes_user_callbacks(tmp_
         cfg.paths.output_dir = str(tmp_path)
         del cfg["hydra"]
     callbacks = build_callbacks(cfg)
-    assert [type(c) for c in callbacks] == [MTACallback, ModelCheckpoint, LearningRateMonitor, RunConfigCallback]
+    assert [type(c) for c in callbacks] == [MTACallback, ModelCheckpoint, LearningRateMonitor, RunConfigCallback,
+                                            RandomStateCallback]
     mta, ckpt = callbacks[0], callbacks[1]
     # the MTA callback is built from its config alone, like every other: it reads the captions itself
     assert mta.warm_captions is None and mta.warm_captions_from_datamodule
@@ -86,7 +87,7 @@ def test_callbacks_group_builds_mta_and_checkpoint_and_takes_user_callbacks(tmp_
         del off["hydra"]
     assert not build_callbacks(off)[0].warm_captions_from_datamodule
     assert ckpt.dirpath == str(tmp_path / "checkpoints") and ckpt.save_last and ckpt._every_n_epochs == 3
-    assert "paths" not in callbacks[-1].config and callbacks[-1].config["seed"] == 0
+    assert "paths" not in callbacks[-2].config and callbacks[-2].config["seed"] == 0
     removed = _compose("train", ["~callbacks.model_checkpoint"])
     assert list(removed.callbacks) == ["mta"]
 
