@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _pairing import BOX, C, D, TEXT_DIM, V, PairStack, mta_config, text_encoder
+from _pairing import BOX, TEXT_DIM, C, D, PairStack, V, mta_config, text_encoder
 
 from mta_plugin import MTA
 from mta_plugin.heads import BLAHead, DCAHead
