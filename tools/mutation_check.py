@@ -101,8 +101,8 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         name="bla-targets-shifted",
         path="src/mta_plugin/objectives/bla.py",
-        old="out = self.head(tokens[batch.keep], target[batch.keep])",
-        new="out = self.head(tokens[batch.keep], target.roll(1, 0)[batch.keep])",
+        old="tokens, target = tokens[batch.keep], target[batch.keep]",
+        new="tokens, target = tokens[batch.keep], target.roll(1, 0)[batch.keep]",
         tests=(PAIRING,),
         why="BLA aligns each object token with the text embedding of the previous row's caption",
     ),
@@ -206,12 +206,12 @@ MUTATIONS: tuple[Mutation, ...] = (
         why="MTAModel with `enabled: false` draws from the global stream: the run is not the baseline any more",
     ),
     Mutation(
-        name="resume-random-stream-not-restored",
+        name="resume-random-streams-not-restored",
         path="src/mta_plugin/cli/_common.py",
-        old="        torch.set_rng_state(state_dict[\"torch\"])\n",
-        new="        pass  # the torch stream is not restored\n",
+        old="        set_rng_state(state_dict)\n",
+        new="        pass  # the random streams are not restored\n",
         tests=("tests/cli/test_resume_by_weights.py",),
-        why="mta-train ckpt_path=... resumes with another torch stream: other shuffles, other weights",
+        why="mta-train ckpt_path=... resumes with other random streams: other shuffles, other weights",
     ),
     Mutation(
         name="bootstrap-percentiles-moved",

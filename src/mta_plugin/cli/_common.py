@@ -200,13 +200,15 @@ class RandomStateCallback(pl.Callback):
 
     Lightning's checkpoints hold no random state: a run resumed with ``ckpt_path`` would draw the next epoch's
     shuffle order, dropout masks and caption subsets from the streams as ``seed_everything`` left them, not as
-    the interrupted run had them, and train other weights than the uninterrupted run. Saved here: the torch CPU
-    generator, CUDA's (when initialised), numpy's and Python's, as plain tensors and numbers (the checkpoint
-    still loads with ``weights_only=True``); put back as the checkpoint is restored, before the loop draws.
+    the interrupted run had them, and train other weights than the uninterrupted run. Saved here (as
+    :mod:`mta_plugin.integrations._rng` does for mmengine and mmcv): the torch CPU generator, CUDA's when
+    initialised, NumPy's and Python's, as plain tensors and numbers (the checkpoint still loads with
+    ``weights_only=True``); put back as Lightning restores the checkpoint, before the loop draws.
 
     A run resumed from a checkpoint written at the end of an epoch then trains bitwise as the uninterrupted run
-    (single process, deterministic ops). Resumed mid-epoch, a plain ``DataLoader`` still starts a new shuffled
-    pass (see docs/running_at_scale.md). Under DDP every rank takes rank 0's streams.
+    (single process, deterministic ops; ``tests/cli/test_resume_by_weights.py``). Resumed mid-epoch, a plain
+    ``DataLoader`` still starts a new shuffled pass. Lightning writes rank 0's checkpoint, so under DDP every
+    rank resumes with rank 0's streams.
     """
 
     @property
@@ -216,37 +218,15 @@ class RandomStateCallback(pl.Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        import random
+        from mta_plugin.integrations._rng import rng_state
 
-        import numpy as np
-
-        kind, keys, pos, has_gauss, cached = np.random.get_state()
-        version, internal, gauss = random.getstate()
-        state: dict[str, Any] = {
-            "torch": torch.get_rng_state(),
-            "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-            "python": {"version": int(version), "state": list(internal), "gauss": gauss},
-        }
-        if torch.cuda.is_available() and torch.cuda.is_initialized():
-            state["cuda"] = torch.cuda.get_rng_state_all()
-        return state
+        return rng_state()
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        import random
+        from mta_plugin.integrations._rng import set_rng_state
 
-        import numpy as np
-
-        torch.set_rng_state(state_dict["torch"])
-        npy = state_dict["numpy"]
-        np.random.set_state((npy["kind"], npy["keys"].numpy().astype(np.uint32), npy["pos"], npy["has_gauss"],
-                             npy["cached_gaussian"]))
-        py = state_dict["python"]
-        random.setstate((py["version"], tuple(py["state"]), py["gauss"]))
-        cuda = state_dict.get("cuda")
-        if cuda is not None and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(cuda)
+        set_rng_state(state_dict)
 
 
 def _relpaths(value: Any, run_dir: str) -> Any:
