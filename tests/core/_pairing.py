@@ -9,10 +9,11 @@ with the heads applied to rows this module selects itself:
 * DCA: the detection outputs at ``query_index[m]`` (batch, query) and the masked token mean of caption logits
   row ``m``, for those rows whose ``caption_mask`` is not empty.
 
-The captured tensors come from ``register_forward_hook`` calls of this module, not from MTA's taps. The
+The captured tensors come from ``register_forward_hook`` calls of this module, not from MTA's taps, and stay
+in the autograd graph: the comparison is in value and in the gradient into each tapped output, row by row. The
 expected values never go through the controller's row selection, so an object aligned with another object's
-target (a row shifted, an index ignored, a dropped row kept) gives another value. :func:`wrong_pairings` shows
-that, for every swap of two rows, on the very tensors of the step.
+target (a row shifted, an index ignored, a dropped row kept) gives another gradient;
+:func:`assert_pairing_is_visible` shows that, for every swap of two rows, on the very tensors of the step.
 """
 
 from __future__ import annotations
