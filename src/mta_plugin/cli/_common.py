@@ -195,6 +195,40 @@ class RunConfigCallback(pl.Callback):
             checkpoint["callbacks"] = _relpaths(checkpoint["callbacks"], self.run_dir)
 
 
+class RandomStateCallback(pl.Callback):
+    """Saves the global random streams in every Lightning checkpoint and restores them when a run resumes from one.
+
+    Lightning's checkpoints hold no random state: a run resumed with ``ckpt_path`` would draw the next epoch's
+    shuffle order, dropout masks and caption subsets from the streams as ``seed_everything`` left them, not as
+    the interrupted run had them, and train other weights than the uninterrupted run. Saved here (as
+    :mod:`mta_plugin.integrations._rng` does for mmengine and mmcv): the torch CPU generator, CUDA's when
+    initialised, NumPy's and Python's, as plain tensors and numbers (the checkpoint still loads with
+    ``weights_only=True``); put back as Lightning restores the checkpoint, before the loop draws.
+
+    A run resumed from a checkpoint written at the end of an epoch then trains bitwise as the uninterrupted run
+    (single process, deterministic ops; ``tests/cli/test_resume_by_weights.py``). Resumed mid-epoch, a plain
+    ``DataLoader`` still starts a new shuffled pass. Lightning writes rank 0's checkpoint, so under DDP every
+    rank resumes with rank 0's streams.
+    """
+
+    @property
+    @override
+    def state_key(self) -> str:
+        return "RandomState"
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        from mta_plugin.integrations._rng import rng_state
+
+        return rng_state()
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        from mta_plugin.integrations._rng import set_rng_state
+
+        set_rng_state(state_dict)
+
+
 def _relpaths(value: Any, run_dir: str) -> Any:
     if isinstance(value, dict):
         return {k: _relpaths(v, run_dir) for k, v in value.items()}
@@ -220,7 +254,8 @@ def finish_loggers(loggers: Sequence[Any]) -> None:
 
 
 def build_callbacks(cfg: DictConfig) -> list[pl.Callback]:
-    """The callbacks of ``cfg.callbacks`` (in key order, ``null`` entries left out) plus :class:`RunConfigCallback`.
+    """The callbacks of ``cfg.callbacks`` (in key order, ``null`` entries left out), then :class:`RunConfigCallback`
+    and :class:`RandomStateCallback`.
 
     Every node is instantiated alike, from its config alone.
     """
@@ -234,6 +269,7 @@ def build_callbacks(cfg: DictConfig) -> list[pl.Callback]:
                                  f"{type(callback).__name__}")
         callbacks.append(callback)
     callbacks.append(RunConfigCallback(run_config(cfg), run_dir=cfg.paths.output_dir))
+    callbacks.append(RandomStateCallback())
     return callbacks
 
 
