@@ -140,3 +140,23 @@ def test_gate_lr_puts_the_visual_adapter_gates_in_a_group_of_their_own():
     assert split[1]["params"][0] is gates and split[1]["lr"] == 1e-2 and split[1]["weight_decay"] == 0.0
     with pytest.raises(MTAConfigError, match="gate_lr"):
         groups(gate_lr=-1)
+
+
+def test_box_plus_lift_samples_the_lift_behind_the_bev_channels():
+    torch.manual_seed(0)
+    model = build_reference_stack("demo", caption_corpus=CORPUS, object_token="box+lift")
+    head = model.caption_head
+    batch = probe_batch()
+    det = model._detect(batch["images"], batch["intrinsics"], batch["cam2ego"], caption_map=True)
+    caption_map = det["caption_map"]
+    encoder = model.pts_bbox_head.transformer.encoder
+    lifted = encoder.lift(model.extract_feat(batch["images"]), batch["intrinsics"], batch["cam2ego"],
+                          tuple(batch["images"].shape[-2:]))
+    torch.testing.assert_close(caption_map[:, : head.bev_dims], model.bev_map(det["bev_embed"]))
+    torch.testing.assert_close(caption_map[:, head.bev_dims:], lifted)
+    codes = torch.zeros(1, 10)
+    codes[0, :2] = torch.tensor([8.0, 0.0])  # the probe batch's object
+    token = head.object_tokens(caption_map, codes, torch.zeros(1, dtype=torch.long), None)
+    want = head.box_proj(codes) + head.object_bev_proj(head.bev_at_centres(lifted, codes, torch.zeros(1).long()))
+    torch.testing.assert_close(token, want)
+    assert head.object_bev_proj.in_features == lifted.shape[1]

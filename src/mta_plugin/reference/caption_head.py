@@ -11,7 +11,11 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
    MTA (``experiment=positive_control``): ``object_token="box+bev"`` adds to that token the BEV
    feature bilinearly sampled at the box centre (``object_bev_proj``, Linear(C → qformer_dim)),
    so the object's own appearance reaches the Q-Former (the strided ``bev_proj`` keeps one BEV
-   cell in ``bev_token_stride²``: most objects' cells never reach it); ``num_facts > 0`` adds a
+   cell in ``bev_token_stride²``: most objects' cells never reach it); ``"box+lift"`` samples the
+   detector's lift instead (its per-height image features before ``input_proj``, ``lift_channels``
+   channels after the C BEV channels of the map the head gets), where an object's appearance is
+   still linearly readable (the detector's BEV encoder, trained or not, leaves its paint colour at
+   chance: ``benchmarks/colour_path_probe.py``); ``num_facts > 0`` adds a
    learned embedding of a fact index given per object (``fact_embed``; index 0 = unknown), the
    oracle arm that hands the captioner a fact (the paint colour) directly.
 3. ``visual_blocks``: ``qformer_depth`` pre-norm transformer blocks (timm ``Block`` layout,
@@ -44,7 +48,7 @@ from mta_plugin.boxes import BOX_CODE_SIZE
 from mta_plugin.errors import MTAConfigError, ShapeError
 from mta_plugin.reference.visual_adapter import VisualAdapter
 
-OBJECT_TOKENS = ("box", "box+bev")
+OBJECT_TOKENS = ("box", "box+bev", "box+lift")
 VISUAL_INJECTIONS = ("prefix", "adapter")
 
 
@@ -89,7 +93,9 @@ class LLaMAAdapterCaptioner(nn.Module):
         bev_token_stride: stride of ``bev_proj`` (paper 5: 50x50 → 100 tokens).
         num_visual_tokens: Q-Former tokens handed to the LLM (paper 10).
         mlp_ratio: Q-Former MLP ratio.
-        object_token: ``"box"`` (TOD3Cap) or ``"box+bev"`` (plus the BEV feature at the box centre).
+        object_token: ``"box"`` (TOD3Cap), ``"box+bev"`` (plus the BEV feature at the box centre) or ``"box+lift"``
+            (plus the lift's features at the box centre).
+        lift_channels: channels of the lift after the BEV's in the map given to the head (``"box+lift"``).
         point_cloud_range: the BEV grid's ``(x_min, y_min, z_min, x_max, y_max, z_max)``, for ``"box+bev"``.
         num_facts: size of the oracle fact vocabulary (0: no fact embedding).
         visual_injection: ``"prefix"`` (visual tokens before the caption) or ``"adapter"`` (TOD3Cap's zero-init
@@ -114,6 +120,7 @@ class LLaMAAdapterCaptioner(nn.Module):
         num_facts: int = 0,
         visual_injection: str = "prefix",
         adapter_layers: int = 1,
+        lift_channels: int = 0,
     ) -> None:
         super().__init__()
         if visual_injection not in VISUAL_INJECTIONS:
@@ -122,10 +129,14 @@ class LLaMAAdapterCaptioner(nn.Module):
             )
         if object_token not in OBJECT_TOKENS:
             raise MTAConfigError(f"Expected `object_token` to be one of {OBJECT_TOKENS}, got {object_token!r}")
-        if object_token == "box+bev" and (point_cloud_range is None or len(point_cloud_range) != 6):
+        if object_token != "box" and (point_cloud_range is None or len(point_cloud_range) != 6):
             raise MTAConfigError(
-                f"Expected `point_cloud_range` (6 numbers) with `object_token='box+bev'`, got {point_cloud_range!r}"
+                f"Expected `point_cloud_range` (6 numbers) with `object_token={object_token!r}`, got "
+                f"{point_cloud_range!r}"
             )
+        if object_token == "box+lift" and (isinstance(lift_channels, bool) or not isinstance(lift_channels, int)
+                                           or lift_channels < 1):
+            raise MTAConfigError(f"Expected `lift_channels` >= 1 with `object_token='box+lift'`, got {lift_channels!r}")
         if isinstance(num_facts, bool) or not isinstance(num_facts, int) or num_facts < 0:
             raise MTAConfigError(f"Expected `num_facts` to be an int >= 0, got {num_facts!r}")
         if bev_token_stride < 1 or qformer_depth < 1 or qformer_dim % qformer_heads:
@@ -159,7 +170,9 @@ class LLaMAAdapterCaptioner(nn.Module):
         # built after everything else, so that the default stack's initialisation draws are unchanged
         self.object_token = object_token
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range) if point_cloud_range else None
-        self.object_bev_proj = nn.Linear(bev_dims, qformer_dim) if object_token == "box+bev" else None
+        self.bev_dims = bev_dims
+        object_channels = {"box+bev": bev_dims, "box+lift": lift_channels}.get(object_token)
+        self.object_bev_proj = nn.Linear(object_channels, qformer_dim) if object_channels else None
         self.fact_embed = nn.Embedding(1 + num_facts, qformer_dim) if num_facts else None
         self.visual_injection = visual_injection
         self.visual_adapter = VisualAdapter(llm, adapter_layers) if visual_injection == "adapter" else None
@@ -184,7 +197,8 @@ class LLaMAAdapterCaptioner(nn.Module):
         """Token 0 of each row ``[R, qformer_dim]``: the box code's projection (+ BEV at its centre, + its fact)."""
         token = self.box_proj(box_codes)
         if self.object_bev_proj is not None:
-            token = token + self.object_bev_proj(self.bev_at_centres(bev, box_codes, sample_index))
+            source = bev[:, self.bev_dims:] if self.object_token == "box+lift" else bev[:, : self.bev_dims]
+            token = token + self.object_bev_proj(self.bev_at_centres(source, box_codes, sample_index))
         if self.fact_embed is not None:
             if facts is None:
                 facts = torch.zeros(box_codes.shape[0], dtype=torch.long, device=box_codes.device)
@@ -219,7 +233,7 @@ class LLaMAAdapterCaptioner(nn.Module):
         """
         if box_codes.dim() != 2 or box_codes.shape[-1] != BOX_CODE_SIZE:
             raise ShapeError(f"Expected `box_codes` to be [R, 10], got {tuple(box_codes.shape)}")
-        tokens = self.bev_proj(bev).flatten(2).transpose(1, 2)
+        tokens = self.bev_proj(bev[:, : self.bev_dims]).flatten(2).transpose(1, 2)
         tokens = self.bev_proj_norm(self.bev_token_proj(tokens))[sample_index]
         x = torch.cat([self.object_tokens(bev, box_codes, sample_index, facts).unsqueeze(1), tokens], dim=1)
         for block in self.visual_blocks:

@@ -57,7 +57,8 @@ _DEMO: dict[str, Any] = {
     "bev_token_stride": 8,  # 4x4 BEV tokens
     "num_visual_tokens": 4,
     # not in TOD3Cap, for the positive control (experiment=positive_control): "box+bev" adds the BEV feature at
-    # the box centre to the object token; oracle_colour hands the caption head each object's paint colour
+    # the box centre to the object token, "box+lift" the lift's; oracle_colour hands the caption head each
+    # object's paint colour
     "object_token": "box",
     "oracle_colour": False,
     # how the visual tokens reach the LLM: "prefix" (inputs_embeds before the caption) or "adapter" (TOD3Cap's
@@ -250,6 +251,7 @@ def _build_caption_head(cfg: dict[str, Any], tokenizer: Any) -> LLaMAAdapterCapt
         num_facts=_num_facts(cfg),
         visual_injection=cfg["visual_injection"],
         adapter_layers=cfg["adapter_layers"],
+        lift_channels=cfg["num_points_in_pillar"] * cfg["embed_dims"],
     )
 
 

@@ -243,11 +243,21 @@ class TOD3CapLite(nn.Module):
         return feats.reshape(batch, cams, *feats.shape[1:])
 
     def _detect(
-        self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor
+        self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor, caption_map: bool = False
     ) -> dict[str, torch.Tensor | None]:
+        """The detection head's output; with ``caption_map`` also the map the caption head reads (``"caption_map"``:
+        the BEV ``[B, C, H, W]``, with ``object_token="box+lift"`` the lift's channels after it)."""
         _check_cameras(images, intrinsics, cam2ego)
         feats = self.extract_feat(images)
-        return self.pts_bbox_head(feats, intrinsics, cam2ego, tuple(images.shape[-2:]))
+        hw = tuple(images.shape[-2:])
+        det = self.pts_bbox_head(feats, intrinsics, cam2ego, hw)
+        if caption_map:
+            bev = self.bev_map(det["bev_embed"])
+            if self.caption_head.object_token == "box+lift":
+                lifted = self.pts_bbox_head.transformer.encoder.lift(feats, intrinsics, cam2ego, hw)
+                bev = torch.cat([bev, lifted], dim=1)
+            det = {**det, "caption_map": bev}
+        return det
 
     def forward(
         self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor
@@ -294,13 +304,14 @@ class TOD3CapLite(nn.Module):
         device = images.device
         gt_boxes = [b.to(device=device, dtype=images.dtype) for b in batch["gt_boxes"]]
         gt_labels = [lab.to(device=device, dtype=torch.long) for lab in batch["gt_labels"]]
-        det = self._detect(images, batch["intrinsics"], batch["cam2ego"])
+        det = self._detect(images, batch["intrinsics"], batch["cam2ego"], caption_map=True)
+        caption_map = det.pop("caption_map")
         losses, assignment = self.pts_bbox_head.loss(gt_boxes, gt_labels, det)
         rows = self.select_caption_objects(assignment, batch["gt_captions"])
         box_codes = self._box_tokens(rows, gt_boxes, det["all_bbox_preds"][-1])
         input_ids, text_mask, lengths = self.tokenize_captions(rows.captions, rows.has_caption)
         llm_output = self.caption_head(
-            self.bev_map(det["bev_embed"]), box_codes, rows.sample_index, input_ids, text_mask,
+            caption_map, box_codes, rows.sample_index, input_ids, text_mask,
             facts=self.caption_facts(rows.captions, device),
         )
         caption_mask, target_ids = self._caption_positions(input_ids, lengths)
@@ -435,12 +446,12 @@ class TOD3CapLite(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            det = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"])
+            det = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"], caption_map=True)
             k = self.num_predictions if num_boxes is None else int(num_boxes)
             cls_scores, bbox_preds = det["all_cls_scores"][-1], det["all_bbox_preds"][-1]
             results = decode_detections(cls_scores, bbox_preds, k)
             detections = self.detection_coder.decode(cls_scores, bbox_preds)
-            texts = self._caption_detections(det["bev_embed"], results, max_new_tokens, top_p, temperature)
+            texts = self._caption_detections(det["caption_map"], results, max_new_tokens, top_p, temperature)
             from_gt = None
             if gt_box_captions:
                 # its own RNG stream: with top_p sampling, the detections' captions of later batches stay
@@ -448,7 +459,7 @@ class TOD3CapLite(nn.Module):
                 device = det["bev_embed"].device
                 with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
                     from_gt = self.caption_gt_boxes(batch, gt_box_max_objects, max_new_tokens, top_p, temperature,
-                                                    bev_embed=det["bev_embed"])
+                                                    caption_map=det["caption_map"])
             matched = None
             if matched_captions:
                 device = det["bev_embed"].device
@@ -492,7 +503,7 @@ class TOD3CapLite(nn.Module):
         sample_t = torch.tensor(sample, dtype=torch.long, device=device)
         query_t = torch.tensor(query, dtype=torch.long, device=device)
         labels = cls_scores[sample_t, query_t].argmax(dim=-1)
-        texts = (self._generate_texts(self.bev_map(det["bev_embed"]), bbox_preds[sample_t, query_t], sample_t,
+        texts = (self._generate_texts(det["caption_map"], bbox_preds[sample_t, query_t], sample_t,
                                       *generation) if sample else [])
         out = []
         for b in range(len(batch["gt_captions"])):
@@ -503,7 +514,7 @@ class TOD3CapLite(nn.Module):
 
     def _caption_detections(
         self,
-        bev_embed: torch.Tensor,
+        caption_map: torch.Tensor,
         results: list[dict[str, torch.Tensor]],
         max_new_tokens: int,
         top_p: float | None,
@@ -515,7 +526,7 @@ class TOD3CapLite(nn.Module):
         ).to(codes.device)
         if codes.shape[0] == 0:
             return []
-        return self._generate_texts(self.bev_map(bev_embed), codes, sample_index, max_new_tokens, top_p, temperature)
+        return self._generate_texts(caption_map, codes, sample_index, max_new_tokens, top_p, temperature)
 
     def _generate_texts(
         self,
@@ -550,6 +561,7 @@ class TOD3CapLite(nn.Module):
         temperature: float = 1.0,
         generate: bool = True,
         bev_embed: torch.Tensor | None = None,
+        caption_map: torch.Tensor | None = None,
     ) -> GTBoxCaptions:
         """Caption the GT objects from their GT boxes, and score their GT captions teacher-forced.
 
@@ -568,6 +580,8 @@ class TOD3CapLite(nn.Module):
             temperature: sampling temperature (only with ``top_p``).
             generate: generate captions (``False``: only the NLL; ``captions`` is empty).
             bev_embed: the detector's ``bev_embed`` of this batch, if already computed (no second pass).
+            caption_map: the caption head's input map of this batch (``_detect(..., caption_map=True)``), if already
+                computed; it takes precedence over ``bev_embed``.
 
         Returns:
             A :class:`GTBoxCaptions`.
@@ -583,9 +597,12 @@ class TOD3CapLite(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            if bev_embed is None:
-                bev_embed = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"])["bev_embed"]
-            return self._caption_gt_rows(batch, self.bev_map(bev_embed), max_objects, generate,
+            if caption_map is None and (bev_embed is None or self.caption_head.object_token == "box+lift"):
+                caption_map = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"],
+                                           caption_map=True)["caption_map"]
+            elif caption_map is None:
+                caption_map = self.bev_map(bev_embed)
+            return self._caption_gt_rows(batch, caption_map, max_objects, generate,
                                          (max_new_tokens, top_p, temperature))
         finally:
             self.train(was_training)
