@@ -96,7 +96,26 @@ def test_a_cell_without_pairs_holds_nothing(tmp_path):
     rules = [{"arm": "mta=bla_only", "metric": "colour/nll", "direction": "lower", "min_diff": 0.0},
              {"arm": "mta=bla_only", "metric": "colour/nll", "expect": "fail", "max_p": 0.05}]
     verdicts = compare(sweep, metrics=["colour/accuracy"], criteria=_criteria(tmp_path, rules))["criteria"]
-    assert [(v["holds"], v["passed"]) for v in verdicts] == [(False, False), (False, True)]
+    # no number is neither a gain nor, for the negative control, a "did not hold"
+    assert [(v["holds"], v["passed"], v["result"]) for v in verdicts] == [(False, False, "NO DATA")] * 2
+    assert verdicts[1]["checks"][-1] == ("no paired value (0 pairs)", False)
+
+
+def test_a_metric_the_runs_name_without_a_number_is_no_data_not_an_error(tmp_path, capsys):
+    sweep = _sweep(tmp_path)
+    for folder in sweep.iterdir():  # e.g. a linear probe whose scene fold was empty: NaN, written as null
+        payload = json.loads((folder / "results.json").read_text())
+        payload["metrics"]["colour/probe_accuracy"] = None
+        (folder / "results.json").write_text(json.dumps(payload))
+    rules = [{"arm": "mta=bla_only", "metric": "colour/probe_accuracy", "min_diff": 0.1},
+             {"arm": "mta=permuted", "metric": "colour/probe_accuracy", "expect": "fail", "min_diff": 0.1},
+             {"arm": "mta=bla_only", "metric": "colour/accuracy", "min_diff": 0.1}]
+    main([str(sweep), "--metrics", "colour/accuracy", "--criteria", str(_criteria(tmp_path, rules))])
+    assert "criteria: 1/3 PASS (1 NO DATA, 2 NO DATA, 3 PASS)" in capsys.readouterr().out
+    assert "**NO DATA**" in (sweep / "summary.md").read_text()
+    with pytest.raises(MTAConfigError, match="metric the runs report, got 'colour/probe_acc'"):
+        compare(sweep, metrics=["colour/accuracy"],
+                criteria=_criteria(tmp_path, [{**rules[0], "metric": "colour/probe_acc"}]))
 
 
 @pytest.mark.parametrize(("change", "message"), [

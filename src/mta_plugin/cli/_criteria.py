@@ -27,7 +27,9 @@ The file is YAML, a mapping with ``rules`` (a list) and two optional keys::
         max_abs_diff: 0.01            # |mean paired difference| ≤ 0.01
 
 A rule *holds* when every check it lists holds; ``expect: pass`` (default) makes it PASS when it holds,
-``expect: fail`` when it does not (negative controls). The rule's direction: ``direction: higher | lower``, or
+``expect: fail`` when it does not (negative controls). A rule whose (arm, metric) has no paired value (the
+metric is ``null`` / NaN in the runs, e.g. a probe whose scene fold is empty) is **NO DATA**, never a PASS, whatever
+it expects; a metric no run names at all is an error (a typo). The rule's direction: ``direction: higher | lower``, or
 else the sign of ``min_diff`` (``min_diff: -0.05`` means diff ≤ −0.05), or else none. Checks:
 
 * ``min_diff: x``: with ``direction``, ``x ≥ 0`` is the improvement needed in that direction
@@ -260,9 +262,14 @@ def evaluate_rule(rule: Rule, row: Mapping[str, Any]) -> dict[str, Any]:
         elif key == "min_pairs":
             results.append((f"{n} pairs ≥ {value}", n >= value))
     holds = all(ok for _, ok in results)  # NaN comparisons are False: a cell without pairs holds nothing
+    evaluable = n > 0 and math.isfinite(diff)
+    if not evaluable:  # no number to judge: neither a pass nor, for a negative control, a "did not hold"
+        results.append((f"no paired value ({n} pairs)", False))
     return {"rule": rule.index, "name": rule.name, "arm": rule.arm, "metric": rule.metric,
-            "expect": "pass" if rule.expect_pass else "fail", "holds": holds,
-            "passed": holds if rule.expect_pass else not holds, "checks": results}
+            "expect": "pass" if rule.expect_pass else "fail", "holds": holds and evaluable,
+            "passed": evaluable and (holds if rule.expect_pass else not holds),
+            "result": ("PASS" if holds == rule.expect_pass else "FAIL") if evaluable else "NO DATA",
+            "checks": results}
 
 
 def evaluate(criteria: Criteria, rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -283,5 +290,5 @@ def markdown(criteria: Criteria, verdicts: Sequence[Mapping[str, Any]]) -> list[
     for v in verdicts:
         checks = "; ".join(f"{text} {'✓' if ok else '✗'}" for text, ok in v["checks"])
         lines.append(f"| {v['rule']} | {v['name']} | {v['arm']} | {v['metric']} | {v['expect']} | {checks} | "
-                     f"**{'PASS' if v['passed'] else 'FAIL'}** |")
+                     f"**{v['result']}** |")
     return lines

@@ -75,6 +75,7 @@ class Run:
     metrics: dict[str, float]
     mta_enabled: bool | None
     torch_threads: int | None = None
+    without_value: frozenset[str] = frozenset()  # metrics the run names with no number (null / NaN)
 
 
 @dataclass
@@ -124,19 +125,30 @@ def _read_json(path: Path, writer: str) -> dict[str, Any]:
 
 def _numbers(raw: Any) -> dict[str, float]:
     raw = raw if isinstance(raw, dict) else {}
-    return {k: float(v) for k, v in raw.items() if isinstance(v, int | float) and not isinstance(v, bool)}
+    return {k: float(v) for k, v in raw.items()
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+
+
+def _without_value(raw: Any) -> set[str]:
+    """The metrics ``raw`` names with no finite number (``null`` / NaN: e.g. a probe with an empty fold)."""
+    raw = raw if isinstance(raw, dict) else {}
+    return {k for k, v in raw.items() if v is None or (isinstance(v, float) and not math.isfinite(v))}
 
 
 def _read_run(run_dir: Path, metrics_from: Path | None = None) -> Run:
     results = _read_json(run_dir / "results.json", "mta-train")
     metrics = _numbers(results.get("metrics"))
+    without = _without_value(results.get("metrics"))
     if metrics_from is not None:  # a later evaluation of the run's checkpoint (mta-eval): its metrics win
-        metrics.update(_numbers(_read_json(run_dir / metrics_from, "mta-eval").get("metrics")))
+        later = _read_json(run_dir / metrics_from, "mta-eval").get("metrics")
+        metrics.update(_numbers(later))
+        without |= _without_value(later)
     mta = results.get("mta")
     enabled = mta.get("enabled") if isinstance(mta, dict) else None
     threads = results.get("torch_threads")
     return Run(run_dir, _read_overrides(run_dir, results), metrics, enabled if isinstance(enabled, bool) else None,
-               threads if isinstance(threads, int) and not isinstance(threads, bool) else None)
+               threads if isinstance(threads, int) and not isinstance(threads, bool) else None,
+               frozenset(without - set(metrics)))
 
 
 def _is_run_dir(path: Path) -> bool:
@@ -502,7 +514,8 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
         from mta_plugin.cli import _criteria
 
         arm_overrides = {arm.label: next(iter(arm.runs.values())).overrides for arm in arms}
-        parsed = _criteria.load_criteria(Path(criteria), arm_overrides, base.label, reported)
+        named = [m for m in metrics if m in reported or any(m in run.without_value for run in runs)]
+        parsed = _criteria.load_criteria(Path(criteria), arm_overrides, base.label, named)
         verdicts = _criteria.evaluate(parsed, rows)
         extra = _criteria.markdown(parsed, verdicts)
     notes = [f"{len(runs)} runs in {len(arms)} arms, paired by `{pair_key}`; baseline: `{base.label}`.",
@@ -593,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if result["criteria"] is not None:
         verdicts = result["criteria"]
         print(f"criteria: {sum(v['passed'] for v in verdicts)}/{len(verdicts)} PASS (" + ", ".join(
-            f"{v['rule']} {'PASS' if v['passed'] else 'FAIL'}" for v in verdicts) + ")")
+            f"{v['rule']} {v['result']}" for v in verdicts) + ")")
     print("\n".join(f"wrote {path}" for path in result["paths"].values()))
 
 
