@@ -1,7 +1,13 @@
-"""Typed MTA configuration, built from a plain dict or an OmegaConf node.
+"""Typed MTA configuration, built from a plain dict or an OmegaConf node: the schema of the ``mta:`` block.
 
-The same keys appear under ``mta:`` in the Hydra configs (``conf/mta/*.yaml``).
-Unknown keys are errors (a typo never vanishes silently).
+These dataclasses are the one schema of ``mta:``: their defaults are the defaults (the Hydra group
+``conf/mta/`` starts from a node generated from them, :func:`default_mta_node`), their checks the checks.
+:class:`MTAConfig` holds the settings every objective shares and one *section* per objective (``mta.bla``,
+``mta.dca``, ``mta.<name>`` of a registered one), read with the section's own dataclass from the section
+registry (:func:`register_section`; :func:`mta_plugin.objectives.register_objective` registers there) and
+validated by that dataclass. Unknown keys are errors (a typo never vanishes silently).
+
+This module imports no torch: ``mta-* --help`` composes the configs without it.
 """
 
 from __future__ import annotations
@@ -9,20 +15,37 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mta_plugin.errors import MTAConfigError, MTAError
-from mta_plugin.losses import check_objective
-from mta_plugin.taps import TapSpec
+
+if TYPE_CHECKING:
+    from mta_plugin.taps import TapSpec
 
 # TOD3Cap's caption for an object without one (its loader's fallback; the released JSON has such records)
 TOD3CAP_FALLBACK_CAPTIONS = ("The object is ignored",)
-CAPTION_PROJECTION_CHOICES = ("auto", "output_embedding", "low_rank")
 
 
 @dataclass
 class BLAConfig:
-    """BLA settings. ``tap.module`` may contain ``{layer}`` (1-based ℓ) or ``{layer_index}`` (ℓ − 1)."""
+    """BLA settings (``mta.bla``). ``tap.module`` may contain ``{layer}`` (1-based ℓ) or ``{layer_index}`` (ℓ − 1).
+
+    Attributes:
+        enabled: BLA on (with ``mta.enabled``).
+        weight: λ1.
+        tap: the Q-Former block output and the object token, e.g.
+            ``{module: caption_head.visual_blocks.{layer_index}, select: "[:, 0]"}`` (``mta-inspect`` lists paths).
+        layer: ℓ, the 1-based Q-Former block (the paper: 4 of 8).
+        objective: the loss function of Φ^Q(q) against T(o): ``mse`` (the paper's) | ``cosine`` | ``clip``.
+        in_dim: the width of q_ℓ; null: read from a probe forward.
+        hidden_dim, num_layers: Φ^Q's hidden width (null: max(in, out)) and depth.
+        temperature_init: the learnable temperature of ``clip``.
+        input_norm: ``layernorm`` (q_ℓ through a parameter-free layer norm before Φ^Q) | ``none``.
+        init: ``auto`` (Φ^Q's last layer zero for ``mse``: the first L_BLA is ``mean ||T||²``) | ``zero_last`` |
+            ``default``. Both choices are not the paper's; docs/design.md says why.
+        control: a negative control of the mechanism (:mod:`mta_plugin.objectives.bla`): ``none`` |
+            ``permuted_targets`` | ``stop_gradient``.
+    """
 
     enabled: bool = True
     weight: float = 1.0
@@ -33,15 +56,25 @@ class BLAConfig:
     hidden_dim: int | None = None
     num_layers: int = 2
     temperature_init: float = 0.07
-    # choices the paper leaves open, set by the mechanism (see mta_plugin.heads.bla): a parameter-free layer norm
-    # of q_ℓ before Φ^Q, and Φ^Q's last layer zero-initialised for mse (first L_BLA = ||T||², no early gradient)
     input_norm: str = "layernorm"
     init: str = "auto"
-    # a negative control of the mechanism (mta_plugin.objectives.bla.BLA_CONTROLS): none | permuted_targets |
-    # stop_gradient
     control: str = "none"
 
+    def validate(self) -> None:
+        """Raise :class:`MTAConfigError` for an unknown loss, ``input_norm``, ``init`` or ``control``."""
+        from mta_plugin.heads.bla import check_bla_options
+        from mta_plugin.losses import check_objective
+
+        check_objective(self.objective, "mta.bla.objective")
+        check_bla_options(self.input_norm, self.init, self.objective, "mta.bla", self.control)
+
+    def tap_specs(self) -> dict[str, TapSpec]:
+        """The one tap of BLA, ``bla``, with ℓ filled into the module path."""
+        return {"bla": self.tap_spec()}
+
     def tap_spec(self) -> TapSpec:
+        from mta_plugin.taps import TapSpec
+
         if self.tap is None:
             raise MTAConfigError(
                 "Expected `mta.bla.tap` to name the Q-Former block output, e.g. "
@@ -61,7 +94,26 @@ class BLAConfig:
 
 @dataclass
 class DCAConfig:
-    """DCA settings: three taps (class scores, box codes, caption logits) and the head's shape."""
+    """DCA settings (``mta.dca``): three taps (class scores, box codes, caption logits) and the head's shape.
+
+    Attributes:
+        enabled, weight: DCA on (with ``mta.enabled``); λ2.
+        cls_tap, box_tap, caption_tap: the detection class scores ``[B, Q, C]``, box codes ``[B, Q, 10]`` and caption
+            logits ``[M, T, V]``, each a module path and a selector.
+        num_prompts, dim: N shared prompts and the width D (neither given by the paper).
+        hidden_dim, num_layers: Φ^cls / Φ^box hidden width (null: max(in, out)) and depth.
+        objective: the loss function: ``clip`` (the paper's symmetric InfoNCE) | ``mse`` | ``cosine``.
+        temperature_init, max_logit_scale: the CLIP temperature's start and the clamp of its logit scale.
+        gather_distributed: the other ranks' rows as extra negatives.
+        cls_activation: ``none`` | ``sigmoid`` | ``softmax`` on the class scores before Φ^cls.
+        num_classes, box_dim, caption_dim: the widths; null: read from a probe forward.
+        caption_projection: Φ^cap's route from the vocabulary: ``auto`` (through the LM's frozen output embedding
+            W_out ``[V, H]`` when found, else ``low_rank`` with a warning) | ``output_embedding`` | ``low_rank``.
+        output_embedding: the dotted parameter path of W_out relative to the model (e.g. ``llm.lm_head.weight``).
+        caption_rank, caption_hidden_dim: ``low_rank`` only: the factorised first layer V → r, hidden width.
+        caption_norm: ``layernorm`` (the token-mean logits normalised over V first) | ``none``.
+        check_caption_mask: warn once when ``caption_mask`` covers the last logits position of every row.
+    """
 
     enabled: bool = True
     weight: float = 1e-2
@@ -80,23 +132,28 @@ class DCAConfig:
     num_classes: int | None = None
     box_dim: int | None = None
     caption_dim: int | None = None
-    # Φ^cap sees the LM vocabulary (V = 32,000 .. 128,256). auto: through the LM's frozen output embedding
-    # W_out [V, H] (found from the caption tap's module, or `output_embedding`), else low_rank with a warning
     caption_projection: str = "auto"
-    output_embedding: str | None = None  # dotted parameter path relative to the model, e.g. `llm.lm_head.weight`
-    # low_rank only: a factorised first layer V → r, hidden width D
+    output_embedding: str | None = None
     caption_rank: int | None = 64
     caption_hidden_dim: int | None = None
     caption_norm: str = "layernorm"
-    # warn once when caption_mask covers the last logits position of every row (the usual off-by-one)
     check_caption_mask: bool = True
+
+    def validate(self) -> None:
+        """Raise :class:`MTAConfigError` for an unknown loss or a bad ``caption_projection`` / ``output_embedding``."""
+        from mta_plugin.losses import check_objective
+
+        check_objective(self.objective, "mta.dca.objective")
+        self.check_caption_projection()
 
     def check_caption_projection(self) -> None:
         """Raise :class:`MTAConfigError` for a bad ``caption_projection`` / ``output_embedding`` pair."""
-        if self.caption_projection not in CAPTION_PROJECTION_CHOICES:
+        from mta_plugin.heads.dca import CAPTION_PROJECTIONS
+
+        choices = ("auto", *CAPTION_PROJECTIONS)
+        if self.caption_projection not in choices:
             raise MTAConfigError(
-                f"Expected `mta.dca.caption_projection` to be one of {CAPTION_PROJECTION_CHOICES}, got "
-                f"{self.caption_projection!r}"
+                f"Expected `mta.dca.caption_projection` to be one of {choices}, got {self.caption_projection!r}"
             )
         if self.output_embedding is not None:
             if not isinstance(self.output_embedding, str) or not self.output_embedding.strip("."):
@@ -111,6 +168,9 @@ class DCAConfig:
                 )
 
     def tap_specs(self) -> dict[str, TapSpec]:
+        """The three taps of DCA: ``dca_cls``, ``dca_box``, ``dca_caption``."""
+        from mta_plugin.taps import TapSpec
+
         specs = {}
         for key in ("cls_tap", "box_tap", "caption_tap"):
             value = getattr(self, key)
@@ -148,9 +208,71 @@ class MonitorConfig:
             )
 
 
+_SECTIONS: dict[str, type] = {}  # section name -> its dataclass, in registration order (BLA, DCA first)
+_ON_BY_DEFAULT: set[str] = set()  # sections present with their defaults when a config leaves them out
+
+
+def register_section(name: str, config_class: type, on_by_default: bool = False) -> None:
+    """Read ``mta.<name>`` with ``config_class`` (a dataclass with ``enabled`` and ``weight``).
+
+    ``on_by_default`` sections (BLA's and DCA's) are present with their defaults when a config leaves them out;
+    any other is on only where its section is given (and enabled). An optional ``validate()`` method of the
+    dataclass checks its values, an optional ``tap_specs()`` its taps (only while it is on).
+
+    Raises:
+        MTAConfigError: the name is a top-level ``mta`` key or another class's section, or the class is no
+            dataclass with ``enabled`` and ``weight``.
+    """
+    taken = {f.name for f in dataclasses.fields(MTAConfig)}
+    if name in taken or _SECTIONS.get(name, config_class) is not config_class:
+        raise MTAConfigError(f"Expected a new objective name, but `{name}` is taken (`mta.{name}` exists)")
+    fields = {f.name for f in dataclasses.fields(config_class)} if dataclasses.is_dataclass(config_class) else set()
+    if not {"enabled", "weight"} <= fields:
+        raise MTAConfigError(
+            f"Expected the section class of `mta.{name}` to be a dataclass with `enabled` and `weight` fields, "
+            f"got {config_class!r}"
+        )
+    _SECTIONS[name] = config_class
+    if on_by_default:
+        _ON_BY_DEFAULT.add(name)
+
+
+def unregister_section(name: str) -> None:
+    """Forget the section ``mta.<name>`` (those on by default stay)."""
+    if name not in _ON_BY_DEFAULT:
+        _SECTIONS.pop(name, None)
+
+
+def registered_sections() -> dict[str, type]:
+    """Every section's dataclass by name, in registration order (``bla``, ``dca``, then the added ones)."""
+    return dict(_SECTIONS)
+
+
+def _default_sections() -> dict[str, Any]:
+    return {name: kind() for name, kind in _SECTIONS.items() if name in _ON_BY_DEFAULT}
+
+
 @dataclass
 class MTAConfig:
-    """Top-level MTA settings (the ``mta:`` block of a run config).
+    """Top-level MTA settings (the ``mta:`` block of a run config): what every objective shares, and a section each.
+
+    Attributes:
+        enabled: MTA on; false: no hooks, no heads, the exact baseline.
+        text_encoder: the frozen encoder of the text targets (BLA's): a ``{kind: minilm | hf_clip | precomputed |
+            hashing, ...}`` node, a ``_target_`` node, or null (MiniLM); see :mod:`mta_plugin.text`.
+        text_cache_dir: a folder caching each caption's embedding across steps and runs (null: memory only).
+        on_nonfinite: ``raise`` | ``skip`` (a non-finite alignment loss is skipped, counted and logged).
+        lr, weight_decay: the heads' own optimizer settings in ``optimizer_param_groups`` (null: the model's).
+        log_prefix: where the framework integrations log (``train/mta/bla``, ...).
+        exclude_captions: captions that describe nothing (TOD3Cap's fallback): rows whose GT caption is one of
+            them are left out of every objective, counted and logged; compared after strip, casefold and a final
+            period; ``[]`` aligns every object.
+        attribute: the model attribute holding the heads (``model.mta``: checkpoint keys ``mta.*``).
+        seed: the seed of the heads' own CPU stream (never the global one: the data order and the stack's
+            initialisation stay the user's).
+        monitor: the gradient monitor (:class:`MonitorConfig`).
+        sections: every objective's section by name, in registry order (``mta.bla``, ``mta.dca``, then any
+            registered one); ``cfg.bla`` is ``cfg.sections["bla"]``.
 
     Example:
         >>> cfg = MTAConfig.from_dict({"bla": {"tap": "qformer.3|[:, 0]"}, "dca": {"enabled": False}})
@@ -159,24 +281,29 @@ class MTAConfig:
     """
 
     enabled: bool = True
-    bla: BLAConfig = field(default_factory=BLAConfig)
-    dca: DCAConfig = field(default_factory=DCAConfig)
     text_encoder: Any = None
     text_cache_dir: str | None = None
     on_nonfinite: str = "raise"
     lr: float | None = None
     weight_decay: float | None = None
     log_prefix: str = "train/mta"
-    # captions that are no description (TOD3Cap's fallback for objects without one): rows whose GT caption is one
-    # of these are left out of BLA and DCA, counted and logged; compared after strip, casefold and a final "."
     exclude_captions: list[str] = field(default_factory=lambda: list(TOD3CAP_FALLBACK_CAPTIONS))
     attribute: str = "mta"
-    # the heads initialise from their own CPU stream seeded with this, never from the global one
     seed: int = 0
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
-    # the sections of registered objectives beyond BLA and DCA, by name (`mta.<name>` in a run config): an
-    # objective is on when its section is given and enabled (see mta_plugin.objectives.register_objective)
-    objectives: dict[str, Any] = field(default_factory=dict, metadata={"section": True})
+    sections: dict[str, Any] = field(default_factory=_default_sections, metadata={"section": True})
+
+    def __getattr__(self, name: str) -> Any:
+        """A section by its name: ``cfg.bla`` is ``cfg.sections["bla"]``."""
+        sections = self.__dict__.get("sections")
+        if sections is not None and name in sections:
+            return sections[name]
+        raise AttributeError(f"`MTAConfig` has no setting or section `{name}`")
+
+    @property
+    def objectives(self) -> dict[str, Any]:
+        """The sections of added objectives (those not on by default), as given."""
+        return {name: section for name, section in self.sections.items() if name not in _ON_BY_DEFAULT}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
@@ -184,35 +311,22 @@ class MTAConfig:
             return data
         if data is None:
             return cls()
-        try:
-            from omegaconf import DictConfig, OmegaConf
-
-            if isinstance(data, DictConfig):
-                data = OmegaConf.to_container(data, resolve=True)
-        except ImportError:  # pragma: no cover - omegaconf is a core dependency
-            pass
         if not isinstance(data, Mapping):
             raise MTAConfigError(f"Expected the `mta` config to be a mapping, got {type(data).__name__}")
-        data = dict(data)
-        bla = _build(BLAConfig, data.pop("bla", None) or {}, "mta.bla")
-        dca = _build(DCAConfig, data.pop("dca", None) or {}, "mta.dca")
+        data = _plain(data)
+        sections = {}
+        for name, kind in _SECTIONS.items():
+            if name in data:
+                sections[name] = _build(kind, data.pop(name) or {}, f"mta.{name}")
+            elif name in _ON_BY_DEFAULT:
+                sections[name] = kind()
         monitor = _build(MonitorConfig, data.pop("monitor", None) or {}, "mta.monitor")
-        from mta_plugin.objectives.registry import registered_objectives
-
-        objectives = {
-            name: _build(kind.config_class, data.pop(name) or {}, f"mta.{name}")
-            for name, kind in registered_objectives().items()
-            if name not in ("bla", "dca") and name in data
-        }
-        cfg = _build(cls, data, "mta", bla=bla, dca=dca, monitor=monitor, objectives=objectives)
+        cfg = _build(cls, data, "mta", sections=sections, monitor=monitor)
         cfg.validate()
         return cfg
 
-    def sections(self) -> dict[str, Any]:
-        """Every objective's section by name, enabled or not: ``bla``, ``dca``, then :attr:`objectives`."""
-        return {"bla": self.bla, "dca": self.dca, **self.objectives}
-
     def validate(self) -> None:
+        """Check the shared settings, then each section: its weight, its own ``validate()``, its taps while on."""
         if not isinstance(self.exclude_captions, list | tuple) or not all(
             isinstance(c, str) for c in self.exclude_captions
         ):
@@ -224,28 +338,18 @@ class MTAConfig:
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         self.monitor.validate()
-        check_objective(self.bla.objective, "mta.bla.objective")
-        from mta_plugin.heads.bla import check_bla_options
-
-        check_bla_options(self.bla.input_norm, self.bla.init, self.bla.objective, "mta.bla", self.bla.control)
-        check_objective(self.dca.objective, "mta.dca.objective")
-        self.dca.check_caption_projection()
-        for name, section in self.sections().items():
+        for name, section in self.sections.items():
             value = section.weight
-            if not isinstance(value, int | float) or value < 0:
+            if not isinstance(value, int | float) or isinstance(value, bool) or value < 0:
                 raise MTAConfigError(f"Expected `mta.{name}.weight` to be a number >= 0, got {value!r}")
-        if self.enabled and self.bla.enabled:
-            self.bla.tap_spec()
-        if self.enabled and self.dca.enabled:
-            self.dca.tap_specs()
-        for section in self.objectives.values():
-            check = getattr(section, "validate", None)
-            if callable(check):
-                check()
+            if callable(getattr(section, "validate", None)):
+                section.validate()
+            if self.enabled and section.enabled and callable(getattr(section, "tap_specs", None)):
+                section.tap_specs()
 
     @property
     def active(self) -> bool:
-        return self.enabled and any(section.enabled for section in self.sections().values())
+        return self.enabled and any(section.enabled for section in self.sections.values())
 
     def differences(self, other: MTAConfig) -> list[str]:
         """Dotted keys (``"bla.layer"``) whose values differ between two configs, in field order.
@@ -261,7 +365,37 @@ class MTAConfig:
         return _differences(self, other, "")
 
 
+register_section("bla", BLAConfig, on_by_default=True)
+register_section("dca", DCAConfig, on_by_default=True)
+
+
+def default_mta_node() -> dict[str, Any]:
+    """Every ``mta`` key with its dataclass default, sections included: the base of the Hydra group ``conf/mta/``.
+
+    Example:
+        >>> node = default_mta_node()
+        >>> node["bla"]["layer"], node["dca"]["weight"], node["monitor"]["every_n_steps"]
+        (4, 0.01, 0)
+    """
+    cfg = MTAConfig()
+    node = {f.name: dataclasses.asdict(cfg)[f.name] for f in dataclasses.fields(cfg) if f.name != "sections"}
+    return {**node, **{name: dataclasses.asdict(section) for name, section in cfg.sections.items()}}
+
+
+def _plain(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` as a plain dict (an OmegaConf node resolved)."""
+    try:
+        from omegaconf import DictConfig, OmegaConf
+    except ImportError:  # pragma: no cover - omegaconf is a core dependency
+        return dict(data)
+    if isinstance(data, DictConfig):
+        return dict(OmegaConf.to_container(data, resolve=True))  # type: ignore[arg-type]
+    return dict(data)
+
+
 def _differences(a: Any, b: Any, prefix: str) -> list[str]:
+    from mta_plugin.taps import TapSpec
+
     if dataclasses.is_dataclass(a) and type(a) is type(b) and not isinstance(a, TapSpec):
         found: list[str] = []
         for f in dataclasses.fields(a):
@@ -280,6 +414,8 @@ def _differences(a: Any, b: Any, prefix: str) -> list[str]:
 
 
 def _coerced(value: Any) -> Any:
+    from mta_plugin.taps import TapSpec
+
     try:
         return TapSpec.coerce(value, "tap")
     except MTAError:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-import weakref
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -42,13 +41,13 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from mta_plugin._isolation import preserved_buffers, preserved_rng, seeded_cpu_rng
 from mta_plugin.config import MTAConfig
 from mta_plugin.counters import MTACounters
-from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError, ShapeError
-from mta_plugin.objectives import Objective, StepBatch, dimension_keys, enabled_objectives
+from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, NonFiniteLossError
+from mta_plugin.objectives import Objective, StepBatch, dimension_keys, enabled_objectives, registered_objectives
+from mta_plugin.optim import OptimizerWatch, clip_apart, param_groups
 from mta_plugin.taps import TapSet, TapSpec
 from mta_plugin.text.targets import TextTargets
 
@@ -66,28 +65,46 @@ class MTAHeads(nn.Module):
 
 @dataclass
 class AlignmentOutput:
-    """Result of :meth:`MTA.compute`: the weighted loss to add, its parts and diagnostics.
+    """Result of :meth:`MTA.compute`: the weighted loss to add, each objective's part, and diagnostics.
 
-    ``terms`` holds every objective's unweighted loss by name, in objective order; ``bla`` and ``dca`` are
-    the paper's two of them (None where not computed).
+    Attributes:
+        loss: ``Σ λ·L`` over the enabled objectives (with gradient).
+        terms: each objective's unweighted loss ``L`` by objective name, in objective order.
+        weights: each objective's λ by name.
+        metrics: detached diagnostics named ``<objective>_<what>`` (``bla_cosine``, ``dca_top1``).
+        outputs: each objective's own output fields by objective name (DCA: ``dca_empty_rows``,
+            ``dca_skipped``).
+        num_objects: the captioned objects aligned this step.
+        excluded_captions: rows left out because their caption is one of ``mta.exclude_captions``.
+        skipped: the step's loss was non-finite and skipped (``mta.on_nonfinite: skip``): ``loss`` is a
+            connected zero and ``terms`` is empty.
+
+    An objective's term reads as an attribute (``out.bla``: None where the objective is not computed), and so
+    does an output field (``out.dca_empty_rows``).
     """
 
     loss: torch.Tensor
-    bla: torch.Tensor | None = None
-    dca: torch.Tensor | None = None
-    num_objects: int = 0
-    skipped: bool = False
-    metrics: dict[str, torch.Tensor] = field(default_factory=dict)
-    dca_empty_rows: int = 0
-    dca_skipped: bool = False
-    excluded_captions: int = 0
-    weights: dict[str, float] = field(default_factory=dict)  # the λ of each part in `loss`, by name
     terms: dict[str, torch.Tensor] = field(default_factory=dict)
+    weights: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, torch.Tensor] = field(default_factory=dict)
+    outputs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    num_objects: int = 0
+    excluded_captions: int = 0
+    skipped: bool = False
 
-    def __post_init__(self) -> None:
-        given = {name: value for name, value in (("bla", self.bla), ("dca", self.dca)) if value is not None}
-        self.terms = {**given, **self.terms}
-        self.bla, self.dca = self.terms.get("bla"), self.terms.get("dca")
+    def __getattr__(self, name: str) -> Any:
+        """``out.<objective>`` (its term, or None) and ``out.<output field>`` (its value this step)."""
+        data = self.__dict__
+        if "terms" not in data:
+            raise AttributeError(name)
+        if name in data["terms"]:
+            return data["terms"][name]
+        for fields in data["outputs"].values():
+            if name in fields:
+                return fields[name]
+        if name in registered_objectives():
+            return None
+        raise AttributeError(f"`AlignmentOutput` has no term, output field or attribute `{name}`")
 
     def loss_dict(self, prefix: str = "loss_mta") -> dict[str, torch.Tensor]:
         """The weighted loss terms by name, with gradient: their sum is :attr:`loss`.
@@ -99,7 +116,7 @@ class AlignmentOutput:
         this dict as it is.
 
         Example:
-            >>> out = AlignmentOutput(torch.tensor(2.5), torch.tensor(2.0), torch.tensor(50.0),
+            >>> out = AlignmentOutput(torch.tensor(2.5), {"bla": torch.tensor(2.0), "dca": torch.tensor(50.0)},
             ...                       weights={"bla": 1.0, "dca": 0.01})
             >>> {k: round(float(v), 4) for k, v in out.loss_dict().items()}
             {'loss_mta_bla': 2.0, 'loss_mta_dca': 0.5}
@@ -137,11 +154,12 @@ def _compiled_on_tap_paths(model: nn.Module, paths: Sequence[str]) -> str | None
 class MTA:
     """Taps, heads and text targets attached to one model. Build it with :meth:`attach`.
 
-    The controller owns the lifecycle (attach, detach, reattach, remove), the optimizer watch, the step
-    (:meth:`step`, :meth:`begin_step` / :meth:`end_step`), the checks every objective shares (one row per
-    captioned object, ``valid``, ``mta.exclude_captions``) and the non-finite policy; each enabled
+    The controller owns the lifecycle (attach, detach, reattach, remove), the step (:meth:`step`,
+    :meth:`begin_step` / :meth:`end_step`), the checks every objective shares (one row per captioned object,
+    ``valid``, ``mta.exclude_captions``), its own counters and the non-finite policy; each enabled
     :class:`~mta_plugin.objectives.Objective` (``objectives``, in registry order: BLA, DCA, then any
-    registered one) owns its taps, head, inputs, loss term and diagnostics.
+    registered one) owns its taps, attach arguments, head, step inputs, loss term, counters, output fields
+    and diagnostics. What the optimizer needs is :mod:`mta_plugin.optim`'s.
     """
 
     def __init__(self) -> None:  # use MTA.attach
@@ -151,9 +169,8 @@ class MTA:
         self.taps: TapSet
         self.heads: MTAHeads
         self.stats = MTACounters()
-        self._text_arg: Any = None
-        self._watch: _OptimizerWatch | None = None
-        self._watch_finished = False
+        self._arguments: dict[str, Any] = {}
+        self._watch: OptimizerWatch
         self.last_output: AlignmentOutput | None = None  # the latest `compute` result (read by the gradient monitor)
 
     # ------------------------------------------------------------------ attach
@@ -162,49 +179,44 @@ class MTA:
         cls,
         model: nn.Module,
         config: MTAConfig | Mapping[str, Any],
-        text_encoder: Any = None,
         probe: Callable[[], Any] | None = None,
+        **arguments: Any,
     ) -> MTA:
         """Validate the config against ``model``, register hooks and add the heads.
 
         Attaching a model that already carries a controller with an equal config
         returns that controller (idempotent; a detached one is re-attached). A
-        different config (or another text encoder) is refused with
+        different config (or another objective argument) is refused with
         :class:`MTAConfigError` naming the keys that differ: the old taps and
         heads would otherwise keep training silently.
 
         Args:
             model: the user's stack (an ``nn.Module``; a LightningModule works as-is).
             config: an :class:`MTAConfig` or the ``mta`` mapping of a run config.
-            text_encoder: a frozen encoder with ``encode``/``dim``; default from ``config.text_encoder``.
             probe: a callable running one training-like forward of ``model``; used to
                 infer head dimensions left ``None`` in the config.
+            **arguments: what an objective takes at attach (its ``attach_arguments``): ``text_encoder=``, BLA's
+                frozen encoder (an object with ``encode``/``dim``, or a spec; default ``mta.text_encoder``).
         """
         cfg = MTAConfig.from_dict(config)
+        _check_arguments(arguments)
         existing = get_mta(model)
         if existing is not None:
-            existing._refuse_other_config(cfg, text_encoder)
+            existing._refuse_other_config(cfg, arguments)
             existing.reattach()
             return existing
         if not cfg.active:
-            raise MTAConfigError("MTA is disabled (`mta.enabled: false` or both heads off): nothing to attach")
+            raise MTAConfigError("MTA is disabled (`mta.enabled: false` or every objective off): nothing to attach")
         if hasattr(model, cfg.attribute):
             raise MTAConfigError(
                 f"Expected `{type(model).__name__}` to have no attribute `{cfg.attribute}` (MTA stores its heads "
                 "there); set `mta.attribute` to another name"
             )
         self = cls()
-        self.model, self.config, self._text_arg = model, cfg, text_encoder
+        self.model, self.config, self._arguments = model, cfg, dict(arguments)
         self.objectives = enabled_objectives(cfg, self)
-        specs: dict[str, TapSpec] = {}
-        for objective in self.objectives:
-            own = objective.tap_specs()
-            clash = sorted(set(own) & set(specs))
-            if clash:
-                raise MTAConfigError(
-                    f"Expected tap names unique across objectives, but `{objective.name}` reuses {clash}"
-                )
-            specs.update(own)
+        self.stats = MTACounters(objectives={o.name: o.counters for o in self.objectives})
+        specs = _tap_specs(self.objectives)
         compiled = _compiled_on_tap_paths(model, [s.module for s in specs.values()])
         if compiled is not None:
             raise MTAError(
@@ -215,11 +227,12 @@ class MTA:
             )
         self.taps = TapSet(model, specs)  # resolves every path; raises before any hook exists
         for objective in self.objectives:
-            objective.setup(text_encoder)
-        dims = self._dimensions(probe)
+            objective.setup(**{k: v for k, v in arguments.items() if k in objective.attach_arguments})
+        dims = _head_dimensions(self, probe)
         # the heads' own stream (mta.seed), on the CPU: the user's data order and initialisation stay theirs
         with seeded_cpu_rng(cfg.seed), torch.device("cpu"):
             self.heads = self._build_heads(dims)
+        self._watch = OptimizerWatch(model, list(self.heads.parameters()))
         try:
             self._place_heads()
             self.taps.attach()
@@ -231,14 +244,14 @@ class MTA:
 
     @property
     def text(self) -> TextTargets | None:
-        """The text targets an objective encodes captions with (BLA's), or None."""
+        """The text targets of the first objective that has some (BLA's), or None."""
         return next((o.text for o in self.objectives if getattr(o, "text", None) is not None), None)
 
-    def _refuse_other_config(self, cfg: MTAConfig, text_encoder: Any) -> None:
-        """Raise unless ``cfg`` (and ``text_encoder``, when given) equal what this controller was built with."""
+    def _refuse_other_config(self, cfg: MTAConfig, arguments: Mapping[str, Any]) -> None:
+        """Raise unless ``cfg`` (and the objective arguments given) equal what this controller was built with."""
         differ = self.config.differences(cfg)
-        if text_encoder is not None and not _same_encoder(text_encoder, self._text_arg):
-            differ.append("text_encoder (argument)")
+        for objective in self.objectives:
+            differ += [f"{k} (argument)" for k in objective.differing_arguments(self._arguments, arguments)]
         if differ:
             raise MTAConfigError(
                 f"Expected the config of a second `MTA.attach` on `{type(self.model).__name__}` to equal the attached "
@@ -247,40 +260,9 @@ class MTA:
                 "afterwards), then attach with the new config."
             )
 
-    def _dimensions(self, probe: Callable[[], Any] | None) -> dict[str, int]:
-        dims: dict[str, int | None] = {}
-        for objective in self.objectives:
-            dims.update(objective.configured_dimensions())
-        needed = {k for k, v in dims.items() if v is None}
-        if needed:
-            if probe is None:
-                keys = ", ".join(f"`{key}`" for key in dimension_keys(self.config))
-                raise MTAConfigError(
-                    f"Cannot infer head dimensions {sorted(needed)}: set them in the config ({keys}) "
-                    "or give a probe (a LightningModule method `mta_probe_forward` or `example_input_array`)"
-                )
-            dims.update({k: v for k, v in self._probe(probe).items() if k in needed})
-            missing = sorted(k for k in needed if dims[k] is None)
-            if missing:
-                raise MTAConfigError(f"Cannot infer head dimensions {missing}: the probe forward gave none of them")
-        return {k: int(v) for k, v in dims.items() if v is not None}
-
-    def _probe(self, probe: Callable[[], Any]) -> dict[str, int]:
-        """Run ``probe`` once with the hooks on and read the widths; RNG streams and buffers are restored after."""
-        self.taps.attach()
-        try:
-            with preserved_rng(), preserved_buffers(self.model), self.taps.step(), torch.enable_grad():
-                probe()
-                got: dict[str, int] = {}
-                for objective in self.objectives:
-                    got.update(objective.probe_dimensions())
-        finally:
-            self.taps.detach()
-        return got
-
     def _build_heads(self, dims: dict[str, int]) -> MTAHeads:
         built = {}
-        for objective in self.objectives:
+        for objective in self.objectives:  # a loop, not a comprehension: warnings keep their stacklevel
             built[objective.name] = objective.build_head({k: dims[k] for k in objective.dimensions})
         heads = MTAHeads(built)  # built on the CPU (see seeded_cpu_rng), then moved
         param = next((p for p in self.model.parameters()), None)
@@ -298,7 +280,7 @@ class MTA:
 
     def detach(self) -> None:
         """Remove every hook and the heads: the model is exactly the bare model again."""
-        self._close_watch()
+        self._watch.close()
         self.taps.detach()
         attr = self.config.attribute
         if getattr(self.model, attr, None) is self.heads:
@@ -360,14 +342,13 @@ class MTA:
         """Keep ``last_output``'s values after the step, without its graph (nothing of a step's graph outlives it;
         a ``copy.deepcopy`` of the model then still works)."""
         out = self.last_output
-        if out is None:
-            return
-        detach = lambda t: t.detach() if isinstance(t, torch.Tensor) else t  # noqa: E731
-        self.last_output = dataclasses.replace(
-            out, loss=detach(out.loss), bla=detach(out.bla), dca=detach(out.dca),
-            metrics={k: detach(v) for k, v in out.metrics.items()}, terms={k: detach(v) for k, v in out.terms.items()},
-        )
+        if out is not None:
+            self.last_output = dataclasses.replace(
+                out, loss=_detached(out.loss), terms=_detached(out.terms), metrics=_detached(out.metrics),
+                outputs={name: _detached(fields) for name, fields in out.outputs.items()},
+            )
 
+    # ------------------------------------------------------------ optimizer
     def parameters(self) -> Iterator[nn.Parameter]:
         """The heads' parameters: give them to the optimizer (``model.parameters()`` after attach includes them)."""
         return self.heads.parameters()
@@ -375,44 +356,17 @@ class MTA:
     def clip_grad_norm_(
         self, max_norm: float, parameters: Iterable[nn.Parameter] | None = None, norm_type: float = 2.0
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Clip the model's gradients and the heads' gradients by norm, each on its own.
+        """Clip the model's gradients (``parameters``, default the model's, heads left out) exactly as the bare
+        model's would be, then the heads' alone, each by its own norm (:func:`mta_plugin.optim.clip_apart`).
 
-        ``torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)`` after attach would take one
-        norm over the stack *and* the heads: the heads' gradient then changes how hard the stack is
-        clipped, and even with ``λ1 = λ2 = 0`` the stack would not train as it does without MTA
-        (the norm is summed over a longer list). Here the stack's parameters (``parameters``, default
-        every parameter of the model, heads left out) are clipped exactly as the bare model's
-        would be, then the heads alone, with the same ``max_norm``.
+        ``torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)`` after attach would take one norm over
+        the stack *and* the heads: even with ``λ1 = λ2 = 0`` the stack would not train as without MTA.
 
         Returns:
             The total norms before clipping: (stack, heads).
         """
-        head_ids = {id(p) for p in self.heads.parameters()}
         source = self.model.parameters() if parameters is None else parameters
-        stack = [p for p in source if id(p) not in head_ids]
-        heads = [p for p in self.heads.parameters()]
-        stack_norm = torch.nn.utils.clip_grad_norm_(stack, max_norm, norm_type=norm_type)
-        heads_norm = torch.nn.utils.clip_grad_norm_(heads, max_norm, norm_type=norm_type)
-        return stack_norm, heads_norm
-
-    # ------------------------------------------------------ optimizer watch
-    def _watch_optimizer(self) -> None:
-        """Warn once if an optimizer step updates the model but none of the heads (called from :meth:`compute`)."""
-        if self._watch_finished:
-            return
-        if self._watch is None:
-            self._watch = _OptimizerWatch(self.model, list(self.heads.parameters()))
-        message = self._watch.check()
-        if self._watch.done:
-            self._close_watch()
-            self._watch_finished = True
-        if message is not None:
-            warnings.warn(message, MTAWarning, stacklevel=3)
-
-    def _close_watch(self) -> None:
-        if self._watch is not None:
-            self._watch.close()
-            self._watch = None
+        return clip_apart(source, self.heads.parameters(), max_norm, norm_type)
 
     # --------------------------------------------------------------- compute
     def compute(
@@ -422,6 +376,7 @@ class MTA:
         query_index: torch.Tensor | None = None,
         caption_mask: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
+        **inputs: Any,
     ) -> AlignmentOutput:
         """Build ``λ1·L_BLA + λ2·L_DCA`` (``Σ λ·L`` over the enabled objectives) from this step's captures and targets.
 
@@ -433,95 +388,49 @@ class MTA:
                 (batch, query) for ``[B, Q, C]`` outputs, or ``[M]`` for ``[N, C]``.
             caption_mask: ``[M, T]`` True at the logits positions of each caption's tokens.
             valid: optional ``[M]`` bool, False for padded/repeated rows to leave out.
+            **inputs: the step inputs an enabled objective declares (its ``step_inputs``).
         """
         self.stats.steps += 1
-        self._watch_optimizer()
-        rows = self._rows(captions, text_embeddings, query_index, caption_mask)
-        keep = self._keep_mask(valid, rows)
-        keep, excluded = self._exclude_captions(keep, captions)
-        batch = StepBatch(captions, text_embeddings, query_index, caption_mask, rows, keep)
-        terms: dict[str, torch.Tensor] = {}
-        metrics: dict[str, torch.Tensor] = {}
-        fields: dict[str, Any] = {}
-        for objective in self.objectives:
-            term = objective.compute(batch)
-            terms[objective.name] = term.loss
-            metrics.update(term.metrics)
-            fields.update(term.fields)
-        num = int(keep.sum()) if keep.dtype == torch.bool else rows
-        if num == 0:
-            self.stats.empty_steps += 1
+        self._watch.check_and_warn(stacklevel=3)
+        device = next(self.heads.parameters()).device
+        batch = StepBatch.gather(self.objectives, self.config.exclude_captions, device, captions, text_embeddings,
+                                 query_index, caption_mask, valid, inputs)
+        parts = {o.name: o.compute(batch) for o in self.objectives}
+        num = int(batch.keep.sum())
+        self.stats.empty_steps += int(num == 0)
+        self.stats.excluded_captions += batch.excluded
         weights = {o.name: o.weight for o in self.objectives}
-        total = sum(weights[k] * v for k, v in terms.items())
-        result = AlignmentOutput(total, num_objects=num, metrics=metrics, excluded_captions=excluded,
-                                 weights=weights, terms=terms, **fields)
+        result = AlignmentOutput(
+            sum(weights[k] * part.loss for k, part in parts.items()), {k: part.loss for k, part in parts.items()},
+            weights, {k: v for part in parts.values() for k, v in part.metrics.items()},
+            {k: part.outputs for k, part in parts.items()}, num, batch.excluded,
+        )
         self.last_output = self._check_finite(result)
         return self.last_output
-
-    def _exclude_captions(self, keep: torch.Tensor, captions: Sequence[str] | None) -> tuple[torch.Tensor, int]:
-        """Leave out the rows whose caption is one of ``mta.exclude_captions`` (not a description); count them."""
-        if not self.config.exclude_captions or captions is None:
-            return keep, 0
-        excluded = {_caption_key(c) for c in self.config.exclude_captions}
-        flags = torch.tensor([_caption_key(c) in excluded for c in captions], dtype=torch.bool, device=keep.device)
-        count = int((keep & flags).sum())
-        self.stats.excluded_captions += count
-        return keep & ~flags, count
-
-    def _rows(self, captions, text_embeddings, query_index, caption_mask) -> int:
-        counts = {}
-        if captions is not None:
-            counts["captions"] = len(captions)
-        if text_embeddings is not None:
-            counts["text_embeddings"] = int(text_embeddings.shape[0])
-        if query_index is not None:
-            counts["query_index"] = int(query_index.shape[0])
-        if caption_mask is not None:
-            counts["caption_mask"] = int(caption_mask.shape[0])
-        for objective in self.objectives:
-            counts.update(objective.rows())
-        if len(set(counts.values())) > 1:
-            raise ShapeError(
-                "Expected one row per captioned object everywhere, got "
-                + ", ".join(f"{k}={v}" for k, v in counts.items())
-            )
-        if not counts:
-            raise MTAError("Expected at least one target (captions, query_index, caption_mask), got none")
-        return next(iter(counts.values()))
-
-    def _keep_mask(self, valid: torch.Tensor | None, rows: int) -> torch.Tensor:
-        device = next(self.heads.parameters()).device
-        if valid is None:
-            return torch.ones(rows, dtype=torch.bool, device=device)
-        if valid.shape != (rows,) or valid.dtype != torch.bool:
-            raise ShapeError(
-                f"Expected `valid` to be a bool tensor of shape [{rows}], got {valid.dtype} {tuple(valid.shape)}"
-            )
-        return valid.to(device)
 
     def _check_finite(self, result: AlignmentOutput) -> AlignmentOutput:
         if bool(torch.isfinite(result.loss.detach())):
             return result
         if self.config.on_nonfinite == "raise":
-            parts = ", ".join(f"{name}={_item(result.terms.get(name))}" for name in self.config.sections())
+            parts = ", ".join(f"{name}={_item(result.terms.get(name))}" for name in self.config.sections)
             raise NonFiniteLossError(
                 f"Non-finite alignment loss ({parts}). "
                 "HINT: set `mta.on_nonfinite: skip` to skip such steps (they are counted and logged)."
             )
         self.stats.skipped_nonfinite += 1
         zero = sum(p.sum() for p in self.heads.parameters()) * 0.0
-        excluded = result.excluded_captions
-        return AlignmentOutput(zero, None, None, result.num_objects, True, {}, excluded_captions=excluded)
+        return AlignmentOutput(zero, num_objects=result.num_objects, excluded_captions=result.excluded_captions,
+                               skipped=True)
 
     def diagnostics(self, out: AlignmentOutput) -> dict[str, torch.Tensor | float]:
         """What to log beside the loss for one :meth:`compute` result: detached, no name contains ``loss``.
 
         The unweighted parts (``bla``, ``dca``: one per objective), the heads' metrics (``bla_cosine``,
-        ``dca_top1``), ``num_objects`` and the running counters (``skipped_nonfinite``;
-        ``excluded_captions`` when ``mta.exclude_captions`` is set; ``dca_empty_rows`` and
-        ``dca_skipped_steps`` with DCA on). Counts are floats. Every framework logs this
-        same dict: the Lightning mixin under ``mta.log_prefix``, the mmengine wrapper as
-        ``mta_<name>`` (names without ``loss``, so ``parse_losses`` logs them without summing).
+        ``dca_top1``), ``num_objects``, ``skipped_nonfinite``, ``excluded_captions`` when
+        ``mta.exclude_captions`` is set, then each objective's own (DCA: ``dca_empty_rows``,
+        ``dca_skipped_steps``). Counts are floats. Every framework logs this same dict: the Lightning mixin under
+        ``mta.log_prefix``, the mmengine wrapper as ``mta_<name>`` (names without ``loss``, so ``parse_losses``
+        logs them without summing).
         """
         values: dict[str, torch.Tensor | float] = {name: term.detach() for name, term in out.terms.items()}
         values.update({key: value.detach() for key, value in out.metrics.items()})
@@ -534,7 +443,8 @@ class MTA:
         return values
 
     def state_dict(self) -> dict[str, int]:
-        """The controller's counters (:class:`~mta_plugin.counters.MTACounters`) as one dict."""
+        """The controller's own state: its counters and its objectives' (:class:`~mta_plugin.counters.MTACounters`),
+        one flat dict. The heads' weights are the model's (``model.state_dict()``, keys ``mta.*``)."""
         return self.stats.state_dict()
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
@@ -571,69 +481,10 @@ def optimizer_param_groups(
     """
     given = {k: v for k, v in (("lr", lr), ("weight_decay", weight_decay)) if v is not None}
     mta = get_mta(model)
-    heads = [] if mta is None else [p for p in mta.parameters() if p.requires_grad]
-    head_ids = {id(p) for p in heads}
-    base = [p for p in (params if params is not None else model.parameters()) if p.requires_grad]
-    groups: list[dict[str, Any]] = [{"params": [p for p in base if id(p) not in head_ids], **given}]
-    if heads:
-        assert mta is not None
-        own = {k: v for k, v in (("lr", mta.config.lr), ("weight_decay", mta.config.weight_decay)) if v is not None}
-        groups.append({"params": heads, **given, **own, "name": "mta"})
-    return groups
-
-
-class _OptimizerWatch:
-    """Notices, by the second step, an optimizer that updates the model but none of the MTA heads.
-
-    "Updated" means: held by a ``torch.optim.Optimizer`` that stepped (seen through the
-    global step post-hook, which also covers fused optimizers that leave the version
-    counters alone), or changed in place (the tensor's version counter moved: manual
-    SGD and optimizers outside ``torch.optim``). Checked from one ``compute`` to the next.
-    """
-
-    def __init__(self, model: nn.Module, heads: list[nn.Parameter]) -> None:
-        self.heads = [p for p in heads if p.requires_grad]
-        head_ids = {id(p) for p in heads}
-        self.others = [p for p in model.parameters() if p.requires_grad and id(p) not in head_ids]
-        self.stepped: set[int] = set()
-        self.versions: tuple[list[int], list[int]] | None = None
-        self.done = not self.heads or not self.others
-        ref = weakref.ref(self)
-
-        def on_step(optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
-            watch = ref()
-            if watch is not None:
-                watch.stepped.update(id(p) for g in optimizer.param_groups for p in g["params"])
-
-        self._handle = register_optimizer_step_post_hook(on_step)
-
-    def check(self) -> str | None:
-        """The warning to give now, or None (no decision yet, or the heads are being optimized)."""
-        if self.done:
-            return None
-        now = ([p._version for p in self.heads], [p._version for p in self.others])
-        before, self.versions = self.versions, now
-        stepped, self.stepped = self.stepped, set()
-        if before is None:
-            return None
-        heads_moved = now[0] != before[0] or any(id(p) in stepped for p in self.heads)
-        model_moved = now[1] != before[1] or any(id(p) in stepped for p in self.others)
-        if heads_moved:
-            self.done = True
-            return None
-        if not model_moved:
-            return None  # no optimizer step since the last compute (gradient accumulation): decide later
-        self.done = True
-        return (
-            f"The last optimizer step updated the model but none of the {len(self.heads)} MTA head parameters: "
-            "the heads do not train. The optimizer was likely built before `MTA.attach` (the heads did not exist "
-            "yet) or from a parameter list taken before it. HINT: build the optimizer after attach "
-            "(`model.parameters()` then includes the heads, or use `mta_plugin.core.optimizer_param_groups(model, "
-            "lr=...)`), or add them: `optimizer.add_param_group({'params': list(mta.parameters())})`."
-        )
-
-    def close(self) -> None:
-        self._handle.remove()
+    heads = [] if mta is None else list(mta.parameters())
+    own = {} if mta is None else {k: v for k, v in (("lr", mta.config.lr), ("weight_decay", mta.config.weight_decay))
+                                  if v is not None}
+    return param_groups(params if params is not None else model.parameters(), heads, given, own)
 
 
 def get_mta(model: nn.Module) -> MTA | None:
@@ -642,17 +493,67 @@ def get_mta(model: nn.Module) -> MTA | None:
     return found if isinstance(found, MTA) else None
 
 
-def _same_encoder(a: Any, b: Any) -> bool:
-    """Two text-encoder arguments that give the same targets: the same object, equal specs, or equal identities."""
-    if a is b or (isinstance(a, Mapping) and a == b):
-        return True
-    ident_a, ident_b = getattr(a, "identity", None), getattr(b, "identity", None)
-    return ident_a is not None and ident_a == ident_b and getattr(a, "dim", None) == getattr(b, "dim", None)
+def _tap_specs(objectives: Sequence[Objective]) -> dict[str, TapSpec]:
+    """Every objective's taps by tap name, refusing a name used twice."""
+    specs: dict[str, TapSpec] = {}
+    for objective in objectives:
+        own = objective.tap_specs()
+        clash = sorted(set(own) & set(specs))
+        if clash:
+            raise MTAConfigError(f"Expected tap names unique across objectives, but `{objective.name}` reuses {clash}")
+        specs.update(own)
+    return specs
 
 
-def _caption_key(caption: str) -> str:
-    """How ``mta.exclude_captions`` compares captions: stripped, casefolded, without a final period."""
-    return caption.strip().casefold().removesuffix(".").rstrip()
+def _head_dimensions(mta: MTA, probe: Callable[[], Any] | None) -> dict[str, int]:
+    """The head widths: as configured, the missing ones read from one ``probe`` forward."""
+    dims: dict[str, int | None] = {}
+    for objective in mta.objectives:
+        dims.update(objective.configured_dimensions())
+    needed = {k for k, v in dims.items() if v is None}
+    if needed:
+        if probe is None:
+            keys = ", ".join(f"`{key}`" for key in dimension_keys(mta.config))
+            raise MTAConfigError(
+                f"Cannot infer head dimensions {sorted(needed)}: set them in the config ({keys}) "
+                "or give a probe (a LightningModule method `mta_probe_forward` or `example_input_array`)"
+            )
+        dims.update({k: v for k, v in _probe(mta, probe).items() if k in needed})
+        missing = sorted(k for k in needed if dims[k] is None)
+        if missing:
+            raise MTAConfigError(f"Cannot infer head dimensions {missing}: the probe forward gave none of them")
+    return {k: int(v) for k, v in dims.items() if v is not None}
+
+
+def _probe(mta: MTA, probe: Callable[[], Any]) -> dict[str, int]:
+    """Run ``probe`` once with the hooks on and read the widths; RNG streams and buffers are restored after."""
+    mta.taps.attach()
+    try:
+        with preserved_rng(), preserved_buffers(mta.model), mta.taps.step(), torch.enable_grad():
+            probe()
+            got: dict[str, int] = {}
+            for objective in mta.objectives:
+                got.update(objective.probe_dimensions())
+    finally:
+        mta.taps.detach()
+    return got
+
+
+def _check_arguments(arguments: Mapping[str, Any]) -> None:
+    """Refuse an attach argument that no registered objective takes (a typo would vanish silently)."""
+    known = {k for kind in registered_objectives().values() for k in kind.attach_arguments}
+    unknown = sorted(set(arguments) - known)
+    if unknown:
+        raise MTAConfigError(
+            f"Expected `MTA.attach` arguments that an objective takes ({sorted(known)}), got unknown {unknown}"
+        )
+
+
+def _detached(value: Any) -> Any:
+    """Tensors detached: one tensor, or the values of a dict (others left as they are)."""
+    if isinstance(value, dict):
+        return {k: _detached(v) for k, v in value.items()}
+    return value.detach() if isinstance(value, torch.Tensor) else value
 
 
 def _item(x: torch.Tensor | None) -> str:

@@ -58,6 +58,7 @@ from mta_plugin.core import MTA, AlignmentOutput
 from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.export import inference_state_dict
 from mta_plugin.objectives import dimension_keys
+from mta_plugin.optim import split_parameters
 
 LOSS_PREFIX = "loss_mta"
 """Prefix of the alignment terms in the loss dict (``loss_mta_bla``, ``loss_mta_dca``): summed by ``parse_losses``."""
@@ -286,7 +287,7 @@ class MTAOptimWrapperConstructor(DefaultOptimWrapperConstructor):
 
     ``optim_wrapper=dict(clip_grad=dict(max_norm=35))`` takes one norm over every parameter of
     the optimizer, the heads' included: their gradient would change how hard the user's model
-    is clipped (the heads' gradients can be large, see DESIGN §7). Built by this constructor
+    is clipped (the heads' gradients can be large). Built by this constructor
     (``optim_wrapper=dict(constructor="MTAOptimWrapperConstructor", clip_grad=..., ...)``), the
     wrapper clips the user's parameters first, the very list in the very order that the run
     without MTA clips (logged as ``train/grad_norm``), then the heads alone with the same
@@ -298,20 +299,17 @@ class MTAOptimWrapperConstructor(DefaultOptimWrapperConstructor):
         wrapper = super().__call__(model)
         inner = model.module if is_model_wrapper(model) else model
         if isinstance(inner, MTAModel) and inner.mta is not None and wrapper.clip_grad_kwargs:
-            head_ids = frozenset(id(p) for p in inner.mta.parameters())
+            heads = list(inner.mta.parameters())
             # an instance attribute shadowing OptimWrapper._clip_grad, so AmpOptimWrapper & co. keep the rest
-            wrapper._clip_grad = lambda: _clip_grad_apart(wrapper, head_ids)  # type: ignore[method-assign]
+            wrapper._clip_grad = lambda: _clip_grad_apart(wrapper, heads)  # type: ignore[method-assign]
         return wrapper
 
 
-def _clip_grad_apart(wrapper: OptimWrapper, head_ids: frozenset[int]) -> None:
-    """``OptimWrapper._clip_grad`` run on the model's parameters, then on the heads' (``head_ids``) alone."""
-    stack: list[torch.Tensor] = []
-    heads: list[torch.Tensor] = []
-    for group in wrapper.optimizer.param_groups:
-        for param in group["params"]:
-            if param.requires_grad and param.grad is not None:
-                (heads if id(param) in head_ids else stack).append(param)
+def _clip_grad_apart(wrapper: OptimWrapper, head_params: list[nn.Parameter]) -> None:
+    """``OptimWrapper._clip_grad`` run on the model's parameters, then on the heads' (``head_params``) alone."""
+    groups = wrapper.optimizer.param_groups
+    with_grad = (p for g in groups for p in g["params"] if p.requires_grad and p.grad is not None)
+    stack, heads = split_parameters(with_grad, head_params)
     for params, name in ((stack, wrapper.grad_name), (heads, f"{LOG_PREFIX}{wrapper.grad_name}")):
         if params:
             norm = wrapper.clip_func(params, **wrapper.clip_grad_kwargs)

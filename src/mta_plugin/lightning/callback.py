@@ -14,7 +14,6 @@ from typing_extensions import override
 
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, get_mta
-from mta_plugin.counters import MTACounters
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 from mta_plugin.monitor import GradientMonitor
@@ -71,7 +70,7 @@ class MTACallback(pl.Callback):
         self.warm_captions = warm_captions
         self.warm_captions_from_datamodule = bool(warm_captions_from_datamodule)
         self.inference_checkpoint = inference_checkpoint
-        self._pending_state = MTACounters()  # the checkpoint's counters until the controller exists
+        self._pending_state: dict[str, int] = {}  # the checkpoint's counters until the controller exists
         self._pending_text: dict[str, Any] | None = None
         self._mta: MTA | None = None
         self.monitor: GradientMonitor | None = None
@@ -85,14 +84,15 @@ class MTACallback(pl.Callback):
         if not self.config.active:
             rank_zero_info("MTA is disabled: no hooks, no heads (baseline run).")
             return
+        arguments = {} if self.text_encoder is None else {"text_encoder": self.text_encoder}  # BLA's
         existing = get_mta(pl_module)
         if existing is not None:  # a later stage, or attached by hand: the same config, or an error naming keys
-            self._mta = MTA.attach(pl_module, self.config, self.text_encoder)
+            self._mta = MTA.attach(pl_module, self.config, **arguments)
             self._setup_monitor(trainer)
             return
-        self._mta = MTA.attach(pl_module, self.config, self.text_encoder, probe=_probe_for(pl_module))
+        self._mta = MTA.attach(pl_module, self.config, probe=_probe_for(pl_module), **arguments)
         self._setup_monitor(trainer)
-        self._mta.stats.load_state_dict(self._pending_state.state_dict())
+        self._mta.stats.load_state_dict(self._pending_state)
         self._check_text_handle()
         self._warm_text_cache(trainer)
         heads = sum(p.numel() for p in self._mta.heads.parameters())
@@ -175,8 +175,8 @@ class MTACallback(pl.Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        counters = self._mta.stats if self._mta is not None else self._pending_state
-        state: dict[str, Any] = {"stats": counters.state_dict()}
+        counters = self._mta.stats.state_dict() if self._mta is not None else dict(self._pending_state)
+        state: dict[str, Any] = {"stats": counters}
         text = self._text_handle()
         if text is not None:
             state["text"] = text
@@ -186,11 +186,10 @@ class MTACallback(pl.Callback):
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._pending_state = MTACounters()
-        self._pending_state.load_state_dict(state_dict.get("stats", {}))
+        self._pending_state = {k: int(v) for k, v in state_dict.get("stats", {}).items()}
         self._pending_text = state_dict.get("text")
         if self._mta is not None:
-            self._mta.stats.load_state_dict(self._pending_state.state_dict())
+            self._mta.stats.load_state_dict(self._pending_state)
             self._check_text_handle()
 
     def _text_handle(self) -> dict[str, Any] | None:

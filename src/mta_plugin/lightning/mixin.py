@@ -24,6 +24,7 @@ import torch
 
 from mta_plugin.core import MTA, get_mta, optimizer_param_groups
 from mta_plugin.export import detached, export_program, inference_state_dict
+from mta_plugin.optim import split_parameters
 
 
 class MTAMixin:
@@ -42,18 +43,19 @@ class MTAMixin:
         caption_mask: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
         batch_size: int | None = None,
+        **inputs: Any,
     ) -> torch.Tensor:
         """``λ1·L_BLA + λ2·L_DCA`` for this training step, logged through the configured logger.
 
-        Args are those of :meth:`mta_plugin.core.MTA.compute`; ``batch_size`` is
-        passed to ``self.log`` (default: the number of captioned objects).
+        Args are those of :meth:`mta_plugin.core.MTA.compute` (``inputs``: the step inputs an objective
+        declares); ``batch_size`` is passed to ``self.log`` (default: the number of captioned objects).
         Returns an exact zero when MTA is not attached (baseline runs).
         """
         mta = self.mta_controller
         device = self.device  # type: ignore[attr-defined]
         if mta is None or not mta.attached:
             return torch.zeros((), device=device)
-        out = mta.compute(captions, text_embeddings, query_index, caption_mask, valid)
+        out = mta.compute(captions, text_embeddings, query_index, caption_mask, valid, **inputs)
         prefix = mta.config.log_prefix
         size = batch_size if batch_size is not None else max(out.num_objects, 1)
         values: dict[str, Any] = {"loss": out.loss.detach(), **mta.diagnostics(out)}
@@ -82,10 +84,10 @@ class MTAMixin:
         if mta is None or not mta.attached:
             super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
             return
-        head_ids = {id(p) for p in mta.parameters()}
-        with _param_groups_only(optimizer, lambda p: id(p) not in head_ids):
+        own, heads = split_parameters((p for g in optimizer.param_groups for p in g["params"]), mta.parameters())
+        with _param_groups_only(optimizer, own):
             super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
-        with _param_groups_only(optimizer, lambda p: id(p) in head_ids) as kept:
+        with _param_groups_only(optimizer, heads) as kept:
             if kept:
                 super().clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)  # type: ignore[misc]
 
@@ -118,17 +120,18 @@ class MTAMixin:
 
 
 @contextmanager
-def _param_groups_only(optimizer: Any, keep: Any) -> Iterator[int]:
-    """Show ``optimizer.param_groups`` with only the parameters ``keep(p)`` accepts, for the block's duration.
+def _param_groups_only(optimizer: Any, keep: Sequence[torch.nn.Parameter]) -> Iterator[int]:
+    """Show ``optimizer.param_groups`` with only the parameters in ``keep``, for the block's duration.
 
     The list is edited in place (a ``LightningOptimizer`` shares it with the optimizer it wraps) and put
     back whole afterwards, also on error. Yields how many parameters are shown.
     """
+    kept_ids = {id(p) for p in keep}
     groups = optimizer.param_groups
     saved = list(groups)
     shown = []
     for group in saved:
-        params = [p for p in group["params"] if keep(p)]
+        params = [p for p in group["params"] if id(p) in kept_ids]
         if params:
             shown.append({**group, "params": params})
     groups[:] = shown

@@ -38,6 +38,7 @@ class BLAObjective(Objective):
     name = "bla"
     config_class = BLAConfig
     dimensions = {"bla_in": "in_dim"}
+    attach_arguments = ("text_encoder",)
     config: BLAConfig
 
     def __init__(self, config: BLAConfig, mta: Any) -> None:
@@ -45,13 +46,19 @@ class BLAObjective(Objective):
         self.text: TextTargets | None = None
 
     def tap_specs(self) -> dict[str, TapSpec]:
-        return {"bla": self.config.tap_spec()}
+        return self.config.tap_specs()
 
     def setup(self, text_encoder: Any = None) -> None:
+        """Build the text targets: ``text_encoder`` (an encoder object or spec, ``MTA.attach(..., text_encoder=)``)
+        or ``mta.text_encoder``, cached in ``mta.text_cache_dir``."""
         cfg = self.mta.config
         with preserved_rng():  # a text encoder may initialise modules before loading weights
             encoder = build_text_encoder(text_encoder if text_encoder is not None else cfg.text_encoder)
         self.text = TextTargets(encoder, cfg.text_cache_dir)
+
+    def differing_arguments(self, first: Mapping[str, Any], again: Mapping[str, Any]) -> list[str]:
+        given = again.get("text_encoder")
+        return [] if given is None or same_encoder(given, first.get("text_encoder")) else ["text_encoder"]
 
     def probe_dimensions(self) -> dict[str, int]:
         return {"bla_in": last_dim(self.mta.taps["bla"].get(), "bla", 2)}
@@ -81,6 +88,14 @@ class BLAObjective(Objective):
             target = target[derangement(target.shape[0], self.mta.config.seed, self.mta.stats.steps).to(target.device)]
         out = self.head(tokens, target)
         return ObjectiveTerm(out.loss, {"bla_cosine": out.cosine})
+
+
+def same_encoder(a: Any, b: Any) -> bool:
+    """Two text-encoder arguments that give the same targets: the same object, equal specs, or equal identities."""
+    if a is b or (isinstance(a, Mapping) and a == b):
+        return True
+    ident_a, ident_b = getattr(a, "identity", None), getattr(b, "identity", None)
+    return ident_a is not None and ident_a == ident_b and getattr(a, "dim", None) == getattr(b, "dim", None)
 
 
 def derangement(rows: int, seed: int, step: int) -> torch.Tensor:

@@ -23,13 +23,15 @@ class DCAObjective(Objective):
     """DCA (``mta.dca``): taps ``dca_cls``, ``dca_box``, ``dca_caption`` and :class:`DCAHead`.
 
     Rows whose ``caption_mask`` is all False are left out of DCA (a masked mean over no token is a zero
-    vector) and counted (``dca_empty_rows``); a step where every kept row is empty skips DCA
-    (``dca_skipped_steps``; the loss is then a zero still connected to the head).
+    vector) and counted (the counter ``dca_empty_rows``, and this step's count in the output field of the same
+    name); a step where every kept row is empty skips DCA (the output field ``dca_skipped``, the counter
+    ``dca_skipped_steps``; the loss is then a zero still connected to the head).
     """
 
     name = "dca"
     config_class = DCAConfig
     dimensions = {"num_classes": "num_classes", "box_dim": "box_dim", "caption_dim": "caption_dim"}
+    counter_names = ("dca_empty_rows", "dca_skipped_steps")
     config: DCAConfig
 
     def __init__(self, config: DCAConfig, mta: Any) -> None:
@@ -72,14 +74,14 @@ class DCAObjective(Objective):
         with no_autocast(logits.device):  # the reduction keeps the logits' own dtype (no autocast downcast)
             features = masked_mean_over_tokens(logits, mask)
         out = self.head(cls_rows[keep], box_rows[keep], features[keep])
-        # caption side's attention entropy: 0 = collapsed (DESIGN §7)
+        # the caption side's prompt-attention entropy: ln N is uniform, 0 collapsed (every object on one prompt)
         metrics = {"dca_top1": out.top1, "dca_attention_entropy": out.attention_entropy}
         return ObjectiveTerm(out.loss, metrics, {"dca_empty_rows": empty_rows, "dca_skipped": skipped})
 
     def diagnostics(self, out: Any) -> dict[str, torch.Tensor | float]:
         return {
-            "dca_empty_rows": float(out.dca_empty_rows),
-            "dca_skipped_steps": float(self.mta.stats.dca_skipped_steps),
+            "dca_empty_rows": float(out.outputs.get(self.name, {}).get("dca_empty_rows", 0)),
+            "dca_skipped_steps": float(self.counters["dca_skipped_steps"]),
         }
 
     def _detection_rows(self, query_index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,9 +122,8 @@ class DCAObjective(Objective):
         empty = int((keep & ~nonempty).sum())
         dca_keep = keep & nonempty
         skipped = bool(keep.any()) and not bool(dca_keep.any())
-        stats = self.mta.stats
-        stats.dca_empty_rows += empty
-        stats.dca_skipped_steps += int(skipped)
+        self.counters["dca_empty_rows"] += empty
+        self.counters["dca_skipped_steps"] += int(skipped)
         if empty and not self._warned_empty_captions:
             self._warned_empty_captions = True
             warnings.warn(
@@ -233,8 +234,8 @@ def resolve_output_embedding(
         )
     warnings.warn(
         f"DCA found no LM output embedding near the caption tap `{tap or '<root>'}`{found}: Φ^cap falls back to "
-        f"`low_rank` (a V-wide trainable layer, which stays at chance at V >= 32,000 on "
-        f"benchmarks/bench_dca_caption_projection.py). HINT: set `{key}` to the LM's output embedding "
+        f"`low_rank` (a V-wide trainable layer, which stays at chance at V >= 32,000 in a synthetic retrieval "
+        f"test; see docs/design.md). HINT: set `{key}` to the LM's output embedding "
         "parameter path (e.g. `caption_head.llm.lm_head.weight`), or `mta.dca.caption_projection: low_rank` "
         "to silence this.",
         MTAWarning,

@@ -1,14 +1,15 @@
 """The registry of alignment objectives: name → :class:`~mta_plugin.objectives.base.Objective` subclass.
 
-BLA and DCA register when :mod:`mta_plugin.objectives` is imported; another objective registers with
-:func:`register_objective` and is configured by its own section ``mta.<name>``.
+BLA and DCA register when :mod:`mta_plugin.objectives` is imported (importing this module does it); another
+objective registers with :func:`register_objective` and is configured by its own section ``mta.<name>``,
+whose dataclass goes into the config's section registry (:func:`mta_plugin.config.register_section`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from mta_plugin.config import register_section, unregister_section
 from mta_plugin.errors import MTAConfigError
 
 if TYPE_CHECKING:
@@ -16,6 +17,7 @@ if TYPE_CHECKING:
     from mta_plugin.objectives.base import Objective
 
 _REGISTRY: dict[str, type[Objective]] = {}
+_BUILT_IN = ("bla", "dca")
 _Kind = TypeVar("_Kind", bound="type[Objective]")
 
 
@@ -23,55 +25,48 @@ def register_objective(kind: _Kind) -> _Kind:
     """Register an :class:`~mta_plugin.objectives.base.Objective` subclass under its ``name`` (a class decorator).
 
     Its section ``mta.<name>`` is then read with its ``config_class`` (a dataclass with ``enabled`` and
-    ``weight``); the objective is on where that section is given and enabled.
+    ``weight``); the objective is on where that section is given and enabled. Its counters must be named
+    ``<name>_<what>`` (they share one dict in checkpoints with every other objective's).
 
     Raises:
-        MTAConfigError: the name is taken (by another objective or a top-level ``mta`` key), or the config
-            class is no dataclass with ``enabled`` and ``weight``.
+        MTAConfigError: the name is taken (by another objective or a top-level ``mta`` key), the config
+            class is no dataclass with ``enabled`` and ``weight``, or a counter is not named after the objective.
     """
-    from mta_plugin.config import MTAConfig
-
     name = getattr(kind, "name", None)
     if not isinstance(name, str) or not name.isidentifier():
         raise MTAConfigError(f"Expected `{kind.__name__}.name` to be an identifier, got {name!r}")
-    taken = {f.name for f in dataclasses.fields(MTAConfig)} - {"bla", "dca"}
-    if name in taken or (name in _REGISTRY and _REGISTRY[name] is not kind):
+    if name in _REGISTRY and _REGISTRY[name] is not kind:
         raise MTAConfigError(f"Expected a new objective name, but `{name}` is taken (`mta.{name}` exists)")
-    config_class = getattr(kind, "config_class", None)
-    fields = {f.name for f in dataclasses.fields(config_class)} if dataclasses.is_dataclass(config_class) else set()
-    if not {"enabled", "weight"} <= fields:
-        raise MTAConfigError(
-            f"Expected `{kind.__name__}.config_class` to be a dataclass with `enabled` and `weight` fields, "
-            f"got {config_class!r}"
-        )
+    foreign = [c for c in kind.counter_names if not c.startswith(f"{name}_")]
+    if foreign:
+        raise MTAConfigError(f"Expected the counters of `{kind.__name__}` to be named `{name}_<what>`, got {foreign}")
+    register_section(name, getattr(kind, "config_class", None), on_by_default=name in _BUILT_IN)  # type: ignore[arg-type]
     _REGISTRY[name] = kind
     return kind
 
 
 def unregister_objective(name: str) -> None:
-    """Forget a registered objective (BLA and DCA stay)."""
-    if name in ("bla", "dca"):
+    """Forget a registered objective and its section (BLA and DCA stay)."""
+    if name in _BUILT_IN:
         raise MTAConfigError(f"Expected an added objective, got the built-in `{name}`")
     _REGISTRY.pop(name, None)
+    unregister_section(name)
 
 
 def registered_objectives() -> dict[str, type[Objective]]:
     """Every registered objective by name, BLA and DCA first, then in registration order."""
-    import mta_plugin.objectives  # noqa: F401  (registers BLA and DCA)
-
     return dict(_REGISTRY)
 
 
 def _classes(config: MTAConfig) -> dict[str, tuple[type[Objective], Any]]:
     """Every section of ``config`` with its objective class, in section order."""
-    known = registered_objectives()
     found = {}
-    for name, section in config.sections().items():
-        if name not in known:
+    for name, section in config.sections.items():
+        if name not in _REGISTRY:
             raise MTAConfigError(
                 f"Expected `mta.{name}` to configure a registered objective, but none is named `{name}`"
             )
-        found[name] = (known[name], section)
+        found[name] = (_REGISTRY[name], section)
     return found
 
 
