@@ -13,10 +13,12 @@ This module imports no torch: ``mta-* --help`` composes the configs without it.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from mta_plugin._typecheck import check_value
 from mta_plugin.errors import MTAConfigError, MTAError
 
 if TYPE_CHECKING:
@@ -196,13 +198,12 @@ class MonitorConfig:
     max_history: int = 10_000
 
     def validate(self) -> None:
+        """Bounds and list items (the types are checked from the annotations when the config is read)."""
         for name, value, low in (("every_n_steps", self.every_n_steps, 0), ("depth", self.depth, 1),
                                  ("max_history", self.max_history, 1)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            if value < low:
                 raise MTAConfigError(f"Expected `mta.monitor.{name}` to be an int >= {low}, got {value!r}")
-        if self.groups is not None and (
-            not isinstance(self.groups, list | tuple) or not all(isinstance(g, str) for g in self.groups)
-        ):
+        if self.groups is not None and not all(isinstance(g, str) for g in self.groups):
             raise MTAConfigError(
                 f"Expected `mta.monitor.groups` to be null or a list of module paths, got {self.groups!r}"
             )
@@ -326,15 +327,14 @@ class MTAConfig:
         return cfg
 
     def validate(self) -> None:
-        """Check the shared settings, then each section: its weight, its own ``validate()``, its taps while on."""
-        if not isinstance(self.exclude_captions, list | tuple) or not all(
-            isinstance(c, str) for c in self.exclude_captions
-        ):
+        """Check the shared settings, then each section: its weight, its own ``validate()``, its taps while on.
+
+        (Each key's type was checked against its annotation when the config was read, :meth:`from_dict`.)
+        """
+        if not all(isinstance(c, str) for c in self.exclude_captions):
             raise MTAConfigError(
                 f"Expected `mta.exclude_captions` to be a list of strings, got {self.exclude_captions!r}"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise MTAConfigError(f"Expected `mta.seed` to be an int, got {self.seed!r}")
         if self.on_nonfinite not in ("raise", "skip"):
             raise MTAConfigError(f"Expected `mta.on_nonfinite` to be 'raise' or 'skip', got {self.on_nonfinite!r}")
         self.monitor.validate()
@@ -383,13 +383,12 @@ def default_mta_node() -> dict[str, Any]:
 
 
 def _plain(data: Mapping[str, Any]) -> dict[str, Any]:
-    """``data`` as a plain dict (an OmegaConf node resolved)."""
-    try:
+    """``data`` as a plain dict (an OmegaConf node resolved; omegaconf is imported only for one)."""
+    if type(data).__module__.startswith("omegaconf"):
         from omegaconf import DictConfig, OmegaConf
-    except ImportError:  # pragma: no cover - omegaconf is a core dependency
-        return dict(data)
-    if isinstance(data, DictConfig):
-        return dict(OmegaConf.to_container(data, resolve=True))  # type: ignore[arg-type]
+
+        if isinstance(data, DictConfig):
+            return dict(OmegaConf.to_container(data, resolve=True))  # type: ignore[arg-type]
     return dict(data)
 
 
@@ -423,8 +422,13 @@ def _coerced(value: Any) -> Any:
 
 
 def _build(kind: type, data: Mapping[str, Any], where: str, **fixed: Any) -> Any:
+    """``kind(**data, **fixed)`` after checking that every key of ``data`` is a field, of its annotated type."""
     names = {f.name for f in dataclasses.fields(kind) if not f.metadata.get("section")}
     unknown = sorted(set(data) - names)
     if unknown:
         raise MTAConfigError(f"Unknown key(s) {unknown} in `{where}`; expected some of {sorted(names)}")
+    hints = typing.get_type_hints(kind)
+    for key, value in data.items():
+        if key not in fixed:
+            check_value(f"{where}.{key}", value, hints[key])
     return kind(**{**data, **fixed})

@@ -12,6 +12,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from mta_plugin.cli._load import RUN_CONFIG_KEY, run_dir_of
+from mta_plugin.cli._validate import dotted_get
 from mta_plugin.errors import MTAWarning
 
 
@@ -57,8 +58,8 @@ def data_config(cfg: DictConfig, checkpoint: str | os.PathLike, payload: Mapping
                 _warn_differs("data", data, command_data)
             data = copy.deepcopy(command_data)
             continue
-        found, new = _select(command_data, key)
-        old_found, old = _select(data, key)
+        found, new = dotted_get(command_data, key)
+        old_found, old = dotted_get(data, key)
         if found and (not old_found or old != new):
             _warn_differs(f"data.{key}", old if old_found else "<absent>", new)
             _assign(data, key, new)
@@ -89,14 +90,6 @@ def _task_overrides() -> list[str]:
     from hydra.core.hydra_config import HydraConfig
 
     return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
-
-
-def _select(node: Any, key: str) -> tuple[bool, Any]:
-    for part in key.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            return False, None
-        node = node[part]
-    return True, node
 
 
 def _assign(node: dict[str, Any], key: str, value: Any) -> None:

@@ -8,59 +8,58 @@ stop the command in its first second instead of being ignored or failing after t
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
 import inspect
-import types
 import typing
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from mta_plugin._typecheck import check_value as _check_value
+from mta_plugin.conf.schema import COMMANDS
 from mta_plugin.errors import MTAConfigError
 
-# The top-level keys of each command's config (what its yaml and its defaults list compose to).
-KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {
-    "train": frozenset({"task_name", "seed", "torch_threads", "ckpt_path", "loss_weights", "optimizer",
-                        "warm_text_cache", "evaluate", "export", "mta", "model", "data", "trainer", "logger",
-                        "callbacks", "paths", "stages", "skip_completed"}),
-    "eval": frozenset({"task_name", "checkpoint", "split", "meteor", "mode", "bev_samples", "gt_box_captions",
-                       "gt_box_max_objects", "coherence", "allow_pickle", "data", "paths"}),
-    "export": frozenset({"task_name", "checkpoint", "onnx", "torch_export", "allow_pickle", "data", "paths"}),
-    "inspect": frozenset({"task_name", "depth", "filter", "loss_weights", "optimizer", "model", "data", "paths"}),
-    "cache_text": frozenset({"task_name", "splits", "batch_size", "chunk_size", "exact", "progress", "mta", "data",
-                             "paths"}),
-}
 
-# Values the commands themselves read: dotted key -> accepted type (a type hint).
-SCALARS: dict[str, dict[str, Any]] = {
-    "train": {"seed": int, "torch_threads": int | None, "ckpt_path": str | None, "warm_text_cache": bool,
-              "skip_completed": bool,
-              "evaluate.after_fit": bool,
-              "evaluate.split": typing.Literal["val", "test"], "evaluate.bev_samples": int,
-              "evaluate.gt_box_captions": bool, "evaluate.gt_box_max_objects": int | None,
-              "export.enabled": bool, "export.onnx": bool, "export.torch_export": bool},
-    "eval": {"checkpoint": str, "split": typing.Literal["val", "test"], "meteor": bool,
-             "mode": typing.Literal["paper", "tod3cap_compat"] | None, "bev_samples": int, "gt_box_captions": bool,
-             "gt_box_max_objects": int | None, "coherence": bool, "allow_pickle": bool},
-    "export": {"checkpoint": str, "onnx": bool, "torch_export": bool, "allow_pickle": bool},
-    "inspect": {"depth": int | None, "filter": str | None},
-    "cache_text": {"splits": list[str], "batch_size": int, "chunk_size": int, "exact": bool, "progress": bool},
-}
+def _fields(schema: type, prefix: str = "") -> dict[str, tuple[dataclasses.Field, Any]]:
+    """Every value field of ``schema`` with its type hint by dotted key, nested dataclasses flattened
+    (``evaluate.split``); the group fields (composed by a config group) left out."""
+    hints = typing.get_type_hints(schema)
+    found: dict[str, tuple[dataclasses.Field, Any]] = {}
+    for f in dataclasses.fields(schema):
+        if dataclasses.is_dataclass(hints[f.name]):
+            found.update(_fields(hints[f.name], f"{prefix}{f.name}."))
+        elif not f.metadata.get("group"):
+            found[prefix + f.name] = (f, hints[f.name])
+    return found
 
-# Integer values that must be positive when set (a 0 would only fail at the evaluation after training).
-POSITIVE_OR_NULL = {"train": ("torch_threads", "evaluate.gt_box_max_objects"), "eval": ("gt_box_max_objects",)}
 
-# Blocks whose sub-keys are all listed in SCALARS (an added sub-key is a typo).
-CLOSED_BLOCKS = {"train": ("evaluate", "export")}
+def _tables(schema: type) -> dict[str, Any]:
+    fields, hints, values = dataclasses.fields(schema), typing.get_type_hints(schema), _fields(schema)
+    return {
+        "known": frozenset(f.name for f in fields),
+        "scalars": {key: hint for key, (_, hint) in values.items()},
+        "positive": tuple(key for key, (f, _) in values.items() if f.metadata.get("positive")),
+        "closed": tuple(f.name for f in fields if dataclasses.is_dataclass(hints[f.name])),
+        "targets": tuple(f.name for f in fields if f.metadata.get("instantiated")),
+        "passed": {f.name: set(f.metadata["passed"]) for f in fields if f.metadata.get("passed")},
+    }
 
-# Nodes built with hydra's instantiate: their keys must be arguments of `_target_`, of the declared types.
-TARGET_NODES = {"train": ("trainer", "data", "model", "logger"), "eval": ("data",), "export": ("data",),
-                "inspect": ("data", "model"), "cache_text": ("data",)}
 
-# Arguments mta-train passes itself; a config value for them would be overwritten.
-PASSED_BY_COMMAND = {"trainer": {"callbacks", "logger"}, "model": {"tokenizer", "class_frequencies"}}
+# Derived from the schemas (mta_plugin.conf.schema), never written by hand: the keys of each command's config,
+# the types of its values, the ints that must be positive when set (a 0 would only fail at the evaluation after
+# training), the blocks whose keys are all known (the nested dataclasses), the nodes built with hydra's
+# instantiate (their keys are arguments of `_target_`, of the declared types) and the arguments the command
+# passes to them itself.
+_TABLES = {name: _tables(schema) for name, schema in COMMANDS.items()}
+KNOWN_TOP_LEVEL: dict[str, frozenset[str]] = {name: t["known"] for name, t in _TABLES.items()}
+SCALARS: dict[str, dict[str, Any]] = {name: t["scalars"] for name, t in _TABLES.items()}
+POSITIVE_OR_NULL: dict[str, tuple[str, ...]] = {name: t["positive"] for name, t in _TABLES.items()}
+CLOSED_BLOCKS: dict[str, tuple[str, ...]] = {name: t["closed"] for name, t in _TABLES.items()}
+TARGET_NODES: dict[str, tuple[str, ...]] = {name: t["targets"] for name, t in _TABLES.items()}
+PASSED_BY_COMMAND: dict[str, dict[str, set[str]]] = {name: t["passed"] for name, t in _TABLES.items()}
 
 
 def validate_config(cfg: DictConfig, name: str) -> dict[str, Any]:
@@ -76,22 +75,23 @@ def validate_config(cfg: DictConfig, name: str) -> dict[str, Any]:
             "HINT: checkpoint=outputs/demo/<run>/checkpoints/last.ckpt (or inference.ckpt)"
         )
     _check_known(plain.keys(), KNOWN_TOP_LEVEL[name], "")
-    for block in CLOSED_BLOCKS.get(name, ()):
+    for block in CLOSED_BLOCKS[name]:
         known = {k.split(".", 1)[1] for k in SCALARS[name] if k.startswith(block + ".")}
         _check_known(plain.get(block, {}).keys(), known, block + ".")
     for key, hint in SCALARS[name].items():
-        found, value = _select(plain, key)
+        found, value = dotted_get(plain, key)
         if found:
             _check_value(key, value, hint)
-    for key in POSITIVE_OR_NULL.get(name, ()):
-        found, value = _select(plain, key)
+    for key in POSITIVE_OR_NULL[name]:
+        found, value = dotted_get(plain, key)
         if found and value is not None and value < 1:
             raise MTAConfigError(f"Expected `{key}` to be a positive int or null, got {value!r}. HINT: {key}=null "
                                  "takes every object")
-    for key in TARGET_NODES.get(name, ()):
+    import_modules(plain.get("imports") or [])
+    for key in TARGET_NODES[name]:
         node = plain.get(key)
         if isinstance(node, Mapping) and "_target_" in node:
-            check_target_node(node, key, skip=PASSED_BY_COMMAND.get(key, set()))
+            check_target_node(node, key, skip=PASSED_BY_COMMAND[name].get(key, set()))
     callbacks = plain.get("callbacks")
     if isinstance(callbacks, Mapping):
         for cb_name, node in callbacks.items():
@@ -176,54 +176,6 @@ def _unknown(full_key: str, key: str, known: Sequence[str], what: str) -> None:
     raise MTAConfigError(f"Expected `{full_key}` to be {what}, got an unknown key. HINT: {hint}")
 
 
-def _check_value(key: str, value: Any, hint: Any) -> None:
-    if _accepts(value, hint) is False:
-        raise MTAConfigError(
-            f"Expected `{key}` to be {_describe(hint)}, got {value!r} ({type(value).__name__}). "
-            f"HINT: on the command line, `{key}=<value>`; quote strings that look like numbers."
-        )
-
-
-def _accepts(value: Any, hint: Any) -> bool | None:
-    """True/False when ``hint`` is simple enough to decide, None (accepted) otherwise."""
-    if hint is Any or hint is inspect.Parameter.empty:
-        return None
-    origin = typing.get_origin(hint)
-    if origin is typing.Union or origin is types.UnionType:
-        answers = [_accepts(value, h) for h in typing.get_args(hint)]
-        return True if any(a is not False for a in answers) else False
-    if origin is typing.Literal:
-        return value in typing.get_args(hint)
-    if hint is type(None):
-        return value is None
-    if hint is bool:
-        return isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if hint is str:
-        return isinstance(value, str)
-    if origin in (list, tuple, Sequence, typing.Sequence) or hint in (list, tuple):
-        return isinstance(value, list | tuple)
-    if origin in (dict, Mapping, typing.Mapping) or hint in (dict,):
-        return isinstance(value, Mapping)
-    if isinstance(hint, type) and value is not None and isinstance(value, hint):
-        return True
-    return None
-
-
-def _describe(hint: Any) -> str:
-    origin = typing.get_origin(hint)
-    if origin is typing.Union or origin is types.UnionType:
-        return " or ".join(_describe(h) for h in typing.get_args(hint))
-    if origin is typing.Literal:
-        return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
-    if hint is type(None):
-        return "null"
-    return getattr(hint, "__name__", str(hint))
-
-
 def _signature(target: Any) -> tuple[inspect.Signature | None, dict[str, Any]]:
     func = target.__init__ if inspect.isclass(target) else target
     try:
@@ -250,7 +202,27 @@ def _import_target(path: Any, key: str) -> Any:
         ) from None
 
 
-def _select(plain: Mapping[str, Any], key: str) -> tuple[bool, Any]:
+def import_modules(names: Sequence[str]) -> None:
+    """Import each module of ``imports`` (e.g. one that registers an objective), naming the one that fails."""
+    for name in names:
+        if not isinstance(name, str) or not all(part.isidentifier() for part in name.split(".")):
+            raise MTAConfigError(f"Expected `imports` to list dotted module names, got {name!r}")
+        try:
+            importlib.import_module(name)
+        except Exception as err:  # an ImportError, or the module's own error at import
+            raise MTAConfigError(
+                f"Expected `imports` to name importable modules, but `{name}` failed: {type(err).__name__}: {err}. "
+                "HINT: is its folder on PYTHONPATH (or its package installed)?"
+            ) from None
+
+
+def dotted_get(plain: Mapping[str, Any], key: str) -> tuple[bool, Any]:
+    """``(True, value)`` of the dotted ``key`` in nested mappings, or ``(False, None)`` where a part is missing.
+
+    Example:
+        >>> dotted_get({"a": {"b": 1}}, "a.b"), dotted_get({"a": {}}, "a.b")
+        ((True, 1), (False, None))
+    """
     node: Any = plain
     for part in key.split("."):
         if not isinstance(node, Mapping) or part not in node:
