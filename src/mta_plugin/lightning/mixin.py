@@ -15,7 +15,7 @@ an exact zero and the run is the baseline.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -63,6 +63,17 @@ class MTAMixin:
             {f"{prefix}/{k}": v for k, v in values.items()}, batch_size=size, on_step=True, on_epoch=True
         )
         return out.loss
+
+    def mta_step_inputs(self, available: Mapping[str, Any]) -> dict[str, Any]:
+        """The entries of ``available`` that an enabled objective declares as a step input (its ``step_inputs``).
+
+        A training step that has more per-object tensors than ``mta_loss``'s named arguments offers them all
+        (``self.mta_loss(..., **self.mta_step_inputs(targets))``); only the declared ones go to
+        :meth:`mta_plugin.core.MTA.compute`. Empty when MTA is not attached.
+        """
+        mta = self.mta_controller
+        declared = set() if mta is None else {k for o in mta.objectives for k in o.step_inputs}
+        return {k: v for k, v in available.items() if k in declared}
 
     def clip_gradients(
         self,

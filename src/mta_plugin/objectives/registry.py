@@ -18,6 +18,8 @@ if TYPE_CHECKING:
 
 _REGISTRY: dict[str, type[Objective]] = {}
 _BUILT_IN = ("bla", "dca")
+SHARED_STEP_INPUTS = ("captions", "text_embeddings", "query_index", "caption_mask", "valid", "batch_size")
+"""The named arguments of ``MTA.compute`` (and ``MTAMixin.mta_loss``): no objective declares them as its own."""
 _Kind = TypeVar("_Kind", bound="type[Objective]")
 
 
@@ -40,6 +42,12 @@ def register_objective(kind: _Kind) -> _Kind:
     foreign = [c for c in kind.counter_names if not c.startswith(f"{name}_")]
     if foreign:
         raise MTAConfigError(f"Expected the counters of `{kind.__name__}` to be named `{name}_<what>`, got {foreign}")
+    shared = sorted(set(kind.step_inputs) & set(SHARED_STEP_INPUTS))
+    if shared:
+        raise MTAConfigError(
+            f"Expected the step inputs of `{kind.__name__}` to be its own, but {shared} are arguments every objective "
+            "shares (MTA.compute's named arguments)"
+        )
     register_section(name, getattr(kind, "config_class", None), on_by_default=name in _BUILT_IN)  # type: ignore[arg-type]
     _REGISTRY[name] = kind
     return kind

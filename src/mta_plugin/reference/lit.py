@@ -167,7 +167,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         t = out.caption_targets
         loss_mta = self.mta_loss(
             captions=self.bla_texts(t["captions"]), query_index=t["query_index"], caption_mask=t["caption_mask"],
-            valid=t["valid"], batch_size=size,
+            valid=t["valid"], batch_size=size, **self.mta_step_inputs(t),  # e.g. gt_index for an added objective
         )
         total = loss + loss_mta
         logged = {"train/loss": total.detach(), "train/loss_det": loss_det.detach(), "train/loss_lm": loss_lm.detach()}
