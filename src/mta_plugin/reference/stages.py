@@ -371,10 +371,10 @@ def ensure_detector_stage(cfg: DictConfig, settings: Mapping[str, Any], cache: P
             log.info("Stage 1 (detector): reusing %s (mAP %s)", folder, done.get("mAP"))
             return folder
         shutil.rmtree(folder, ignore_errors=True)
-        from mta_plugin.cli.train import run_train
+        from mta_plugin.cli._fit import fit_run
 
         log.info("Stage 1 (detector): training into %s", folder)
-        results = run_train(detector_stage_config(cfg, settings, folder))
+        results = fit_run(detector_stage_config(cfg, settings, folder))  # the run's config, checked; no stages
         metrics = results.get("metrics", {})
         report = {"key": key, "global_step": results["global_step"], "wall_time_s": results["wall_time_s"],
                   "mAP": metrics.get("mAP"), "NDS": metrics.get("NDS"), "settings": dict(settings)}
