@@ -8,7 +8,7 @@ to the prompt width D = 256:
 * ``output_embedding`` THE DEFAULT (``mta.dca.caption_projection: auto`` when the LM exposes
                       ``get_output_embeddings()``): LN_H(LN_V(ô̄) · W_out) / √d, W_out the LM's frozen output
                       embedding [V, d] (detached, not owned), then an MLP d → D → D; no trainable V-wide weight;
-* ``rank64``           the 0.2 default, now ``caption_projection: low_rank`` (the fallback without W_out): first
+* ``rank64``           ``caption_projection: low_rank`` (the fallback without W_out): first
                       layer factorised V → 64 → D → D after a layer norm over V (``caption_rank: 64``);
 * ``rank64_raw``       the same on the raw logits (``caption_norm: none``);
 * ``rank16``           rank 16;
@@ -55,7 +55,7 @@ D, LATENT, D_LM, CLASSES, BOX = 256, 8, 256, 10, 10
 OPTIONS = ["output_embedding", "output_embedding_nosqrth", "rank64", "rank64_raw", "rank16", "width", "width_raw",
            "rank64_sqrtv", "rank64_v", "random_proj", "lm_embed"]
 DEFAULT_OPTION = "output_embedding"  # what `mta.dca.caption_projection: auto` builds when the LM exposes W_out
-BASELINE = "rank64"  # the 0.2 default (`low_rank`), the reference of the cost ratios
+BASELINE = "rank64"  # `low_rank`, the reference of the cost ratios
 
 
 class CaptionDCA(nn.Module):

@@ -5,7 +5,7 @@ user pays at the prompt), timed from start to exit; the best of ``--repeats`` ru
 machine inflates the figures less. In the same run it times ``python -c "import torch, lightning"``, the floor
 a command would pay if it imported them before Hydra parsed its arguments, and prints each command's ratio to
 it. It also reports whether ``--help`` left torch or Lightning imported (it must not: the commands import them
-only inside their work, after Hydra has parsed the arguments). The target of issue 10 is < 3 s per command.
+only inside their work, after Hydra has parsed the arguments). The target is < 3 s per command.
 """
 
 from __future__ import annotations

@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--experiment", default="demo", help="demo or paper_regime (its stages are built or reused)")
     parser.add_argument("--stage-cache", type=Path, default=None,
                         help="stages.cache_dir for paper_regime (default: $MTA_STAGE_CACHE or .cache/mta_stages)")
-    parser.add_argument("--skip-old-bla", action="store_true", help="leave out the arm with 0.1's BLA choices")
+    parser.add_argument("--skip-old-bla", action="store_true", help="leave out the arm with BLA's raw q and default init")
     args = parser.parse_args()
     workdir = args.workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -128,7 +128,7 @@ def main() -> None:
     runs = {label: read_monitor_csv(d) for label, d in dirs.items()}
     out = args.out or workdir / "monitor_first_steps.png"
     title = f"Gradient monitor, first {args.steps} steps of experiment={args.experiment} (seed {args.seed})"
-    labels = {base: "λ1 = λ2 = 0 (= baseline)", old: "MTA, 0.1's BLA (raw q, default init)",
+    labels = {base: "λ1 = λ2 = 0 (= baseline)", old: "MTA, BLA with raw q and default init",
               mta: "MTA default (q layer-normed, zero last layer)"}
     fig = plot_monitor({labels[k]: v for k, v in runs.items()}, out, groups=GROUPS, title=title)
     import matplotlib.pyplot as plt

@@ -340,7 +340,7 @@ def compare_to_bare(
             program = export_program(model, args, strict=strict)
         bare_program = export_program(bare, args, strict=strict)
     except Exception as err:  # torch.export's errors have many types (UserError, GuardOnDataDependentSymNode, ...)
-        return _eager_proof(model, bare, args, _first_line(err))
+        return _eager_proof(model, bare, args, _error_headline(err))
     with detached(model):
         sd, bare_sd = model.state_dict(), bare.state_dict()
         n_params = sum(p.numel() for p in model.parameters())
@@ -398,7 +398,8 @@ def _eager_proof(model: nn.Module, bare: nn.Module, args: tuple, error: str) -> 
     )
 
 
-def _first_line(err: BaseException) -> str:
+def _error_headline(err: BaseException) -> str:
+    """``"<ErrorType>: <first line of its message>"``."""
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
 

@@ -1,17 +1,20 @@
-"""Alignment objectives shared by BLA and DCA.
+"""The loss functions of the alignment heads, shared by BLA and DCA (the ``objective`` key of a section).
+
+Naming: an *objective* is one term of the alignment loss (BLA, DCA, a registered one:
+:mod:`mta_plugin.objectives`); its *loss function* is one of the three here, chosen by the section's
+``objective`` key (``mta.bla.objective: mse``, as the paper's ablation tables call it).
 
 All three take two ``[M, D]`` tensors whose rows are paired (row ``m`` of ``a``
 belongs with row ``m`` of ``b``) and return a scalar. As modules they share one
 interface, :class:`AlignmentLoss`: ``forward(a, b) -> {"loss": scalar, "top1": scalar}``
-(``top1`` is the a→b retrieval accuracy for ``clip``, zero for the others);
-:func:`alignment_loss` gives the module of an objective name.
+(``top1`` is the a→b retrieval accuracy for ``clip``, zero for the others).
 
 * :func:`squared_l2_loss` — ``mean_m ||a_m - b_m||²``: squared L2 summed over the
-  embedding dimension, averaged over objects (BLA's paper objective).
+  embedding dimension, averaged over objects (BLA's loss in the paper).
 * :func:`negative_cosine_loss` — ``-mean_m cos(a_m, b_m)``.
 * :func:`clip_contrastive_loss` / :class:`ClipContrastiveLoss` — symmetric
   InfoNCE over the M objects on cosine similarities with a learnable temperature
-  (DCA's paper objective); the other objects of the step are the negatives,
+  (DCA's loss in the paper); the other objects of the step are the negatives,
   optionally gathered across distributed ranks.
 
 When ``M == 0`` every loss returns ``0 * (a.sum() + b.sum())``: a zero that is
@@ -28,7 +31,8 @@ from torch import nn
 
 from mta_plugin.errors import MTAConfigError, ShapeError
 
-OBJECTIVES = ("mse", "cosine", "clip")
+LOSS_FUNCTIONS = ("mse", "cosine", "clip")
+"""The values of a section's ``objective`` key."""
 
 
 def _check_pair(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
@@ -142,12 +146,12 @@ def clip_contrastive_loss(
 
 
 class AlignmentLoss(nn.Module):
-    """The interface of every alignment objective: ``forward(a, b) -> {"loss": scalar, "top1": scalar}``.
+    """The interface of every loss function: ``forward(a, b) -> {"loss": scalar, "top1": scalar}``.
 
     ``a`` and ``b`` are ``[M, D]`` with paired rows; ``loss`` carries the gradient, ``top1`` is detached.
 
     Example:
-        >>> out = alignment_loss("mse")(torch.ones(2, 3), torch.zeros(2, 3))
+        >>> out = STATELESS_LOSSES["mse"](torch.ones(2, 3), torch.zeros(2, 3))
         >>> sorted(out), out["loss"].item(), out["top1"].item()
         (['loss', 'top1'], 3.0, 0.0)
     """
@@ -212,30 +216,12 @@ class ClipContrastiveLoss(AlignmentLoss):
 
 
 STATELESS_LOSSES: dict[str, AlignmentLoss] = {"mse": SquaredL2Loss(), "cosine": NegativeCosineLoss()}
-"""One shared module per objective without parameters (what a head without the CLIP temperature calls)."""
-
-
-def alignment_loss(
-    objective: str,
-    temperature_init: float = 0.07,
-    max_logit_scale: float = 100.0,
-    gather_distributed: bool = False,
-) -> AlignmentLoss:
-    """The :class:`AlignmentLoss` of ``objective`` (``"mse"``, ``"cosine"`` or ``"clip"``).
-
-    The temperature settings matter for ``clip`` alone (the only objective with a parameter).
-
-    Example:
-        >>> type(alignment_loss("clip")).__name__, type(alignment_loss("cosine")).__name__
-        ('ClipContrastiveLoss', 'NegativeCosineLoss')
-    """
-    check_objective(objective, "objective")
-    if objective == "clip":
-        return ClipContrastiveLoss(temperature_init, max_logit_scale, gather_distributed=gather_distributed)
-    return type(STATELESS_LOSSES[objective])()
+"""One shared module per loss function without parameters (what a head without the CLIP temperature calls)."""
 
 
 def check_objective(objective: str, where: str) -> str:
-    if objective not in OBJECTIVES:
-        raise MTAConfigError(f"Expected `{where}` to be one of {OBJECTIVES}, got {objective!r}")
+    """``objective`` (a loss function's name, the value of a section's ``objective`` key) if it is one of
+    :data:`LOSS_FUNCTIONS`; else :class:`MTAConfigError` naming ``where``."""
+    if objective not in LOSS_FUNCTIONS:
+        raise MTAConfigError(f"Expected `{where}` to be one of {LOSS_FUNCTIONS}, got {objective!r}")
     return objective

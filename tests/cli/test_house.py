@@ -30,7 +30,7 @@ def test_every_command_takes_paths_and_hydra_from_the_shared_groups(name):
     assert OmegaConf.to_container(cfg.paths) == {"log_dir": "outputs", "sweep_dir": "multirun",
                                                  "output_dir": "${hydra:runtime.output_dir}"}
     assert task == {"train": "demo"}.get(name, name)  # plain mta-train is the demo
-    # the top-level files no longer carry their own copy of the block
+    # the top-level files carry no copy of the block of their own
     text = (CONF / f"{name}.yaml").read_text()
     top_level = [line.split(":")[0] for line in text.splitlines() if line and line[0].isalpha()]
     assert "hydra" not in top_level and "paths" not in top_level

@@ -1,4 +1,4 @@
-"""``call: all`` (issue 16, item 3): a captioner called once per sample, as TOD3Cap's LLaMA adapter is."""
+"""``call: all``: a captioner called once per sample, as TOD3Cap's LLaMA adapter is."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""DCA's ``output_embedding`` caption projection (issue 15.4) and how MTA finds the LM's output embedding.
+"""DCA's ``output_embedding`` caption projection and how MTA finds the LM's output embedding.
 
 Φ^cap = MLP(LN_H(LN_V(token-mean logits) @ W_out)), with W_out the LM's own ``[V, H]`` output embedding held
 by reference (never a parameter, buffer or checkpoint key of the heads) and detached (DCA's gradient reaches

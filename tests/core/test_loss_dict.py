@@ -1,4 +1,4 @@
-"""`AlignmentOutput.loss_dict` and `MTA.diagnostics`: the one split every framework logs (issue 16)."""
+"""`AlignmentOutput.loss_dict` and `MTA.diagnostics`: the one split every framework logs."""
 
 from __future__ import annotations
 

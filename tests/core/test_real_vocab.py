@@ -1,4 +1,4 @@
-"""DCA at real LLM vocabularies (issue 8.1): the packaged default config attaches, trains and stays small.
+"""DCA at real LLM vocabularies: the packaged default config attaches, trains and stays small.
 
 The stack is BEVFormer-shaped at real sizes (900 queries, 10 classes, 10-d box code, 8 captioned objects)
 with a tiny Hugging Face ``LlamaForCausalLM`` whose vocabulary is a real one: 32,000 (LLaMA-7B, TOD3Cap's

@@ -1,4 +1,4 @@
-"""The caption-mask convention (issue 16, item 5): positions whose logits predict a caption token."""
+"""The caption-mask convention: positions whose logits predict a caption token."""
 
 from __future__ import annotations
 

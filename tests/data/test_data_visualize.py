@@ -89,7 +89,7 @@ def test_captions_for_gt_and_predictions() -> None:
 
 
 def _crowd(seed: int = 0, n: int = 14, extra: int = 6):
-    """Many objects within 15 m of the ego car (where tags used to overlap) and a few far ones."""
+    """Many objects within 15 m of the ego car (where tags crowd) and a few far ones."""
     rng = np.random.default_rng(seed)
     gt = np.zeros((n, 9))
     gt[:, 0] = rng.uniform(-12, 14, n)

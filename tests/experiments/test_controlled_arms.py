@@ -1,9 +1,10 @@
-"""Attaching MTA changes nothing but the loss (issue 15): with λ1 = λ2 = 0 the stack trains bitwise as the baseline.
+"""Attaching MTA changes nothing but the loss: with λ1 = λ2 = 0 the stack trains bitwise as the baseline.
 
 The arms of a comparison must see the same batches, start from the same weights and get the same reductions.
-Attaching MTA used to draw from the global torch stream (probe inputs, heads' initialisation), which moved the
-``RandomSampler``'s order and the caption subsampling; the probe forward moved BatchNorm statistics; Lightning's
-gradient clipping took one norm over the stack and the heads. Each test here fails if any of these comes back.
+Three ways attaching MTA could change them: drawing from the global torch stream (probe inputs, heads'
+initialisation) moves the ``RandomSampler``'s order and the caption subsampling; a probe forward moves BatchNorm
+statistics; Lightning's gradient clipping takes one norm over the stack and the heads. Each test here fails if
+any of these happens.
 """
 
 from __future__ import annotations

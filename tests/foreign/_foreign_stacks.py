@@ -1,4 +1,4 @@
-"""Three detector + captioner stacks unlike the reference stack and unlike each other (issue 9, item 8).
+"""Three detector + captioner stacks unlike the reference stack and unlike each other.
 
 Each was wrapped from the README alone, as a new user would; module names and output types are theirs:
 

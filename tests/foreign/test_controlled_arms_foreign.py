@@ -1,4 +1,4 @@
-"""Controlled arms on a stack we did not shape: BatchNorm, dropout, a shuffled loader, gradient clipping (issue 15).
+"""Controlled arms on a stack we did not shape: BatchNorm, dropout, a shuffled loader, gradient clipping.
 
 A lift-splat-shoot-like detector (conv + BatchNorm2d + dropout), a Q-Former of linear blocks and a GRU language
 model, as a LightningModule with the README's three changes. The probe forward draws random inputs and runs in

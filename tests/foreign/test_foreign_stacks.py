@@ -1,4 +1,4 @@
-"""Foreign stacks (issue 9, item 8): what the README promises, on stacks the plugin has never seen.
+"""Foreign stacks: what the README promises, on stacks the plugin has never seen.
 
 For each stack: training with the alignment losses logged, export identical to the bare model
 (``compare_to_bare``), strict loading of the inference state_dict, MTA off bitwise equal to the bare

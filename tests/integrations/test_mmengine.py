@@ -1,4 +1,4 @@
-"""MTAModel and MTACheckpointHook with mmengine's real Runner, OptimWrapper and DDP wrapper (issue 16)."""
+"""MTAModel and MTACheckpointHook with mmengine's real Runner, OptimWrapper and DDP wrapper."""
 
 from __future__ import annotations
 

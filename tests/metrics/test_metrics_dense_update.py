@@ -1,4 +1,4 @@
-"""The fast paths of ``DenseCaptioning.update`` (issue 11, item 2) against plain references.
+"""The fast paths of ``DenseCaptioning.update`` against plain references.
 
 Each fast path is compared with the straightforward computation it replaces: scipy's
 assignment for the no-scipy matching, an all-pairs ``hypot`` for the near-pair filter,

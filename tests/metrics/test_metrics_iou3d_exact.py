@@ -1,4 +1,4 @@
-"""Rotated 3D IoU against exact rational arithmetic on the same float64 inputs (issue 11).
+"""Rotated 3D IoU against exact rational arithmetic on the same float64 inputs.
 
 Tolerance: ``max(1e-12, 1e-9 * exact)``. Cases: random pairs, near-touching pairs of
 5 mm to 50 m boxes placed 0-500 m from the origin, yaw near ±pi, and the three failures

@@ -1,4 +1,4 @@
-"""CaptionCoherence in the reference module (issue 18): built behind `metrics.coherence`, reported by evaluation."""
+"""CaptionCoherence in the reference module: built behind `metrics.coherence`, reported by evaluation."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Captions from GT boxes and the teacher-forced NLL (issue 15): each value checked against a computation of its own.
+"""Captions from GT boxes and the teacher-forced NLL: each value checked against a computation of its own.
 
 * the NLL against ``F.cross_entropy`` over logits of one unpadded caption at a time, aligned by hand;
 * the scores against pycocoevalcap's ``Bleu`` / ``Cider`` / ``Rouge`` on the PTB-tokenized captions;

@@ -48,17 +48,17 @@ def load_checkpoint_file(path: str | os.PathLike, allow_pickle: bool = False) ->
     except pickle.UnpicklingError as err:
         if allow_pickle:
             raise DataFormatError(
-                f"Expected `{path}` to be a readable checkpoint, got an unpickling error: {_first_line(err)}"
+                f"Expected `{path}` to be a readable checkpoint, got an unpickling error: {_first_message_line(err)}"
             ) from None
         raise DataFormatError(
             f"Expected `{path}` to hold only tensors and plain containers (what mta-train writes), got Python "
-            f"objects torch refuses to unpickle safely ({_first_line(err)}). HINT: a checkpoint of another tool; "
+            f"objects torch refuses to unpickle safely ({_first_message_line(err)}). HINT: a checkpoint of another tool; "
             "if you trust the file, pass `allow_pickle=true`."
         ) from None
     except Exception as err:
         raise DataFormatError(
             f"Expected `{path}` to be a complete PyTorch checkpoint, got one torch cannot read: "
-            f"{type(err).__name__}: {_first_line(err)}. HINT: the file is probably truncated (a run killed "
+            f"{type(err).__name__}: {_first_message_line(err)}. HINT: the file is probably truncated (a run killed "
             "while saving, an interrupted copy); use another checkpoint of the run, e.g. `last.ckpt`."
         ) from None
     if not isinstance(payload, dict) or "state_dict" not in payload:
@@ -84,14 +84,15 @@ def _check_container(path: Path) -> None:
     except (zipfile.BadZipFile, OSError, EOFError) as err:
         raise DataFormatError(
             f"Expected `{path}` to be a complete PyTorch checkpoint, got a truncated zip archive "
-            f"({_first_line(err)}). HINT: a run killed while saving, or an interrupted copy; use another "
+            f"({_first_message_line(err)}). HINT: a run killed while saving, or an interrupted copy; use another "
             "checkpoint of the run, e.g. `last.ckpt`."
         ) from None
     if bad is not None:
         raise DataFormatError(f"Expected `{path}` to be a complete PyTorch checkpoint, got a corrupt member `{bad}`")
 
 
-def _first_line(err: BaseException) -> str:
+def _first_message_line(err: BaseException) -> str:
+    """The first line of ``err``'s message (its type's name when empty), at most 300 characters."""
     return (str(err).strip().splitlines() or [type(err).__name__])[0][:300]
 
 

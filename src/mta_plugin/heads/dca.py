@@ -214,7 +214,7 @@ class DCAHead(nn.Module):
             layer norm over H after it is always applied); ``"none"`` feeds them as they are. LM logits carry a large
             offset shared by every token (softmax ignores it) that dominates a linear layer of the raw logits:
             on ``benchmarks/bench_dca_caption_projection.py`` the raw-logit heads stay near chance where the
-            normalised ones align (see the README's maths section).
+            normalised ones align (see docs/design.md, the mathematics).
         objective: ``"clip"`` (paper), ``"mse"`` or ``"cosine"``.
         temperature_init, max_logit_scale, gather_distributed: CLIP loss settings.
         cls_activation: ``"none"`` (use ĉ as given), ``"sigmoid"`` or ``"softmax"``.

@@ -1,6 +1,6 @@
 # Real nuScenes + TOD3Cap. data_root holds v1.0-trainval/, samples/ and the TOD3Cap captions;
 # write the official split once: python -c "from mta_plugin.data import write_official_splits; ..."
-# (see README, "Real data").
+# (see docs/configuration.md, "Real data").
 _target_: mta_plugin.data.NuScenesCaptionDataModule
 data_root: ${oc.env:NUSCENES_ROOT,data/nuscenes}
 version: v1.0-trainval

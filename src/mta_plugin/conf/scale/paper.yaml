@@ -19,7 +19,7 @@ mta:
   bla: {weight: 1.0, layer: 4}
   # gather_distributed: at one sample per GPU a step has at most 8 captioned objects, so without gathering
   # the CLIP loss sees at most 7 negatives; gathered, 8 x world_size - 1. Measured on synthetic pairs
-  # (benchmarks/bench_dca_negatives.py, README "Experiments"): held-out retrieval improves with the negatives.
+  # (benchmarks/bench_dca_negatives.py, docs/experiments.md): held-out retrieval improves with the negatives.
   dca: {weight: 0.01, gather_distributed: true}
   # TOD3Cap's fallback caption ("The object is ignored") is left out of BLA and DCA by conf/mta/default.yaml's
   # exclude_captions (counted, logged as train/mta/excluded_captions).
