@@ -13,6 +13,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 SCRIPT = r"""
 import json, sys
 import torch
@@ -85,13 +87,61 @@ def _plugin_imports() -> set[str]:
     return {m for m in found if m not in sys.stdlib_module_names and m != "mta_plugin"}
 
 
+def _project() -> dict:
+    """``[project]`` of pyproject.toml (tomllib is in the standard library from Python 3.11)."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        tomllib = pytest.importorskip("tomli")
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+
+
 def test_the_core_dependencies_are_what_the_plugin_imports():
     import re
-    import tomllib
 
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    project = _project()
     core = {re.split(r"[<>=!~\[ ]", d)[0] for d in project["dependencies"]}
     assert {PROVIDES[d] for d in core} == _plugin_imports() - OPTIONAL
     app = {re.split(r"[<>=!~\[ ]", d)[0] for d in project["optional-dependencies"]["app"]}
     assert {"pillow", "matplotlib", "torchmetrics"} <= app and not app & core
     assert "mta-plugin[app," in " ".join(project["optional-dependencies"]["all"])
+
+
+# imported by the app, brought by what `[all]` installs (or, for two, named where they are needed)
+TRANSITIVE = {"tokenizers": "transformers", "typing_extensions": "torch, lightning", "yaml": "omegaconf",
+              "mmengine": "the `mmengine` extra", "nuscenes": "`pip install nuscenes-devkit` (write_official_splits)"}
+
+
+def test_what_the_readme_installs_brings_every_module_the_package_imports():
+    """`pip install -e ".[all]"` (and `[dev]`, which holds `[all]`) must bring every third-party module of src."""
+    import ast
+    import re
+    from importlib.metadata import packages_distributions
+
+    project = _project()
+    extras = project["optional-dependencies"]
+
+    def names(requirements: list[str]) -> set[str]:
+        out: set[str] = set()
+        for requirement in requirements:
+            inner = re.match(r"mta-plugin\[(.*)\]", requirement)
+            if inner:
+                out |= {n for extra in inner.group(1).split(",") for n in names(extras[extra])}
+            else:
+                out.add(re.split(r"[<>=!~\[ ]", requirement)[0].lower())
+        return out
+
+    installed = names(project["dependencies"]) | names(extras["all"])
+    assert names(extras["dev"]) >= names(extras["all"])
+    imported: set[str] = set()
+    for path in (ROOT / "src" / "mta_plugin").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split(".")[0])
+    third = {m for m in imported if m not in sys.stdlib_module_names and m != "mta_plugin"}
+    provided = packages_distributions()
+    missing = sorted(m for m in third - set(TRANSITIVE)
+                     if not {d.lower() for d in provided.get(m, [])} & installed)
+    assert missing == []
