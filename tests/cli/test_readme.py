@@ -1,4 +1,6 @@
-"""Every ``mta-*`` command line in the README's code blocks runs, at tiny size, so the README cannot drift.
+"""Every ``mta-*`` command line in the README's code blocks runs, at tiny size, so the README cannot drift; every
+``mta-*`` / ``python -m`` line of a ``bash`` block in ``docs/*.md`` is composed and checked, and those of blocks
+marked ``bash run`` run at tiny size too.
 
 Each line is taken as written (comments dropped, ``[optional]`` parts kept, ``<run>`` replaced by the run the
 first plain ``mta-train`` line wrote) and run through the command's real entry point (``main()`` with that
@@ -12,14 +14,18 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+ROOT = Path(__file__).resolve().parents[2]
+README = ROOT / "README.md"
+DOCS = sorted((ROOT / "docs").glob("*.md"))
 MODULES = {"mta-train": "mta_plugin.cli.train", "mta-eval": "mta_plugin.cli.evaluate",
            "mta-export": "mta_plugin.cli.export", "mta-inspect": "mta_plugin.cli.inspect",
            "mta-cache-text": "mta_plugin.cli.cache_text"}
@@ -130,3 +136,183 @@ def test_every_readme_command_runs(tmp_path):
         assert all(json.loads(r.read_text())["global_step"] == 1 for r in results)
     resumed = [json.loads(p.read_text()) for p in (tmp_path / "outputs" / "demo").glob("*/results.json")]
     assert any(r.get("resumed_from") == str(demo / "checkpoints" / "last.ckpt") for r in resumed)
+
+
+# ------------------------------------------------------------------------------------------------- docs/*.md
+COMMAND_LINE = re.compile(r"^(?:[A-Z_][A-Z0-9_]*=\S+\s+)*(mta-[a-z-]+|python3? -m \S+)")
+OTHER_COMMANDS = ("mta-compare", "mta-make-synthetic")
+
+
+@dataclass
+class DocCommand:
+    """One command line of a doc: where, its environment prefix, its words, and whether its block runs."""
+
+    where: str
+    env: dict[str, str]
+    words: list[str]
+    run: bool
+    block: str = "bash"
+
+
+def doc_commands(path: Path) -> list[DocCommand]:
+    """The command lines (``mta-*``, ``python -m``) of the fenced blocks of ``path``, continuations joined (each
+    with its block's language: only ``bash`` blocks are checked, and a test refuses a command in any other)."""
+    found: list[DocCommand] = []
+    info, inside, pending = "", False, ""
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if line.lstrip().startswith("```"):
+            inside, info = (not inside), line.strip()[3:].strip()
+            continue
+        if not inside:
+            continue
+        text = pending + line.strip()
+        if text.endswith("\\"):
+            pending = text[:-1] + " "
+            continue
+        pending = ""
+        for part in text.split("&&"):
+            part = part.strip()
+            if not COMMAND_LINE.match(part):
+                continue
+            words = [w[1:-1] if w.startswith("[") and w.endswith("]") and "=" in w else w  # `[optional]` part
+                     for w in shlex.split(part, comments=True) if w not in ("[", "]")]
+            env = {}
+            while words and re.fullmatch(r"[A-Z_][A-Z0-9_]*=\S+", words[0]):
+                key, _, value = words.pop(0).partition("=")
+                env[key] = value
+            found.append(DocCommand(f"{path.name}:{number}", env, words, info.split()[1:2] == ["run"],
+                                    (info.split() or [""])[0]))
+    return found
+
+
+def _all_doc_commands() -> list[DocCommand]:
+    return [c for path in [README, *DOCS] for c in doc_commands(path) if c.block == "bash"]
+
+
+def _hydra_overrides(args: list[str]) -> list[str]:
+    """The overrides to compose: a sweep's first value, no ``hydra.*`` key (the compose API takes none)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides([a for a in args if a != "-m"])
+    out = []
+    for override, text in zip(parsed, [a for a in args if a != "-m"]):
+        if override.key_or_group.startswith("hydra.") or override.key_or_group == "hydra":
+            continue
+        if override.is_sweep_override():
+            first = next(iter(override.sweep_string_iterator()))
+            text = f"{override.get_key_element()}={first}"
+        out.append(text)
+    return out
+
+
+def check_doc_command(command: DocCommand, tmp: Path) -> None:
+    """Compose and check one doc command the way the command itself would, without running it."""
+    import importlib.util
+
+    from hydra import compose, initialize_config_module
+    from omegaconf import open_dict
+
+    from mta_plugin.cli._validate import validate_config
+
+    name, args = command.words[0], [a.replace("<run>", "run") for a in command.words[1:]]
+    if name.startswith("python"):
+        module = args[1]
+        if module in MODULES.values():  # `python -m mta_plugin.cli.train ...` is that command
+            name, args = next(k for k, v in MODULES.items() if v == module), args[2:]
+        else:
+            assert importlib.util.find_spec(module) is not None, f"{command.where}: no module {module}"
+            return
+    if name == "mta-compare":
+        from mta_plugin.cli.compare import parse_args
+
+        parse_args(args)
+        return
+    if name == "mta-make-synthetic":
+        from mta_plugin.data.synthetic.cli import build_parser
+
+        build_parser().parse_args(args)
+        return
+    assert name in MODULES, f"{command.where}: unknown command {name}"
+    config = MODULES[name].rsplit(".", 1)[1].replace("evaluate", "eval")
+    with initialize_config_module("mta_plugin.conf", version_base="1.3"):
+        cfg = compose(config, overrides=_hydra_overrides(args))
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(tmp / "out")
+    validate_config(cfg, config)
+
+
+@pytest.mark.parametrize("command", _all_doc_commands(), ids=lambda c: f"{c.where} {' '.join(c.words)[:60]}")
+def test_every_doc_command_composes_and_passes_the_checks(command, tmp_path, monkeypatch):
+    for key, value in command.env.items():
+        if key == "PYTHONPATH":
+            monkeypatch.syspath_prepend(str(ROOT / value))
+        else:
+            monkeypatch.setenv(key, value)
+    try:
+        check_doc_command(command, tmp_path)
+    finally:
+        _forget_example_objectives()
+
+
+def _forget_example_objectives() -> None:
+    from mta_plugin.objectives import registered_objectives, unregister_objective
+
+    for name in set(registered_objectives()) - {"bla", "dca"}:
+        unregister_objective(name)
+    for module in [m for m in sys.modules if m == "third_objective"]:
+        del sys.modules[module]
+
+
+def test_no_doc_has_a_command_outside_a_bash_block():
+    outside = [f"{c.where}: {' '.join(c.words)}" for path in [README, *DOCS] for c in doc_commands(path)
+               if c.block != "bash"]
+    assert outside == []
+
+
+def test_the_docs_have_commands_and_the_checks_see_a_bad_one(tmp_path):
+    commands = _all_doc_commands()
+    assert len(commands) >= 20 and any(c.run for c in commands)
+    assert {c.where.split(":")[0] for c in commands} >= {"README.md", "configuration.md", "experiments.md"}
+    bad = DocCommand("x.md:1", {}, ["mta-train", "+trainer.max_epoch=abc"], False)
+    with pytest.raises(Exception, match="max_epoch"):
+        check_doc_command(bad, tmp_path)
+
+
+DOC_RUNNER = """
+import importlib, json, os, sys
+from hydra.core.global_hydra import GlobalHydra
+for module, argv, env in json.loads(sys.argv[1]):
+    for key, value in env.items():
+        if key == "PYTHONPATH":
+            sys.path.insert(0, value)
+        else:
+            os.environ[key] = value
+    sys.argv = argv
+    code = 0
+    try:
+        importlib.import_module(module).main()
+    except SystemExit as exit:
+        code = exit.code or 0
+    finally:
+        GlobalHydra.instance().clear()
+    if code != 0:
+        print("LINE FAILED", argv, "exit", code, file=sys.stderr)
+        sys.exit(3)
+    print("LINE OK", json.dumps(argv), flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_every_doc_command_marked_to_run_runs(tmp_path):
+    marked = [c for c in _all_doc_commands() if c.run]
+    assert marked and all(c.words[0] in MODULES and "-m" not in c.words for c in marked)
+    lines = []
+    for command, (module, argv) in zip(marked, _lines(tmp_path, [c.words for c in marked])):
+        env = {k: str(ROOT / v) if k == "PYTHONPATH" else v for k, v in command.env.items()}
+        lines.append((module, [*argv, f"mta.text_cache_dir={tmp_path / 'cache'}"], env))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("MTA_DATA_ROOT", None)
+    out = subprocess.run([sys.executable, "-c", DOC_RUNNER, json.dumps(lines)], capture_output=True, text=True,
+                         timeout=1500, cwd=tmp_path, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert out.stdout.count("LINE OK") == len(lines), out.stdout[-2000:]
