@@ -52,8 +52,8 @@ def load_checkpoint_file(path: str | os.PathLike, allow_pickle: bool = False) ->
             ) from None
         raise DataFormatError(
             f"Expected `{path}` to hold only tensors and plain containers (what mta-train writes), got Python "
-            f"objects torch refuses to unpickle safely ({_first_message_line(err)}). HINT: a checkpoint of another tool; "
-            "if you trust the file, pass `allow_pickle=true`."
+            f"objects torch refuses to unpickle safely ({_first_message_line(err)}). HINT: a checkpoint of another "
+            "tool; if you trust the file, pass `allow_pickle=true`."
         ) from None
     except Exception as err:
         raise DataFormatError(
