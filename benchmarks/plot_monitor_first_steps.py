@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--experiment", default="demo", help="demo or paper_regime (its stages are built or reused)")
     parser.add_argument("--stage-cache", type=Path, default=None,
                         help="stages.cache_dir for paper_regime (default: $MTA_STAGE_CACHE or .cache/mta_stages)")
-    parser.add_argument("--skip-old-bla", action="store_true", help="leave out the arm with BLA's raw q and default init")
+    parser.add_argument("--skip-old-bla", action="store_true", help="leave out the arm with raw q, default init")
     args = parser.parse_args()
     workdir = args.workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
