@@ -308,6 +308,11 @@ class MTAConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | MTAConfig | None) -> MTAConfig:
+        """The config of ``data`` (a mapping or an OmegaConf node), every key left out at its default, checked.
+
+        A group file of ``conf/mta/`` read as it is (not composed by Hydra) works too: its ``defaults`` list,
+        Hydra's instruction to start from ``mta/schema``, is left out, and the dataclass defaults are what it names.
+        """
         if isinstance(data, MTAConfig):
             return data
         if data is None:
@@ -315,6 +320,8 @@ class MTAConfig:
         if not isinstance(data, Mapping):
             raise MTAConfigError(f"Expected the `mta` config to be a mapping, got {type(data).__name__}")
         data = _plain(data)
+        if isinstance(data.get("defaults"), list):  # a Hydra group file read as it is: its defaults list is Hydra's
+            data.pop("defaults")
         sections = {}
         for name, kind in _SECTIONS.items():
             if name in data:
