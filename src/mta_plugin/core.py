@@ -436,6 +436,20 @@ class MTA:
         """
         self.stats.steps += 1
         self._watch_optimizer()
+        result = self._compute(captions, text_embeddings, query_index, caption_mask, valid)
+        # the heads' graph holds what their backward needs: the slots need not keep the captured tensors (the
+        # caption logits [M, T, V] among them) alive through the backward (docs/performance.md)
+        self.taps.release()
+        return result
+
+    def _compute(
+        self,
+        captions: Sequence[str] | None,
+        text_embeddings: torch.Tensor | None,
+        query_index: torch.Tensor | None,
+        caption_mask: torch.Tensor | None,
+        valid: torch.Tensor | None,
+    ) -> AlignmentOutput:
         rows = self._rows(captions, text_embeddings, query_index, caption_mask)
         keep = self._keep_mask(valid, rows)
         keep, excluded = self._exclude_captions(keep, captions)

@@ -17,7 +17,10 @@ the loss being built:
   :meth:`Tap.get` raise :class:`TapError` naming the module and the count;
 * calls during backward (activation-checkpoint recomputation) are counted
   apart and never fill or overwrite the slot;
-* :meth:`TapSet.disarm` clears every slot, so no tensor outlives its step.
+* :meth:`TapSet.disarm` clears every slot, so no tensor outlives its step; :meth:`TapSet.release`
+  (what :meth:`mta_plugin.core.MTA.compute` calls once the heads have read the slots) drops the captured
+  tensors earlier, so the slots do not keep them alive through the backward (a step's caption logits
+  ``[M, T, V]`` are the largest: 1.07 GB in bf16 at ``[8, 524, 128256]``).
 """
 
 from __future__ import annotations
@@ -142,6 +145,7 @@ class Tap:
         self.calls = 0  # of those, the step's own forward calls (what the call policy counts)
         self.recomputed = 0  # of those, calls during backward (activation-checkpoint recomputation)
         self.fired_without_grad = 0
+        self.released = False  # the step's capture was dropped after the heads read it (TapSet.release)
         self._recent: deque[Any] = deque(maxlen=_keep_last(spec.call))
         self._every: list[Any] = []  # call: all
 
@@ -164,8 +168,16 @@ class Tap:
         self.calls = 0
         self.recomputed = 0
         self.fired_without_grad = 0
+        self.released = False
         self._recent.clear()
         self._every.clear()
+
+    def release(self) -> None:
+        """Drop this step's captured tensors (the counts stay); a later :meth:`get` in the step raises."""
+        self.value = None
+        self._recent.clear()
+        self._every.clear()
+        self.released = self.calls > 0
 
     def _hook(self, module: nn.Module, args: Any, output: Any) -> None:
         if not self._owner.armed:
@@ -190,6 +202,12 @@ class Tap:
 
     def get(self) -> Any:
         """The value captured in this step, or a :class:`TapError` saying why there is none."""
+        if self.released:
+            raise TapError(
+                f"Tap `{self.name}` on `{self.spec.module}` was read after `MTA.compute` released this step's "
+                "capture (its tensors are not kept through the backward). HINT: call `MTA.compute` once per "
+                "training step."
+            )
         if self.calls:
             return self._chosen()
         if self.fired_without_grad:
@@ -344,6 +362,17 @@ class TapSet:
             yield self
         finally:
             self.disarm()
+
+    def release(self) -> None:
+        """Drop every captured tensor of this step but stay armed: what :meth:`disarm` does to the slots, early.
+
+        :meth:`mta_plugin.core.MTA.compute` calls it after the heads have read the slots: the heads' graph keeps
+        what their backward needs, so the slots need not keep the captured tensors (the step's caption logits
+        among them) alive until the step ends, after the backward (the Lightning callback disarms in
+        ``on_train_batch_end``). Later calls of a tapped module in the step are still counted.
+        """
+        for tap in self:
+            tap.release()
 
     def captured(self, names: Iterable[str] | None = None) -> dict[str, Any]:
         return {n: self.taps[n].get() for n in (names or self.taps)}
