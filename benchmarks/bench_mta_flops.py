@@ -1,0 +1,359 @@
+"""MTA's cost counted, not timed: FLOPs and bytes of one training step with MTA on and off.
+
+One training step of the reference stack (forward, MTA's ``compute``, backward) runs inside
+``_ledger.StepLedger``: PyTorch's ``FlopCounterMode`` counts its matrix products, convolutions and
+attention by region (the stack; MTA's tap copies, DCA's token mean, DCA's projection through ``W_out``,
+the two heads), forward and backward apart, and ``saved_tensors_hooks`` count the bytes each region keeps
+for the backward. The same step with MTA detached is counted too: its FLOPs must equal the stack region's
+of the step with MTA (checked; printed as ``stack check``).
+
+Scenarios (``--scenario``, several allowed; default: all of them):
+
+* ``demo``, ``paper``: the presets as ``bench_mta_overhead.py`` times them (word-level vocabulary, 320x180
+  images, 20 objects of which 8 are captioned); ``paper-32000``, ``paper-128256``: the paper preset with the
+  LM's vocabulary resized to V and frozen (adapter-only), as ``bench_mta_overhead.py --vocab V``.
+* ``real-V-S``: TOD3Cap's real size: the paper preset's detector and Q-Former (900 queries, 50x50 BEV as
+  TOD3Cap's ``bevformer_tiny_stage3.py`` config, 8 blocks of 768), LLaMA-7B with TOD3Cap's adapter (31 layers
+  x 10 prompts) on the ``meta`` device (``_meta_llm.py``; bf16, as TOD3Cap keeps its LLaMA in half precision),
+  V = 32,000 or 128,256, 800x480 camera images, 8 captioned objects whose captions fill S tokens
+  (``max_caption_tokens``): S = 64 (the paper preset's) or 510, i.e. rows of ``<s>`` + 510 + ``</s>`` = 512
+  tokens as TOD3Cap pads every caption row (``max_words = 512`` in its dataset); the LM sees 10 visual tokens
+  more (the reference stack feeds them as a prefix, TOD3Cap adds them to its adapter prompts).
+
+The bytes of a step are its parameters, the gradients and AdamW moments of what trains, and the tensors kept
+for the backward (saved by autograd; for MTA also what its tap slots hold through the backward, which the
+Lightning callback clears at ``on_train_batch_end``). The step's total leaves out every tensor first saved
+inside an attention call (a fused kernel keeps fewer) and the allocator's transients: a lower bound, so MTA's
+share of it is an upper bound.
+
+    python benchmarks/bench_mta_flops.py                         # every default scenario (~25 min on 2 cores)
+    python benchmarks/bench_mta_flops.py --scenario demo paper --json flops.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _ledger import RegionCost, StepLedger, parameter_bytes  # noqa: E402
+from bench_mta_overhead import CLASSES, MTA_CONFIG, make_batch, resize_vocabulary  # noqa: E402
+
+from mta_plugin import MTA  # noqa: E402
+from mta_plugin.reference import build_reference_stack  # noqa: E402
+
+MTA_REGIONS = ("mta.taps", "mta.dca.mean", "mta.dca.project", "mta.dca.head", "mta.bla.head", "mta")
+"""MTA's regions: tap copies (``call: all``) and the selections of the tapped rows, DCA's masked token mean of
+the logits, DCA's projection through the LM's output embedding, the rest of the DCA head (Φ^cls, Φ^box, Φ^cap,
+prompts, CLIP loss), the BLA head, and MTA's own code outside them (row masks, the weighted sum)."""
+
+DEFAULT_SCENARIOS = ("demo", "paper", "paper-32000", "paper-128256", "real-32000-64", "real-128256-64",
+                     "real-32000-510", "real-128256-510")
+ALL_SCENARIOS = DEFAULT_SCENARIOS
+REAL_TEXT_DIM = 512  # CLIP ViT-B's text embedding: BLA's target width in the tod3cap experiment (hf_clip)
+
+
+# ---------------------------------------------------------------- building
+def long_captions(rows: int, words: int) -> list[str]:
+    """``rows`` captions of ``words`` words each (word-level tokens: one id per word)."""
+    return [" ".join(f"{CLASSES[(r + j) % len(CLASSES)].split()[0]}{j % 97}" for j in range(words))
+            for r in range(rows)]
+
+
+def scenario_spec(name: str) -> dict[str, Any]:
+    """What a scenario name means: preset, vocabulary, caption tokens, image size, real size or not."""
+    if name in ("demo", "paper"):
+        return {"name": name, "preset": name, "vocab": None, "real": False, "image_size": (320, 180)}
+    kind, *rest = name.split("-")
+    if kind == "paper" and len(rest) == 1:
+        return {"name": name, "preset": "paper", "vocab": int(rest[0]), "real": False, "image_size": (320, 180)}
+    if kind == "real" and len(rest) == 2:
+        from _meta_llm import REAL_SIZE_IMAGE
+
+        return {"name": name, "preset": "paper", "vocab": int(rest[0]), "caption_tokens": int(rest[1]),
+                "real": True, "image_size": REAL_SIZE_IMAGE}
+    raise SystemExit(f"Expected a scenario among {ALL_SCENARIOS} (or paper-V, real-V-S), got {name!r}")
+
+
+def build_scenario(spec: dict[str, Any]) -> tuple[torch.nn.Module, MTA, dict[str, Any], list[torch.Tensor]]:
+    """Model, attached MTA, one batch, and the parameters that live outside ``model.parameters()``."""
+    torch.manual_seed(0)
+    batch = make_batch(1, 20, spec["image_size"], "cpu")
+    extra: list[torch.Tensor] = []
+    config = json.loads(json.dumps(MTA_CONFIG))
+    if spec["real"]:
+        from _meta_llm import build_real_size_stack
+
+        words = spec["caption_tokens"] + 8  # longer than S: every row is truncated to exactly S tokens
+        batch["gt_captions"] = [long_captions(len(caps), words) for caps in batch["gt_captions"]]
+        corpus = [c for caps in batch["gt_captions"] for c in caps]
+        model = build_real_size_stack(spec["vocab"], spec["caption_tokens"], corpus)
+        extra = model.caption_head.llm.meta_parameters()
+        config["text_encoder"]["dim"] = REAL_TEXT_DIM
+        config["bla"]["in_dim"] = model.build_config["qformer_dim"]
+        config["dca"].update(num_classes=10, box_dim=10, caption_dim=spec["vocab"])
+        mta = MTA.attach(model, config)
+    else:
+        corpus = [c for caps in batch["gt_captions"] for c in caps]
+        model = build_reference_stack(spec["preset"], caption_corpus=corpus)
+        if spec["vocab"]:
+            resize_vocabulary(model, spec["vocab"], "adapter")
+        mta = MTA.attach(model, config, probe=lambda: model.forward_train(batch))
+    mta.text(corpus)  # BLA's targets cached, as with `mta.text_cache_dir` (the encoder's forward: text_encoder_flops)
+    model.train()
+    return model, mta, batch, extra
+
+
+# ---------------------------------------------------------------- counting
+@contextlib.contextmanager
+def mta_regions(ledger: StepLedger, mta: MTA) -> Iterator[None]:
+    """Put MTA's parts into their own regions for the duration (module functions wrapped, head hooks added)."""
+    import mta_plugin.heads.dca as heads_dca
+    import mta_plugin.objectives.dca as objectives_dca
+    import mta_plugin.taps as taps
+
+    def in_region(name: str, fn: Any) -> Any:
+        def wrapped(*args: Any, **kwargs: Any) -> Any:
+            with ledger.region(name):
+                out = fn(*args, **kwargs)
+                ledger.mark(out)
+            return out
+
+        return wrapped
+
+    patches = [
+        (taps, "_concat_calls", "mta.taps"),
+        (objectives_dca, "masked_mean_over_tokens", "mta.dca.mean"),
+        (heads_dca, "project_through_output_embedding", "mta.dca.project"),
+    ]
+    originals = [(module, attr, getattr(module, attr)) for module, attr, _ in patches]
+    handles = []
+    for name in ("dca", "bla"):
+        head = getattr(mta.heads, name, None)
+        if head is None:
+            continue
+        handles += _region_hooks(ledger, head, f"mta.{name}.head")
+    try:
+        for module, attr, name in patches:
+            setattr(module, attr, in_region(name, getattr(module, attr)))
+        yield
+    finally:
+        for module, attr, original in originals:
+            setattr(module, attr, original)
+        for handle in handles:
+            handle.remove()
+
+
+def _region_hooks(ledger: StepLedger, module: torch.nn.Module, name: str) -> list[Any]:
+    """Hooks that count ``module``'s forward under ``name`` and mark its outputs' nodes with it."""
+    open_regions: list[Any] = []
+
+    def enter(module: torch.nn.Module, args: Any) -> None:
+        open_regions.append(ledger.region(name))
+        open_regions[-1].__enter__()
+
+    def leave(module: torch.nn.Module, args: Any, output: Any) -> None:
+        ledger.mark(output)
+        open_regions.pop().__exit__(None, None, None)
+
+    return [module.register_forward_pre_hook(enter), module.register_forward_hook(leave)]
+
+
+def tap_slot_tensors(mta: MTA) -> list[torch.Tensor]:
+    """The tensors the taps' slots hold now (kept until the step ends: after the backward under Lightning)."""
+    held: list[Any] = []
+    for tap in mta.taps:
+        held += [tap.value, *getattr(tap, "_recent", ()), *getattr(tap, "_every", ())]
+    return [t for t in held if isinstance(t, torch.Tensor)]
+
+
+def count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta: bool,
+               extra_params: list[torch.Tensor]) -> dict[str, RegionCost]:
+    """One training step (forward, MTA's compute, backward) in a :class:`StepLedger`; the costs by region."""
+    not_activations = [*model.parameters(), *model.buffers(), *extra_params]
+    model.zero_grad(set_to_none=True)
+    torch.manual_seed(0)  # the same captioned objects (a random subset of the matched ones) with MTA on and off
+    with StepLedger(exclude=not_activations) as ledger:
+        with mta.step() if with_mta else mta.detached():
+            out = model.forward_train(batch)
+            loss = 10 * out.losses["loss_det"] + out.losses["loss_lm"]
+            ledger.mark(loss, "stack")
+            if with_mta:
+                ledger.mark(tap_slot_tensors(mta), "mta.taps")  # selections made by the hooks (views, copies)
+                t = out.caption_targets
+                with ledger.region("mta"), mta_regions(ledger, mta):
+                    result = mta.compute(captions=t["captions"], query_index=t["query_index"],
+                                         caption_mask=t["caption_mask"], valid=t["valid"])
+                    ledger.mark(result.loss)
+                ledger.keep(tap_slot_tensors(mta), "mta.taps")
+                loss = loss + result.loss
+            del out
+            loss.backward()
+    model.zero_grad(set_to_none=True)
+    return ledger.cost()
+
+
+def text_encoder_flops(rows: int, tokens: int) -> dict[str, int]:
+    """Forward FLOPs of BLA's text encoders on ``rows`` captions of ``tokens`` tokens, counted on ``meta``.
+
+    The encoder runs when a caption's target is not cached yet (``mta.text_cache_dir`` and the callback's
+    ``warm_captions`` fill the cache before training). CLIP ViT-B's text tower (``CLIPTextConfig()``'s defaults:
+    width 512, 12 layers, 8 heads, 77 positions, projection 512) and all-MiniLM-L6-v2 (BERT, width 384, 6 layers,
+    12 heads, MLP 1536), built from their configs, random weights.
+    """
+    from transformers import BertConfig, BertModel, CLIPTextConfig, CLIPTextModelWithProjection
+
+    found = {}
+    encoders = {
+        "clip_vit_b_text": lambda: CLIPTextModelWithProjection(CLIPTextConfig()),
+        "minilm_l6": lambda: BertModel(BertConfig(hidden_size=384, num_hidden_layers=6, num_attention_heads=12,
+                                                   intermediate_size=1536)),
+    }
+    for name, make in encoders.items():
+        with torch.device("meta"):
+            encoder = make().eval()
+        ids = torch.zeros(rows, tokens, dtype=torch.long, device="meta")
+        with torch.no_grad(), StepLedger() as ledger:
+            encoder(input_ids=ids)
+        found[name] = sum(c.flops for c in ledger.cost().values())
+    return found
+
+
+# ---------------------------------------------------------------- summarising
+def summarise(spec: dict[str, Any], model: torch.nn.Module, mta: MTA, batch: dict[str, Any],
+              on: dict[str, RegionCost], off: dict[str, RegionCost], extra: list[torch.Tensor]) -> dict[str, Any]:
+    """The scenario's figures: FLOPs and bytes of the stack and of MTA's parts, shares, the stack check."""
+    head_ids = {id(p) for p in mta.heads.parameters()}
+    with mta.detached():
+        stack_params = [*model.parameters(), *extra]
+    stack_static = parameter_bytes(stack_params)
+    heads_static = parameter_bytes(mta.heads.parameters())
+    stack = on.get("stack", RegionCost())
+    unmarked = on.get("unmarked", RegionCost())
+    parts = {name: on[name] for name in MTA_REGIONS if name in on}
+    mta_flops = sum(c.flops for c in parts.values()) + unmarked.flops
+    stack_flops = stack.flops
+    off_flops = sum(c.flops for c in off.values())
+    mta_activation_bytes = sum(c.bytes for c in parts.values()) + unmarked.bytes
+    mta_bytes = heads_static["params"] + heads_static["grads"] + heads_static["adamw"] + mta_activation_bytes
+    stack_static_total = stack_static["params"] + stack_static["grads"] + stack_static["adamw"]
+    stack_activations = stack.bytes
+    stack_bytes_lower = stack_static_total + stack_activations - stack.attention_bytes
+    llm = model.caption_head.llm
+    vocab = llm.get_output_embeddings().weight.shape[0]
+    logits_shape = tap_logits_shape(mta, model, batch)
+    itemsize = torch.empty((), dtype=llm.get_output_embeddings().weight.dtype).element_size()
+    return {
+        "scenario": spec["name"],
+        "real_size": spec["real"],
+        "vocab": vocab,
+        "image_size": list(spec["image_size"]),
+        "caption_rows": logits_shape[0],
+        "logits_positions": logits_shape[1],
+        "stack_parameters": sum(p.numel() for p in stack_params),
+        "stack_trainable": sum(p.numel() for p in stack_params if p.requires_grad),
+        "head_parameters": sum(p.numel() for p in mta.heads.parameters() if id(p) in head_ids),
+        "flops": {
+            "stack_forward": stack.forward_flops,
+            "stack_backward": stack.backward_flops,
+            "stack": stack_flops,
+            "mta": mta_flops,
+            "mta_parts": {name: {"forward": c.forward_flops, "backward": c.backward_flops} for name, c in parts.items()},
+            "unmarked": unmarked.flops,
+            "mta_share": mta_flops / (stack_flops + mta_flops),
+            "off_step": off_flops,
+            "stack_check_equal": off_flops == stack_flops,
+        },
+        "bytes": {
+            "stack_params": stack_static["params"],
+            "stack_grads": stack_static["grads"],
+            "stack_adamw": stack_static["adamw"],
+            "stack_activations": stack_activations,
+            "stack_attention_activations": stack.attention_bytes,
+            "stack_step_lower_bound": stack_bytes_lower,
+            "heads_params": heads_static["params"],
+            "heads_grads": heads_static["grads"],
+            "heads_adamw": heads_static["adamw"],
+            "mta_parts": {name: {"saved": c.saved_bytes, "kept": c.kept_bytes} for name, c in parts.items()},
+            "mta_activations": mta_activation_bytes,
+            "mta": mta_bytes,
+            "mta_share": mta_bytes / (stack_bytes_lower + mta_bytes),
+            "off_activations": sum(c.bytes for c in off.values()),
+            "logits": logits_shape[0] * logits_shape[1] * vocab * itemsize,
+            "call_all_copy_per_extra_sample": logits_shape[0] * logits_shape[1] * vocab * itemsize,
+        },
+    }
+
+
+def tap_logits_shape(mta: MTA, model: torch.nn.Module, batch: dict[str, Any]) -> tuple[int, int]:
+    """Rows and positions of the caption logits of this batch (the DCA tap's tensor), from the tokenizer."""
+    rows = model.captions_per_sample * len(batch["gt_captions"])
+    words = [c for caps in batch["gt_captions"] for c in caps]
+    ids = model.tokenizer(words, add_special_tokens=False)["input_ids"]
+    longest = min(max(len(i) for i in ids), model.max_caption_tokens)
+    return rows, model.caption_head.num_visual_tokens + longest + 2
+
+
+def run(names: list[str]) -> dict[str, Any]:
+    """Every scenario of ``names``: their figures, and the text encoders' forward FLOPs."""
+    results: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(), "scenarios": []}
+    for name in names:
+        spec = scenario_spec(name)
+        start = time.process_time()
+        model, mta, batch, extra = build_scenario(spec)
+        on = count_step(model, mta, batch, True, extra)
+        off = count_step(model, mta, batch, False, extra)
+        figures = summarise(spec, model, mta, batch, on, off, extra)
+        figures["cpu_seconds"] = time.process_time() - start
+        results["scenarios"].append(figures)
+        print(line(figures), flush=True)
+        del model, mta, batch, extra
+    results["text_encoder_forward_flops_8x77"] = text_encoder_flops(8, 77)
+    return results
+
+
+def _g(value: float) -> str:
+    return f"{value / 1e9:,.1f} G" if value >= 1e8 else f"{value / 1e6:,.2f} M"
+
+
+def _mib(value: float) -> str:
+    return f"{value / 2**20:,.1f} MiB"
+
+
+def line(f: dict[str, Any]) -> str:
+    fl, by = f["flops"], f["bytes"]
+    return (
+        f"{f['scenario']:>16}: V {f['vocab']:,}, logits [{f['caption_rows']}, {f['logits_positions']}, V]; "
+        f"FLOPs stack {_g(fl['stack'])} (fwd {_g(fl['stack_forward'])}), MTA {_g(fl['mta'])} = "
+        f"{100 * fl['mta_share']:.4f} % (stack check {'equal' if fl['stack_check_equal'] else 'DIFFERS'}); "
+        f"bytes stack >= {_mib(by['stack_step_lower_bound'])}, MTA {_mib(by['mta'])} = {100 * by['mta_share']:.3f} %"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", nargs="+", default=list(DEFAULT_SCENARIOS),
+                        help=f"among {ALL_SCENARIOS} (or paper-V, real-V-S)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = run(args.scenario)
+    print("text encoders' forward on 8 captions x 77 tokens (targets not cached): "
+          + ", ".join(f"{k} {_g(v)}" for k, v in results["text_encoder_forward_flops_8x77"].items()))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
