@@ -96,11 +96,14 @@ def assign_queries(
         reg_weight: weight of the L1 cost.
 
     Returns:
-        The :class:`Assignment`, sorted by GT index.
+        The :class:`Assignment`, sorted by GT index. The cost is computed in fp32 whatever the inputs' dtype.
     """
     if gt_codes.shape[0] == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=cls_logits.device)
         return Assignment(empty, empty.clone())
+    # the cost in fp32, as BEVFormer's loss (mmcv `force_fp32`): under fp16 autocast the focal cost's eps (1e-12)
+    # underflows and a saturated sigmoid gives log(0) = -inf
+    cls_logits, bbox_preds, gt_codes = cls_logits.float(), bbox_preds.float(), gt_codes.float()
     cost = cls_weight * focal_cost(cls_logits, gt_labels) + reg_weight * box_l1_cost(
         bbox_preds, gt_codes
     )
