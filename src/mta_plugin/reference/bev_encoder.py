@@ -24,6 +24,7 @@ pixel ``(u, v)`` has its first pixel centre at ``(0, 0)``.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 
 import torch
@@ -85,8 +86,25 @@ def project_to_cameras(
     Returns:
         ``grid`` ``[B, N, P, 2]``: ``(u, v)`` normalised for ``grid_sample(align_corners=False)``
         (``-1`` and ``1`` are the outer image edges); ``valid`` ``[B, N, P]`` bool: in front of
-        the camera and inside the image.
+        the camera and inside the image. Computed in fp32 outside autocast, as BEVFormer's
+        ``point_sampling`` (``force_fp32``): in fp16 the pixel coordinates of points near or behind
+        a camera overflow (inf), and ``grid_sample`` turns them into NaN features.
     """
+    try:
+        full_precision = torch.autocast(device_type=points.device.type, enabled=False)
+    except RuntimeError:  # a device type autocast does not know
+        full_precision = contextlib.nullcontext()
+    with full_precision:
+        return _project(points.float(), intrinsics.float(), cam2ego.float(), image_hw, min_depth)
+
+
+def _project(
+    points: torch.Tensor,
+    intrinsics: torch.Tensor,
+    cam2ego: torch.Tensor,
+    image_hw: tuple[int, int],
+    min_depth: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     rotation = cam2ego[..., :3, :3]
     translation = cam2ego[..., :3, 3]
     offset = points.view(1, 1, -1, 3) - translation.unsqueeze(2)
