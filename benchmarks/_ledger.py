@@ -226,7 +226,9 @@ class StepLedger(FlopCounterMode):
     # ------------------------------------------------------------ results
     def cost(self) -> dict[str, RegionCost]:
         """Per region: FLOPs (forward, backward, by operation) and bytes (saved, attention's part, kept)."""
-        costs = {name: RegionCost(c.forward_flops, c.backward_flops, ops=dict(c.ops)) for name, c in self._costs.items()}
+        costs = {
+            name: RegionCost(c.forward_flops, c.backward_flops, ops=dict(c.ops)) for name, c in self._costs.items()
+        }
         for saved in self._saved.values():
             cost = costs.setdefault(saved.region, RegionCost())
             cost.saved_bytes += saved.nbytes

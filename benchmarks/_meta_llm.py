@@ -100,6 +100,10 @@ class MetaDecoderLM(nn.Module):
         unused = {id(base.get_input_embeddings().weight), id(base.get_output_embeddings().weight)}
         return [p for p in self.decoder.parameters() if id(p) not in unused]
 
+    def decoder_tensors(self) -> list[torch.Tensor]:
+        """Every parameter and buffer of the decoder: none of them is an activation when saved."""
+        return [*self.decoder.parameters(), *self.decoder.buffers()]
+
     def forward(self, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor | None = None) -> Any:
         from transformers.modeling_outputs import CausalLMOutputWithPast
 
@@ -111,6 +115,8 @@ def build_real_size_stack(
     caption_tokens: int,
     corpus: list[str],
     dtype: torch.dtype = torch.bfloat16,
+    preset: str = "paper",
+    llm_sizes: dict[str, int] | None = None,
 ) -> nn.Module:
     """The paper preset (TOD3Cap's detector and Q-Former sizes) with LLaMA-7B + TOD3Cap's adapter on ``meta``.
 
@@ -119,6 +125,8 @@ def build_real_size_stack(
         caption_tokens: ``max_caption_tokens`` (the caption rows are ``<s>`` + that many + ``</s>``).
         corpus: captions for the word-level tokenizer (its ids stay below ``vocab``).
         dtype: the LM's dtype (TOD3Cap keeps its frozen LLaMA in fp16: ``torch.cuda.HalfTensor``).
+        preset: the preset of everything but the LM (tests: ``"demo"``).
+        llm_sizes: the LM's and adapter's sizes (default :data:`REAL_SIZE_LLM`; tests: small ones).
 
     Returns:
         The stack; only the LLaMA-Adapter's prompts and gates of the LM train (``llm_trainable="adapter"``).
@@ -128,9 +136,9 @@ def build_real_size_stack(
     from mta_plugin.reference.llm import apply_llama_adapter, build_small_llama, set_llm_trainable
 
     torch.manual_seed(0)
-    model = build_reference_stack("paper", caption_corpus=corpus, max_caption_tokens=caption_tokens,
+    model = build_reference_stack(preset, caption_corpus=corpus, max_caption_tokens=caption_tokens,
                                   llm_trainable="adapter")
-    cfg = {**model.build_config, **REAL_SIZE_LLM}
+    cfg = {**model.build_config, **(REAL_SIZE_LLM if llm_sizes is None else llm_sizes)}
     tok = model.tokenizer
     if len(tok) > vocab:
         raise ValueError(f"Expected a vocabulary of at least the tokenizer's {len(tok)} ids, got {vocab}")

@@ -177,11 +177,26 @@ def tap_slot_tensors(mta: MTA) -> list[torch.Tensor]:
 
 
 def count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta: bool,
-               extra_params: list[torch.Tensor]) -> dict[str, RegionCost]:
-    """One training step (forward, MTA's compute, backward) in a :class:`StepLedger`; the costs by region."""
-    not_activations = [*model.parameters(), *model.buffers(), *extra_params]
+               extra_params: list[torch.Tensor], keep_tap_slots: bool = False) -> dict[str, RegionCost]:
+    """One training step (forward, MTA's compute, backward) in a :class:`StepLedger`; the costs by region.
+
+    ``keep_tap_slots``: the taps keep their captures until the step ends, as before ``MTA.compute`` released
+    them (to measure what the release saves).
+    """
+    meta_decoders = [m.decoder_tensors() for m in model.modules() if hasattr(m, "decoder_tensors")]
+    not_activations = [*model.parameters(), *model.buffers(), *extra_params, *sum(meta_decoders, [])]
     model.zero_grad(set_to_none=True)
     torch.manual_seed(0)  # the same captioned objects (a random subset of the matched ones) with MTA on and off
+    if keep_tap_slots:
+        mta.taps.release = lambda: None  # an instance attribute: MTA.compute's release does nothing
+    try:
+        return _count_step(model, mta, batch, with_mta, not_activations)
+    finally:
+        mta.taps.__dict__.pop("release", None)
+
+
+def _count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta: bool,
+                not_activations: list[torch.Tensor]) -> dict[str, RegionCost]:
     with StepLedger(exclude=not_activations) as ledger:
         with mta.step() if with_mta else mta.detached():
             out = model.forward_train(batch)
@@ -267,7 +282,9 @@ def summarise(spec: dict[str, Any], model: torch.nn.Module, mta: MTA, batch: dic
             "stack_backward": stack.backward_flops,
             "stack": stack_flops,
             "mta": mta_flops,
-            "mta_parts": {name: {"forward": c.forward_flops, "backward": c.backward_flops} for name, c in parts.items()},
+            "mta_parts": {
+                name: {"forward": c.forward_flops, "backward": c.backward_flops} for name, c in parts.items()
+            },
             "unmarked": unmarked.flops,
             "mta_share": mta_flops / (stack_flops + mta_flops),
             "off_step": off_flops,
@@ -303,14 +320,15 @@ def tap_logits_shape(mta: MTA, model: torch.nn.Module, batch: dict[str, Any]) ->
     return rows, model.caption_head.num_visual_tokens + longest + 2
 
 
-def run(names: list[str]) -> dict[str, Any]:
+def run(names: list[str], keep_tap_slots: bool = False) -> dict[str, Any]:
     """Every scenario of ``names``: their figures, and the text encoders' forward FLOPs."""
-    results: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(), "scenarios": []}
+    results: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(),
+                               "keep_tap_slots": keep_tap_slots, "scenarios": []}
     for name in names:
         spec = scenario_spec(name)
         start = time.process_time()
         model, mta, batch, extra = build_scenario(spec)
-        on = count_step(model, mta, batch, True, extra)
+        on = count_step(model, mta, batch, True, extra, keep_tap_slots)
         off = count_step(model, mta, batch, False, extra)
         figures = summarise(spec, model, mta, batch, on, off, extra)
         figures["cpu_seconds"] = time.process_time() - start
@@ -344,10 +362,12 @@ def main() -> None:
     parser.add_argument("--scenario", nargs="+", default=list(DEFAULT_SCENARIOS),
                         help=f"among {ALL_SCENARIOS} (or paper-V, real-V-S)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--keep-tap-slots", action="store_true",
+                        help="the taps keep their captures through the backward (before MTA.compute released them)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    results = run(args.scenario)
+    results = run(args.scenario, args.keep_tap_slots)
     print("text encoders' forward on 8 captions x 77 tokens (targets not cached): "
           + ", ".join(f"{k} {_g(v)}" for k, v in results["text_encoder_forward_flops_8x77"].items()))
     if args.json:
