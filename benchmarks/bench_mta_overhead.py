@@ -15,10 +15,12 @@ its token embeddings and ``lm_head`` are resized to V rows and frozen with the r
 (only the LLaMA-Adapter trains), so the caption logits DCA reads are ``[M, T, V]``.
 
 Paper dimensions (preset ``paper``): 900 queries, 6 decoder layers, 256-d, 50x50 BEV, 8 Q-Former
-blocks of 768 / 16 heads, 8 captioned objects per sample. Peak memory on CPU is the peak RSS of one
+blocks of 768 / 16 heads, 8 captioned objects per sample. Peak memory on CPU is the peak RSS of a
 child process per mode during two training steps after a warm-up step (the kernel's VmHWM, reset through
-``/proc/self/clear_refs``; the CPU allocator has no per-step peak counter); the "off" child is the stack built
-without MTA heads.
+``/proc/self/clear_refs``; the CPU allocator has no per-step peak counter), ``--mem-pairs`` interleaved
+pairs of children; the "off" child is the stack built without MTA heads. On a machine shared with other
+work, the process CPU-time ratio is the figure to read (wall time moves with the other processes), and
+``--threads 1`` keeps OpenMP's spinning threads out of the CPU time.
 """
 
 from __future__ import annotations
@@ -253,6 +255,24 @@ def time_inference(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def peak_memory_pairs(args: argparse.Namespace) -> dict[str, Any]:
+    """Peak memory MTA on vs off: ``--mem-pairs`` interleaved pairs of measurements (children on the CPU).
+
+    Returns the medians (MiB) of each mode and the median and quartiles of the paired ratios on / off.
+    """
+    peaks: dict[bool, list[float]] = {False: [], True: []}
+    for pair in range(args.mem_pairs):
+        for mode in ((False, True) if pair % 2 == 0 else (True, False)):
+            peaks[mode].append(peak_memory(args, mode))
+    return {
+        "peak_mem_mib_off": statistics.median(peaks[False]),
+        "peak_mem_mib_on": statistics.median(peaks[True]),
+        "peak_mem_ratio_paired": _paired(peaks, True, False),
+        "peak_mem_mib_off_all": peaks[False],
+        "peak_mem_mib_on_all": peaks[True],
+    }
+
+
 def peak_memory(args: argparse.Namespace, with_mta: bool) -> float:
     """Peak memory of training steps in one mode: CUDA allocator peak, or a child process's peak RSS (MiB)."""
     if args.device.startswith("cuda"):
@@ -263,7 +283,7 @@ def peak_memory(args: argparse.Namespace, with_mta: bool) -> float:
         for _ in range(2):
             train_step(model, mta, batch, opt, with_mta)
         return torch.cuda.max_memory_allocated() / 2**20
-    cmd = [sys.executable, __file__, "--child-mode", "on" if with_mta else "off", *sys.argv[1:]]
+    cmd = [sys.executable, __file__, "--child-mode", "on" if with_mta else "off", *args.argv]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return float(json.loads(out.strip().splitlines()[-1])["peak_rss_mib"])
 
@@ -316,9 +336,12 @@ def main() -> None:
         "--llm-trainable", choices=["adapter", "adapter+vocab"], default=None,
         help="what of the LM trains (default: the preset's; 'adapter' with --vocab, as the paper)",
     )
+    parser.add_argument("--mem-pairs", type=int, default=3,
+                        help="interleaved pairs of peak-memory measurements (one child process per mode and pair)")
     parser.add_argument("--child-mode", choices=["on", "off"], default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", default=None, help="also write the results to this file")
     args = parser.parse_args()
+    args.argv = sys.argv[1:]
     if args.child_mode:
         return child(args)
     torch.set_num_threads(args.threads)
@@ -331,23 +354,31 @@ def main() -> None:
         "reps": args.reps,
         "threads": args.threads,
         "torch": torch.__version__,
+        "loadavg_1min_start": os.getloadavg()[0],
     }
     result.update(time_training(args))
     result.update(time_inference(args))
-    mem_off, mem_on = peak_memory(args, False), peak_memory(args, True)
-    result.update(peak_mem_mib_off=mem_off, peak_mem_mib_on=mem_on, peak_mem_ratio_on_off=mem_on / mem_off)
-    tp, ip = result["train_ratio_paired"], result["infer_ratio_paired"]
+    result.update(peak_memory_pairs(args))
+    mem_off, mem_on = result["peak_mem_mib_off"], result["peak_mem_mib_on"]
+    result["peak_mem_ratio_on_off"] = mem_on / mem_off
+    tp, ip, cp, mp = (result[k] for k in ("train_ratio_paired", "infer_ratio_paired", "train_cpu_ratio_paired",
+                                          "peak_mem_ratio_paired"))
     sizes = result["sizes"]
     print(
         f"parameters     stack {sizes['stack_params']:,} ({sizes['stack_trainable']:,} trainable), MTA heads "
         f"{sizes['head_params']:,} (Φ^cap {sizes['cap_proj_params']:,}); LM vocabulary {sizes['vocab']:,}"
     )
     print(
-        f"training step  off {result['train_step_s_off'] * 1e3:9.1f} ms   on {result['train_step_s_on'] * 1e3:9.1f} ms"
-        f"   ratio on/off {result['train_ratio_on_off']:.3f}   (paired reps: median {tp['median']:.3f},"
-        f" IQR {tp['q1']:.3f}..{tp['q3']:.3f}; CPU time ratio {result['train_cpu_ratio_on_off']:.3f})"
+        f"training step  CPU time off {result['train_cpu_s_off'] * 1e3:9.1f} ms   "
+        f"on {result['train_cpu_s_on'] * 1e3:9.1f} ms   ratio on/off (paired reps: median {cp['median']:.3f}, "
+        f"IQR {cp['q1']:.3f}..{cp['q3']:.3f});"
+        f" wall off {result['train_step_s_off'] * 1e3:.1f} ms, on {result['train_step_s_on'] * 1e3:.1f} ms,"
+        f" paired median {tp['median']:.3f}, IQR {tp['q1']:.3f}..{tp['q3']:.3f}"
     )
-    print(f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off {mem_on / mem_off:.3f}")
+    print(
+        f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off (paired, {args.mem_pairs} pairs:"
+        f" median {mp['median']:.3f}, IQR {mp['q1']:.3f}..{mp['q3']:.3f})"
+    )
     print(
         f"inference      bare {result['infer_s_bare'] * 1e3:8.1f} ms   "
         f"detached {result['infer_s_detached'] * 1e3:8.1f} ms"
@@ -360,7 +391,8 @@ def main() -> None:
         f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
         f"{result['export']['bare_num_parameters']:,}"
     )
-    print(f"load average during the run: {os.getloadavg()[0]:.2f} (1 min), {args.threads} torch threads")
+    print(f"load average: {result['loadavg_1min_start']:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
+          f"(1 min), {args.threads} torch threads")
     result["loadavg_1min_end"] = os.getloadavg()[0]
     if args.json:
         with open(args.json, "w") as f:
