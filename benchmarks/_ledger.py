@@ -12,7 +12,13 @@ there, for the stack and for MTA alike. Attention is counted on the math path (`
 the meta device takes anyway): forward ``QKᵀ`` and ``PV``, backward the four products of their gradients, so
 the CPU and the meta device count the same step the same.
 
-**Bytes** are what a step keeps for its backward: every tensor that autograd saves during the forward
+**Peak bytes** are the most bytes of tensors alive at once during the step (:attr:`StepLedger.peak_bytes`): every
+tensor an operation inside the ledger creates is counted from its creation until its storage is freed (a
+finalizer on the storage), on every device together; tensors made before the ledger (parameters, the batch) are
+not counted, and neither are the allocator's caching and an operation's own scratch space. The difference of two
+steps' peaks (MTA on and off) is what MTA adds at the step's worst moment, transients included.
+
+**Kept bytes** are what a step keeps for its backward: every tensor that autograd saves during the forward
 (``torch.autograd.graph.saved_tensors_hooks``), counted once per storage (a view counts its whole storage,
 as the allocator does), parameters and buffers left out (they are counted as parameters), attributed to the
 region that saved it first. Tensors that other references keep alive through the backward (the taps' slots)
@@ -24,6 +30,7 @@ The meta device works the same: a meta tensor has a storage with a size and no d
 from __future__ import annotations
 
 import contextlib
+import weakref
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -120,7 +127,13 @@ class StepLedger(FlopCounterMode):
         self._costs: dict[str, RegionCost] = defaultdict(RegionCost)
         self._saved: dict[tuple[str, int], Saved] = {}
         self._kept: dict[tuple[str, int], Saved] = {}
-        self._hold: list[Any] = []  # storages stay alive while counted: no address is reused for another one
+        self._live: dict[tuple[str, int], tuple[int, weakref.finalize]] = {}
+        self._live_bytes = 0
+        self.peak_bytes = 0
+        """The most bytes of tensors created inside the ledger alive at once (see the module docstring)."""
+        self.peak_region = ""
+        """The region running when :attr:`peak_bytes` was reached (``"backward"`` during the backward)."""
+        self._counting = False
         self._in_attention = 0
         self._stack = contextlib.ExitStack()
 
@@ -171,15 +184,50 @@ class StepLedger(FlopCounterMode):
                 cost = self._costs[node.metadata.get(LABEL_KEY, "unmarked")]
                 cost.backward_flops += flops
             cost.ops[str(func_packet)] += flops
+        if self._counting:
+            self._track(out)
         return out
+
+    def _track(self, out: Any) -> None:
+        for tensor in torch.utils._pytree.tree_leaves(out):
+            if not isinstance(tensor, torch.Tensor) or tensor.layout != torch.strided:
+                continue
+            storage = tensor.untyped_storage()
+            key = (tensor.device.type, storage._cdata)
+            if key in self._live or key in self._exclude:
+                continue
+            nbytes = storage.nbytes()
+            self._live[key] = (nbytes, weakref.finalize(storage, self._free, key))
+            self._live_bytes += nbytes
+            if self._live_bytes > self.peak_bytes:
+                self.peak_bytes = self._live_bytes
+                self.peak_region = "backward" if torch._C._current_autograd_node() is not None else self.current
+
+    def _free(self, key: tuple[str, int]) -> None:
+        entry = self._live.pop(key, None)
+        if entry is not None:
+            self._live_bytes -= entry[0]
+
+    def untrack(self, tensors: Any) -> None:
+        """Stop counting the storages of ``tensors`` as alive (stand-ins that the real step would not hold)."""
+        for t in _tensors(tensors):
+            entry = self._live.pop(storage_key(t), None)
+            if entry is not None:
+                entry[1].detach()
+                self._live_bytes -= entry[0]
+
+    @property
+    def live_bytes(self) -> int:
+        """Bytes of the tensors created inside the ledger that are alive now."""
+        return self._live_bytes
 
     def _pack(self, tensor: torch.Tensor) -> torch.Tensor:
         if isinstance(tensor, torch.Tensor) and tensor.layout == torch.strided:
             key = storage_key(tensor)
             if key not in self._exclude and key not in self._saved:
-                storage = tensor.untyped_storage()
-                self._hold.append(storage)
-                self._saved[key] = Saved(storage.nbytes(), self.current, tensor.device.type, self._in_attention > 0)
+                # a saved storage lives until the backward: no other storage takes its address before then
+                nbytes = tensor.untyped_storage().nbytes()
+                self._saved[key] = Saved(nbytes, self.current, tensor.device.type, self._in_attention > 0)
         return tensor
 
     def keep(self, tensors: Any, name: str) -> int:
@@ -190,10 +238,9 @@ class StepLedger(FlopCounterMode):
             key = storage_key(t)
             if key in self._exclude or key in self._saved or key in self._kept:
                 continue
-            storage = t.untyped_storage()
-            self._hold.append(storage)
-            self._kept[key] = Saved(storage.nbytes(), name, t.device.type)
-            added += storage.nbytes()
+            nbytes = t.untyped_storage().nbytes()
+            self._kept[key] = Saved(nbytes, name, t.device.type)
+            added += nbytes
         return added
 
     def _attention(self, original: Any) -> Any:
@@ -215,13 +262,16 @@ class StepLedger(FlopCounterMode):
         self._stack.callback(setattr, functional, "scaled_dot_product_attention", original)
         super().__enter__()
         _ACTIVE.append(self)
+        self._counting = True
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        self._counting = False
+        for _, finalizer in self._live.values():
+            finalizer.detach()
         _ACTIVE.remove(self)
         super().__exit__(*exc)
         self._stack.close()
-        self._hold.clear()
 
     # ------------------------------------------------------------ results
     def cost(self) -> dict[str, RegionCost]:

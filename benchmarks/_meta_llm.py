@@ -53,19 +53,30 @@ class _DecoderOnMeta(torch.autograd.Function):
         ledger = active_ledger()
         if ledger is not None:
             ledger.mark(logits)  # the decoder's nodes belong to the region that ran it (the stack)
+            ledger.untrack([meta_in, logits])  # stand-ins: the real step holds the CPU embeds and CPU logits only
         ctx.meta = (meta_in, logits)
         ctx.device = embeds.device
         return torch.zeros(logits.shape, dtype=logits.dtype, device=embeds.device)
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, None]:
+        from _ledger import active_ledger
+
         meta_in, logits = ctx.meta
         ctx.meta = None
+        shape, dtype = meta_in.shape, meta_in.dtype
+        meta_grad = grad.to("meta")
+        ledger = active_ledger()
+        if ledger is not None:
+            ledger.untrack(meta_grad)  # a stand-in for `grad` itself
         # the decoder's own backward on meta: input gradients and the adapter's weight gradients, as the real LM's
-        torch.autograd.backward(logits, grad.to("meta"))
+        torch.autograd.backward(logits, meta_grad)
+        if ledger is not None:
+            ledger.untrack(meta_in.grad)  # its CPU twin below is the real step's gradient of the embeds
+        del meta_in, logits, meta_grad
         if not ctx.needs_input_grad[0]:
             return None, None
-        return torch.zeros(meta_in.shape, dtype=meta_in.dtype, device=ctx.device), None
+        return torch.zeros(shape, dtype=dtype, device=ctx.device), None
 
 
 class MetaDecoderLM(nn.Module):

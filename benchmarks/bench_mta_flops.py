@@ -20,11 +20,15 @@ Scenarios (``--scenario``, several allowed; default: all of them):
   tokens as TOD3Cap pads every caption row (``max_words = 512`` in its dataset); the LM sees 10 visual tokens
   more (the reference stack feeds them as a prefix, TOD3Cap adds them to its adapter prompts).
 
-The bytes of a step are its parameters, the gradients and AdamW moments of what trains, and the tensors kept
-for the backward (saved by autograd; for MTA also what its tap slots hold through the backward, which the
-Lightning callback clears at ``on_train_batch_end``). The step's total leaves out every tensor first saved
-inside an attention call (a fused kernel keeps fewer) and the allocator's transients: a lower bound, so MTA's
-share of it is an upper bound.
+The memory of a step is its parameters and AdamW moments (resident) plus the peak of the tensors the step
+creates, alive at once (activations, gradients, transients; ``_ledger.StepLedger.peak_bytes``); MTA's is its
+heads' parameters and moments plus the difference of the two steps' peaks. Attention runs on the math path
+here, which keeps the attention probabilities for the backward where a fused kernel keeps none:
+``mta_share_conservative`` divides by the stack's memory less every tensor first saved inside an attention
+call (more than a fused kernel saves), so it is an upper bound of MTA's share. Not counted on either side:
+the allocator's caching and fragmentation and an operation's scratch space. The breakdown ``kept`` says what
+each part keeps for the backward (saved tensors; for MTA also what its tap slots hold until the step ends:
+nothing since ``MTA.compute`` releases them, ``--keep-tap-slots`` shows the step before).
 
     python benchmarks/bench_mta_flops.py                         # every default scenario (~25 min on 2 cores)
     python benchmarks/bench_mta_flops.py --scenario demo paper --json flops.json
@@ -39,6 +43,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -176,9 +181,24 @@ def tap_slot_tensors(mta: MTA) -> list[torch.Tensor]:
     return [t for t in held if isinstance(t, torch.Tensor)]
 
 
+@dataclass
+class StepCount:
+    """One counted step: the costs by region, and the most bytes of the step's tensors alive at once."""
+
+    costs: dict[str, RegionCost]
+    peak_bytes: int
+    peak_region: str
+
+    def __getitem__(self, region: str) -> RegionCost:
+        return self.costs[region]
+
+    def get(self, region: str, default: Any = None) -> Any:
+        return self.costs.get(region, default)
+
+
 def count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta: bool,
-               extra_params: list[torch.Tensor], keep_tap_slots: bool = False) -> dict[str, RegionCost]:
-    """One training step (forward, MTA's compute, backward) in a :class:`StepLedger`; the costs by region.
+               extra_params: list[torch.Tensor], keep_tap_slots: bool = False) -> StepCount:
+    """One training step (forward, MTA's compute, backward) in a :class:`StepLedger`: costs by region, peak bytes.
 
     ``keep_tap_slots``: the taps keep their captures until the step ends, as before ``MTA.compute`` released
     them (to measure what the release saves).
@@ -196,7 +216,7 @@ def count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta
 
 
 def _count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mta: bool,
-                not_activations: list[torch.Tensor]) -> dict[str, RegionCost]:
+                not_activations: list[torch.Tensor]) -> StepCount:
     with StepLedger(exclude=not_activations) as ledger:
         with mta.step() if with_mta else mta.detached():
             out = model.forward_train(batch)
@@ -213,8 +233,9 @@ def _count_step(model: torch.nn.Module, mta: MTA, batch: dict[str, Any], with_mt
                 loss = loss + result.loss
             del out
             loss.backward()
+    peak = StepCount(ledger.cost(), ledger.peak_bytes, ledger.peak_region)
     model.zero_grad(set_to_none=True)
-    return ledger.cost()
+    return peak
 
 
 def text_encoder_flops(rows: int, tokens: int) -> dict[str, int]:
@@ -245,73 +266,78 @@ def text_encoder_flops(rows: int, tokens: int) -> dict[str, int]:
 
 # ---------------------------------------------------------------- summarising
 def summarise(spec: dict[str, Any], model: torch.nn.Module, mta: MTA, batch: dict[str, Any],
-              on: dict[str, RegionCost], off: dict[str, RegionCost], extra: list[torch.Tensor]) -> dict[str, Any]:
-    """The scenario's figures: FLOPs and bytes of the stack and of MTA's parts, shares, the stack check."""
-    head_ids = {id(p) for p in mta.heads.parameters()}
+              on: StepCount, off: StepCount, extra: list[torch.Tensor]) -> dict[str, Any]:
+    """The scenario's figures: FLOPs and bytes of the stack and of MTA's parts, shares, the stack check.
+
+    Memory of a step = its parameters and AdamW moments (resident) + the peak of the tensors it creates
+    (activations, gradients, transients). MTA's = its heads' parameters and moments + (peak on - peak off).
+    """
     with mta.detached():
         stack_params = [*model.parameters(), *extra]
     stack_static = parameter_bytes(stack_params)
     heads_static = parameter_bytes(mta.heads.parameters())
     stack = on.get("stack", RegionCost())
     unmarked = on.get("unmarked", RegionCost())
-    parts = {name: on[name] for name in MTA_REGIONS if name in on}
+    parts = {name: on[name] for name in MTA_REGIONS if name in on.costs}
     mta_flops = sum(c.flops for c in parts.values()) + unmarked.flops
-    stack_flops = stack.flops
-    off_flops = sum(c.flops for c in off.values())
-    mta_activation_bytes = sum(c.bytes for c in parts.values()) + unmarked.bytes
-    mta_bytes = heads_static["params"] + heads_static["grads"] + heads_static["adamw"] + mta_activation_bytes
-    stack_static_total = stack_static["params"] + stack_static["grads"] + stack_static["adamw"]
-    stack_activations = stack.bytes
-    stack_bytes_lower = stack_static_total + stack_activations - stack.attention_bytes
+    off_flops = sum(c.flops for c in off.costs.values())
+    stack_bytes = stack_static["params"] + stack_static["adamw"] + off.peak_bytes
+    peak_delta = on.peak_bytes - off.peak_bytes
+    mta_bytes = heads_static["params"] + heads_static["adamw"] + peak_delta
     llm = model.caption_head.llm
     vocab = llm.get_output_embeddings().weight.shape[0]
-    logits_shape = tap_logits_shape(mta, model, batch)
-    itemsize = torch.empty((), dtype=llm.get_output_embeddings().weight.dtype).element_size()
+    rows, positions = tap_logits_shape(model, batch)
+    itemsize = llm.get_output_embeddings().weight.element_size()
     return {
         "scenario": spec["name"],
         "real_size": spec["real"],
         "vocab": vocab,
         "image_size": list(spec["image_size"]),
-        "caption_rows": logits_shape[0],
-        "logits_positions": logits_shape[1],
+        "caption_rows": rows,
+        "logits_positions": positions,
         "stack_parameters": sum(p.numel() for p in stack_params),
         "stack_trainable": sum(p.numel() for p in stack_params if p.requires_grad),
-        "head_parameters": sum(p.numel() for p in mta.heads.parameters() if id(p) in head_ids),
+        "head_parameters": sum(p.numel() for p in mta.heads.parameters()),
         "flops": {
             "stack_forward": stack.forward_flops,
             "stack_backward": stack.backward_flops,
-            "stack": stack_flops,
+            "stack": stack.flops,
             "mta": mta_flops,
             "mta_parts": {
                 name: {"forward": c.forward_flops, "backward": c.backward_flops} for name, c in parts.items()
             },
             "unmarked": unmarked.flops,
-            "mta_share": mta_flops / (stack_flops + mta_flops),
+            "mta_share": mta_flops / (stack.flops + mta_flops),
             "off_step": off_flops,
-            "stack_check_equal": off_flops == stack_flops,
+            "stack_check_equal": off_flops == stack.flops,
         },
         "bytes": {
             "stack_params": stack_static["params"],
-            "stack_grads": stack_static["grads"],
             "stack_adamw": stack_static["adamw"],
-            "stack_activations": stack_activations,
-            "stack_attention_activations": stack.attention_bytes,
-            "stack_step_lower_bound": stack_bytes_lower,
+            "stack_peak_live": off.peak_bytes,
+            "stack_peak_region": off.peak_region,
+            "stack": stack_bytes,
             "heads_params": heads_static["params"],
-            "heads_grads": heads_static["grads"],
             "heads_adamw": heads_static["adamw"],
-            "mta_parts": {name: {"saved": c.saved_bytes, "kept": c.kept_bytes} for name, c in parts.items()},
-            "mta_activations": mta_activation_bytes,
+            "mta_peak_live": on.peak_bytes,
+            "mta_peak_region": on.peak_region,
+            "mta_peak_delta": peak_delta,
             "mta": mta_bytes,
-            "mta_share": mta_bytes / (stack_bytes_lower + mta_bytes),
-            "off_activations": sum(c.bytes for c in off.values()),
-            "logits": logits_shape[0] * logits_shape[1] * vocab * itemsize,
-            "call_all_copy_per_extra_sample": logits_shape[0] * logits_shape[1] * vocab * itemsize,
+            "mta_share": mta_bytes / (stack_bytes + mta_bytes),
+            "mta_share_conservative": mta_bytes / (stack_bytes - stack.attention_bytes + mta_bytes),
+            "kept": {
+                "stack_saved": stack.saved_bytes,
+                "stack_saved_in_attention": stack.attention_bytes,
+                "mta_parts": {name: {"saved": c.saved_bytes, "kept": c.kept_bytes} for name, c in parts.items()},
+                "mta": sum(c.bytes for c in parts.values()) + unmarked.bytes,
+            },
+            "logits": rows * positions * vocab * itemsize,
+            "call_all_copy_per_extra_sample": rows * positions * vocab * itemsize,
         },
     }
 
 
-def tap_logits_shape(mta: MTA, model: torch.nn.Module, batch: dict[str, Any]) -> tuple[int, int]:
+def tap_logits_shape(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[int, int]:
     """Rows and positions of the caption logits of this batch (the DCA tap's tensor), from the tokenizer."""
     rows = model.captions_per_sample * len(batch["gt_captions"])
     words = [c for caps in batch["gt_captions"] for c in caps]
@@ -353,7 +379,8 @@ def line(f: dict[str, Any]) -> str:
         f"{f['scenario']:>16}: V {f['vocab']:,}, logits [{f['caption_rows']}, {f['logits_positions']}, V]; "
         f"FLOPs stack {_g(fl['stack'])} (fwd {_g(fl['stack_forward'])}), MTA {_g(fl['mta'])} = "
         f"{100 * fl['mta_share']:.4f} % (stack check {'equal' if fl['stack_check_equal'] else 'DIFFERS'}); "
-        f"bytes stack >= {_mib(by['stack_step_lower_bound'])}, MTA {_mib(by['mta'])} = {100 * by['mta_share']:.3f} %"
+        f"memory stack {_mib(by['stack'])}, MTA {_mib(by['mta'])} = {100 * by['mta_share']:.3f} % "
+        f"(<= {100 * by['mta_share_conservative']:.3f} %)"
     )
 
 

@@ -62,8 +62,9 @@ def test_mta_parts_are_the_hand_counts_of_their_products(demo) -> None:
 @pytest.mark.slow
 def test_the_stack_costs_the_same_with_mta_and_the_slots_keep_nothing_after_compute(demo) -> None:
     model, _, batch, on, off, slots, _ = demo
-    assert sum(c.flops for c in off.values()) == on["stack"].flops
-    assert sum(c.bytes for c in off.values()) == on["stack"].bytes
+    assert sum(c.flops for c in off.costs.values()) == on["stack"].flops
+    assert sum(c.bytes for c in off.costs.values()) == on["stack"].bytes
+    assert on.peak_bytes >= off.peak_bytes > 0  # here the step's peak is in the detector's forward, before MTA
     assert on.get("mta.taps", RegionCost()).kept_bytes == 0
     cfg = model.build_config
     words = max(len(model.tokenizer(c, add_special_tokens=False)["input_ids"]) for c in batch["gt_captions"][0])
@@ -105,7 +106,8 @@ def _counted(meta: bool) -> dict:
 @pytest.mark.slow
 def test_the_meta_decoder_counts_what_the_same_decoder_on_the_cpu_counts() -> None:
     meta, cpu = _counted(meta=True), _counted(meta=False)
-    flops = {k: (c.forward_flops, c.backward_flops) for k, c in meta["on"].items()}
-    assert flops == {k: (c.forward_flops, c.backward_flops) for k, c in cpu["on"].items()}
-    assert {k: c.bytes for k, c in meta["on"].items()} == {k: c.bytes for k, c in cpu["on"].items()}
+    flops = {k: (c.forward_flops, c.backward_flops) for k, c in meta["on"].costs.items()}
+    assert flops == {k: (c.forward_flops, c.backward_flops) for k, c in cpu["on"].costs.items()}
+    assert {k: c.bytes for k, c in meta["on"].costs.items()} == {k: c.bytes for k, c in cpu["on"].costs.items()}
+    assert meta["on"].peak_bytes == cpu["on"].peak_bytes
     assert meta["on"]["stack"].flops > 0 and meta["trainable"] == cpu["trainable"]

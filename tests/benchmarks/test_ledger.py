@@ -91,3 +91,27 @@ def test_parameter_bytes_counts_training_state_of_what_trains() -> None:
     trained = nn.Parameter(torch.zeros(5, dtype=torch.float64))
     assert parameter_bytes([frozen, trained]) == {"params": 80, "trainable": 40, "grads": 40, "adamw": 80}
     assert tensor_bytes([trained, trained[:2]]) == 40
+
+
+@pytest.mark.parametrize("device", ["cpu", "meta"])
+def test_peak_bytes_are_the_most_bytes_alive_at_once(device: str) -> None:
+    x = torch.randn(1000, device=device)  # made before the ledger: not counted
+    w = torch.randn(1000, device=device, requires_grad=True)
+    with StepLedger(exclude=[w]) as ledger:
+        a = x * 2
+        b = a + 1  # a and b: 8000 bytes
+        del a
+        c = b * 3
+        assert ledger.live_bytes == ledger.peak_bytes == 8000
+        del b, c
+        p = x * w  # 4000 bytes; the product saves x and w, which are not the ledger's
+        y = p.sum()  # 4 bytes; its backward needs only p's shape
+        del p
+        assert ledger.live_bytes == 4
+        y.backward()  # the scalar gradient of y (4 bytes) and the gradient of w (4000 bytes, kept as w.grad)
+        assert ledger.live_bytes == 4 + 4000 and w.grad is not None
+    assert ledger.peak_bytes == 8000
+    with StepLedger(exclude=[w]) as ledger:
+        w.grad = None
+        (x * w).sum().backward()  # the product (4000) is freed once the sum exists: it never meets w.grad
+    assert ledger.peak_bytes == 4 + 4 + 4000 and ledger.peak_region == "backward"
