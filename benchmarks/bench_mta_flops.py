@@ -40,7 +40,9 @@ import argparse
 import contextlib
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -346,21 +348,34 @@ def tap_logits_shape(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[int
     return rows, model.caption_head.num_visual_tokens + longest + 2
 
 
-def run(names: list[str], keep_tap_slots: bool = False) -> dict[str, Any]:
-    """Every scenario of ``names``: their figures, and the text encoders' forward FLOPs."""
-    results: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(),
-                               "keep_tap_slots": keep_tap_slots, "scenarios": []}
+def run_scenario(name: str, keep_tap_slots: bool = False) -> dict[str, Any]:
+    """One scenario's figures (built, counted with MTA on and off, summarised) in this process."""
+    spec = scenario_spec(name)
+    start = time.process_time()
+    model, mta, batch, extra = build_scenario(spec)
+    on = count_step(model, mta, batch, True, extra, keep_tap_slots)
+    off = count_step(model, mta, batch, False, extra)
+    figures = summarise(spec, model, mta, batch, on, off, extra)
+    figures["cpu_seconds"] = time.process_time() - start
+    return figures
+
+
+def run(names: list[str], keep_tap_slots: bool = False, threads: int = 2) -> dict[str, Any]:
+    """Every scenario of ``names``, each in a process of its own (nothing of one scenario's models, hooks or
+    memory is left in the next: the peak of a paper-preset step counted after other scenarios in one process came
+    out one logits tensor higher), and the text encoders' forward FLOPs."""
+    results: dict[str, Any] = {"torch": torch.__version__, "threads": threads, "keep_tap_slots": keep_tap_slots,
+                               "scenarios": []}
     for name in names:
-        spec = scenario_spec(name)
-        start = time.process_time()
-        model, mta, batch, extra = build_scenario(spec)
-        on = count_step(model, mta, batch, True, extra, keep_tap_slots)
-        off = count_step(model, mta, batch, False, extra)
-        figures = summarise(spec, model, mta, batch, on, off, extra)
-        figures["cpu_seconds"] = time.process_time() - start
+        with tempfile.TemporaryDirectory() as tmp:
+            out = os.path.join(tmp, "scenario.json")
+            cmd = [sys.executable, os.path.abspath(__file__), "--one-scenario", name, "--json", out,
+                   "--threads", str(threads), *(["--keep-tap-slots"] if keep_tap_slots else [])]
+            subprocess.run(cmd, check=True)
+            with open(out) as f:
+                figures = json.load(f)
         results["scenarios"].append(figures)
         print(line(figures), flush=True)
-        del model, mta, batch, extra
     results["text_encoder_forward_flops_8x77"] = text_encoder_flops(8, 77)
     return results
 
@@ -384,6 +399,39 @@ def line(f: dict[str, Any]) -> str:
     )
 
 
+def markdown(results: dict[str, Any]) -> str:
+    """The results as two Markdown tables: FLOPs and memory per scenario, and MTA's FLOPs by part."""
+    lines = [
+        "| scenario | logits [M, T, V] | stack FLOPs (fwd + bwd) | MTA FLOPs | MTA share | stack memory | "
+        "MTA memory | MTA share (upper bound) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for f in results["scenarios"]:
+        fl, by = f["flops"], f["bytes"]
+        lines.append(
+            f"| `{f['scenario']}` | [{f['caption_rows']}, {f['logits_positions']}, {f['vocab']:,}] | "
+            f"{_g(fl['stack'])} ({_g(fl['stack_forward'])} + {_g(fl['stack_backward'])}) | {_g(fl['mta'])} | "
+            f"{100 * fl['mta_share']:.4f} % | {_mib(by['stack'])} | {_mib(by['mta'])} | "
+            f"{100 * by['mta_share']:.3f} % ({100 * by['mta_share_conservative']:.3f} %) |"
+        )
+    lines += ["", "| scenario | DCA token mean | DCA projection through W_out | DCA head | BLA head | "
+              "heads' parameters + AdamW | peak on - off | kept by the tap slots |",
+              "|---|---|---|---|---|---|---|---|"]
+    for f in results["scenarios"]:
+        parts, by = f["flops"]["mta_parts"], f["bytes"]
+
+        def cell(name: str, parts: dict = parts) -> str:
+            return _g(sum(parts.get(name, {}).values()))
+
+        kept = by["kept"]["mta_parts"].get("mta.taps", {}).get("kept", 0)
+        lines.append(
+            f"| `{f['scenario']}` | {cell('mta.dca.mean')} | {cell('mta.dca.project')} | {cell('mta.dca.head')} | "
+            f"{cell('mta.bla.head')} | {_mib(by['heads_params'] + by['heads_adamw'])} | "
+            f"{_mib(by['mta_peak_delta'])} | {_mib(kept)} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", nargs="+", default=list(DEFAULT_SCENARIOS),
@@ -392,11 +440,21 @@ def main() -> None:
     parser.add_argument("--keep-tap-slots", action="store_true",
                         help="the taps keep their captures through the backward (before MTA.compute released them)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--render", default=None, metavar="JSON", help="print the tables of a results file and exit")
+    parser.add_argument("--one-scenario", default=None, help=argparse.SUPPRESS)  # a child of `run`
     args = parser.parse_args()
+    if args.render:
+        with open(args.render) as f:
+            return print(markdown(json.load(f)))
     torch.set_num_threads(args.threads)
-    results = run(args.scenario, args.keep_tap_slots)
+    if args.one_scenario:
+        with open(args.json, "w") as f:
+            json.dump(run_scenario(args.one_scenario, args.keep_tap_slots), f)
+        return None
+    results = run(args.scenario, args.keep_tap_slots, args.threads)
     print("text encoders' forward on 8 captions x 77 tokens (targets not cached): "
           + ", ".join(f"{k} {_g(v)}" for k, v in results["text_encoder_forward_flops_8x77"].items()))
+    print(markdown(results))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

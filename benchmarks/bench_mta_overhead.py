@@ -204,6 +204,8 @@ def time_training(args: argparse.Namespace) -> dict[str, Any]:
         "sizes": sizes(model, mta),
         "train_step_s_off_all": wall[False],
         "train_step_s_on_all": wall[True],
+        "train_cpu_s_off_all": cpu[False],
+        "train_cpu_s_on_all": cpu[True],
     }
 
 
@@ -336,6 +338,8 @@ def main() -> None:
         "--llm-trainable", choices=["adapter", "adapter+vocab"], default=None,
         help="what of the LM trains (default: the preset's; 'adapter' with --vocab, as the paper)",
     )
+    parser.add_argument("--training-only", action="store_true",
+                        help="time the training step only (no inference, export or peak-memory children)")
     parser.add_argument("--mem-pairs", type=int, default=3,
                         help="interleaved pairs of peak-memory measurements (one child process per mode and pair)")
     parser.add_argument("--child-mode", choices=["on", "off"], default=None, help=argparse.SUPPRESS)
@@ -357,12 +361,20 @@ def main() -> None:
         "loadavg_1min_start": os.getloadavg()[0],
     }
     result.update(time_training(args))
-    result.update(time_inference(args))
-    result.update(peak_memory_pairs(args))
-    mem_off, mem_on = result["peak_mem_mib_off"], result["peak_mem_mib_on"]
-    result["peak_mem_ratio_on_off"] = mem_on / mem_off
-    tp, ip, cp, mp = (result[k] for k in ("train_ratio_paired", "infer_ratio_paired", "train_cpu_ratio_paired",
-                                          "peak_mem_ratio_paired"))
+    if not args.training_only:
+        result.update(time_inference(args))
+        result.update(peak_memory_pairs(args))
+        result["peak_mem_ratio_on_off"] = result["peak_mem_mib_on"] / result["peak_mem_mib_off"]
+    report(args, result)
+    result["loadavg_1min_end"] = os.getloadavg()[0]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+def report(args: argparse.Namespace, result: dict[str, Any]) -> None:
+    """Print the results: sizes, training step, and unless ``--training-only`` peak memory, inference, export."""
+    tp, cp = result["train_ratio_paired"], result["train_cpu_ratio_paired"]
     sizes = result["sizes"]
     print(
         f"parameters     stack {sizes['stack_params']:,} ({sizes['stack_trainable']:,} trainable), MTA heads "
@@ -375,6 +387,12 @@ def main() -> None:
         f" wall off {result['train_step_s_off'] * 1e3:.1f} ms, on {result['train_step_s_on'] * 1e3:.1f} ms,"
         f" paired median {tp['median']:.3f}, IQR {tp['q1']:.3f}..{tp['q3']:.3f}"
     )
+    print(f"load average: {result['loadavg_1min_start']:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
+          f"(1 min), {args.threads} torch threads")
+    if args.training_only:
+        return
+    mem_off, mem_on, mp = result["peak_mem_mib_off"], result["peak_mem_mib_on"], result["peak_mem_ratio_paired"]
+    ip = result["infer_ratio_paired"]
     print(
         f"peak memory    off {mem_off:9.1f} MiB  on {mem_on:9.1f} MiB  ratio on/off (paired, {args.mem_pairs} pairs:"
         f" median {mp['median']:.3f}, IQR {mp['q1']:.3f}..{mp['q3']:.3f})"
@@ -391,12 +409,6 @@ def main() -> None:
         f"{result['export']['outputs_bitwise_equal']}, params {result['export']['num_parameters']:,} vs "
         f"{result['export']['bare_num_parameters']:,}"
     )
-    print(f"load average: {result['loadavg_1min_start']:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
-          f"(1 min), {args.threads} torch threads")
-    result["loadavg_1min_end"] = os.getloadavg()[0]
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":

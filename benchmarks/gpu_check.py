@@ -23,8 +23,9 @@ short keeps what it finished; a section that raises records its error and the ne
 6. ``compile``: ``torch.compile`` (inductor) of the stack's training forward with MTA attached, two steps
    against eager; and attaching MTA to an already compiled model, which MTA refuses (``MTAError``).
 
-Sections 3-6 stop starting once ``--budget`` seconds have passed (default 420: the whole run stays under 8
-minutes on an H100), and say so in the JSON.
+A section does not start when the time spent plus its estimate (:data:`ESTIMATED_SECONDS`, guesses for an H100:
+nothing has run on a GPU yet) would pass ``--budget`` (default 450 s, so the whole run stays under 8 minutes);
+the JSON says which were skipped, and ``--sections`` runs them in a second call.
 """
 
 from __future__ import annotations
@@ -370,10 +371,16 @@ class Report:
     def elapsed(self) -> float:
         return time.perf_counter() - self.started
 
-    def section(self, name: str, fn: Callable[[], dict[str, Any]], budgeted: bool = True) -> None:
-        if budgeted and self.elapsed() > self.budget:
-            self.data["sections"][name] = {"ok": False, "skipped": f"time budget of {self.budget:.0f} s spent"}
+    def section(self, name: str, fn: Callable[[], dict[str, Any]]) -> None:
+        estimate = ESTIMATED_SECONDS.get(name, 0.0)
+        if self.elapsed() + estimate > self.budget:
+            self.data["sections"][name] = {
+                "ok": False,
+                "skipped": f"{self.elapsed():.0f} s spent + its estimate {estimate:.0f} s > the budget of "
+                           f"{self.budget:.0f} s; run it with --sections {name}",
+            }
             self.write()
+            print(f"{name:>16}: skipped (time budget)", flush=True)
             return
         t0 = time.perf_counter()
         try:
@@ -397,6 +404,9 @@ class Report:
 
 
 SECTIONS = ("environment", "pytest_gpu", "precision_bf16", "precision_fp16", "export", "overhead", "compile")
+ESTIMATED_SECONDS = {"pytest_gpu": 150.0, "precision_bf16": 45.0, "precision_fp16": 45.0, "export": 30.0,
+                     "overhead": 90.0, "compile": 180.0}
+"""Guessed seconds of each section on an H100 (nothing has run on a GPU yet): what the budget plans with."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -410,7 +420,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     parser.add_argument("--compile-backend", default="inductor")
     parser.add_argument("--reps", type=int, default=None, help="interleaved on/off pairs per vocabulary")
-    parser.add_argument("--budget", type=float, default=420.0, help="seconds after which no section starts")
+    parser.add_argument("--budget", type=float, default=450.0,
+                        help="seconds: a section whose estimate would end past it does not start")
     args = parser.parse_args(argv)
     preset = "demo" if args.tiny else "paper"
     IMAGE_SIZE = (160, 90) if args.tiny else (320, 180)
@@ -435,7 +446,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     for name in SECTIONS:
         if name in wanted:
-            report.section(name, runs[name], budgeted=name != "environment")
+            report.section(name, runs[name])
     print(f"wrote {args.out} ({'all ok' if report.data['ok'] else 'NOT all ok'}, {report.elapsed():.0f} s)")
     return report.data
 
