@@ -34,6 +34,17 @@ REAL_SIZE_LLM = {
 }
 """LLaMA-7B (TOD3Cap's LM, ``params.json`` of LLaMA-7B) with TOD3Cap's adapter sizes."""
 
+LLAMA_3_2_1B = {
+    "llm_hidden_size": 2048,
+    "llm_layers": 16,
+    "llm_heads": 32,
+    "llm_intermediate_size": 8192,
+    "adapter_layers": 15,  # TOD3Cap's proportion: every layer but the first
+    "adapter_len": 10,
+}
+"""Llama-3.2-1B's sizes (the MTA paper's LM; V = 128,256), its 8 key-value heads counted as 32 (a little more
+of the stack's compute and memory than grouped-query attention, so MTA's share is, if anything, understated)."""
+
 REAL_SIZE_IMAGE = (800, 480)
 """TOD3Cap's camera input: 1600x900 scaled by 0.5 (``RandomScaleImageMultiViewImage``), padded to a multiple of
 32 (``PadMultiViewImage``): 800x480, six cameras."""

@@ -7,7 +7,7 @@ the two heads), forward and backward apart, and ``saved_tensors_hooks`` count th
 for the backward. The same step with MTA detached is counted too: its FLOPs must equal the stack region's
 of the step with MTA (checked; printed as ``stack check``).
 
-Scenarios (``--scenario``, several allowed; default: all of them):
+Scenarios (``--scenario``, several allowed; default: all but the ``llama1b-*`` ones):
 
 * ``demo``, ``paper``: the presets as ``bench_mta_overhead.py`` times them (word-level vocabulary, 320x180
   images, 20 objects of which 8 are captioned); ``paper-32000``, ``paper-128256``: the paper preset with the
@@ -19,6 +19,7 @@ Scenarios (``--scenario``, several allowed; default: all of them):
   (``max_caption_tokens``): S = 64 (the paper preset's) or 510, i.e. rows of ``<s>`` + 510 + ``</s>`` = 512
   tokens as TOD3Cap pads every caption row (``max_words = 512`` in its dataset); the LM sees 10 visual tokens
   more (the reference stack feeds them as a prefix, TOD3Cap adds them to its adapter prompts).
+* ``llama1b-V-S``: the same with Llama-3.2-1B's sizes instead of LLaMA-7B's (the MTA paper's LM).
 
 The memory of a step is its parameters and AdamW moments (resident) plus the peak of the tensors the step
 creates, alive at once (activations, gradients, transients; ``_ledger.StepLedger.peak_bytes``); MTA's is its
@@ -65,7 +66,7 @@ prompts, CLIP loss), the BLA head, and MTA's own code outside them (row masks, t
 
 DEFAULT_SCENARIOS = ("demo", "paper", "paper-32000", "paper-128256", "real-32000-64", "real-128256-64",
                      "real-32000-510", "real-128256-510")
-ALL_SCENARIOS = DEFAULT_SCENARIOS
+ALL_SCENARIOS = (*DEFAULT_SCENARIOS, "llama1b-128256-64", "llama1b-128256-510")
 REAL_TEXT_DIM = 512  # CLIP ViT-B's text embedding: BLA's target width in the tod3cap experiment (hf_clip)
 
 
@@ -83,12 +84,13 @@ def scenario_spec(name: str) -> dict[str, Any]:
     kind, *rest = name.split("-")
     if kind == "paper" and len(rest) == 1:
         return {"name": name, "preset": "paper", "vocab": int(rest[0]), "real": False, "image_size": (320, 180)}
-    if kind == "real" and len(rest) == 2:
-        from _meta_llm import REAL_SIZE_IMAGE
+    if kind in ("real", "llama1b") and len(rest) == 2:
+        from _meta_llm import LLAMA_3_2_1B, REAL_SIZE_IMAGE, REAL_SIZE_LLM
 
         return {"name": name, "preset": "paper", "vocab": int(rest[0]), "caption_tokens": int(rest[1]),
-                "real": True, "image_size": REAL_SIZE_IMAGE}
-    raise SystemExit(f"Expected a scenario among {ALL_SCENARIOS} (or paper-V, real-V-S), got {name!r}")
+                "real": True, "image_size": REAL_SIZE_IMAGE,
+                "llm_sizes": LLAMA_3_2_1B if kind == "llama1b" else REAL_SIZE_LLM}
+    raise SystemExit(f"Expected a scenario among {ALL_SCENARIOS} (or paper-V, real-V-S, llama1b-V-S), got {name!r}")
 
 
 def build_scenario(spec: dict[str, Any]) -> tuple[torch.nn.Module, MTA, dict[str, Any], list[torch.Tensor]]:
@@ -103,7 +105,7 @@ def build_scenario(spec: dict[str, Any]) -> tuple[torch.nn.Module, MTA, dict[str
         words = spec["caption_tokens"] + 8  # longer than S: every row is truncated to exactly S tokens
         batch["gt_captions"] = [long_captions(len(caps), words) for caps in batch["gt_captions"]]
         corpus = [c for caps in batch["gt_captions"] for c in caps]
-        model = build_real_size_stack(spec["vocab"], spec["caption_tokens"], corpus)
+        model = build_real_size_stack(spec["vocab"], spec["caption_tokens"], corpus, llm_sizes=spec["llm_sizes"])
         extra = model.caption_head.llm.meta_parameters()
         config["text_encoder"]["dim"] = REAL_TEXT_DIM
         config["bla"]["in_dim"] = model.build_config["qformer_dim"]
