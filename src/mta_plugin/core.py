@@ -406,9 +406,7 @@ class MTA:
             {k: part.outputs for k, part in parts.items()}, num, batch.excluded,
         )
         self.last_output = self._check_finite(result)
-        # the heads' graph holds what their backward needs: the slots need not keep the captured tensors (the
-        # caption logits [M, T, V] among them) alive through the backward (docs/performance.md)
-        self.taps.release()
+        self.taps.release()  # the heads' graphs hold what they need: no capture (logits!) lives through the backward
         return self.last_output
 
     def _check_finite(self, result: AlignmentOutput) -> AlignmentOutput:
