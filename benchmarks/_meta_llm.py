@@ -59,7 +59,7 @@ class _DecoderOnMeta(torch.autograd.Function):
         with torch.enable_grad():
             # with a cache object, Hugging Face skips its packed-sequence check, which reads values (none on meta)
             logits = owner.decoder(inputs_embeds=meta_in, use_cache=True).logits
-        from _ledger import active_ledger
+        active_ledger = _ledger().active_ledger
 
         ledger = active_ledger()
         if ledger is not None:
@@ -71,7 +71,7 @@ class _DecoderOnMeta(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, None]:
-        from _ledger import active_ledger
+        active_ledger = _ledger().active_ledger
 
         meta_in, logits = ctx.meta
         ctx.meta = None
@@ -181,3 +181,12 @@ def build_real_size_stack(
     )
     model.build_config = cfg
     return model
+
+
+def _ledger() -> Any:
+    """The ``_ledger`` module under the name the caller imported it by (package or script)."""
+    try:
+        from benchmarks import _ledger as module
+    except ModuleNotFoundError:
+        import _ledger as module
+    return module

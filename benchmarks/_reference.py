@@ -1,7 +1,7 @@
 """Run the reference implementations on this package's inputs (for tests and benchmarks; not in the wheel).
 
 The benchmarks import it as ``_reference`` (``python benchmarks/bench_metrics.py`` puts this folder on
-``sys.path``); the tests do the same through ``tests/metrics/conftest.py`` and ``tests/reference/conftest.py``.
+``sys.path``); the tests as ``benchmarks._reference`` (``tests`` and ``benchmarks`` are packages).
 Nothing here is used by the metrics themselves: it converts the metric inputs into the
 objects nuscenes-devkit 1.2.0 and pycocoevalcap expect and calls their own code, so
 that values can be compared on exactly the same boxes and tokens.

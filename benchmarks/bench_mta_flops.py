@@ -51,10 +51,12 @@ from typing import Any
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from _ledger import RegionCost, StepLedger, parameter_bytes  # noqa: E402
-from bench_mta_overhead import CLASSES, MTA_CONFIG, make_batch, resize_vocabulary  # noqa: E402
+try:  # imported from the repository root (the tests: `benchmarks` is a package)
+    from benchmarks._ledger import RegionCost, StepLedger, parameter_bytes
+    from benchmarks.bench_mta_overhead import CLASSES, MTA_CONFIG, make_batch, resize_vocabulary
+except ModuleNotFoundError:  # run as a script: its folder is sys.path[0]
+    from _ledger import RegionCost, StepLedger, parameter_bytes
+    from bench_mta_overhead import CLASSES, MTA_CONFIG, make_batch, resize_vocabulary
 
 from mta_plugin import MTA  # noqa: E402
 from mta_plugin.reference import build_reference_stack  # noqa: E402
@@ -63,6 +65,15 @@ MTA_REGIONS = ("mta.taps", "mta.dca.mean", "mta.dca.project", "mta.dca.head", "m
 """MTA's regions: tap copies (``call: all``) and the selections of the tapped rows, DCA's masked token mean of
 the logits, DCA's projection through the LM's output embedding, the rest of the DCA head (Φ^cls, Φ^box, Φ^cap,
 prompts, CLIP loss), the BLA head, and MTA's own code outside them (row masks, the weighted sum)."""
+
+def _meta_llm() -> Any:
+    """``_meta_llm`` (imported when a real-size scenario needs it: it imports transformers)."""
+    try:
+        from benchmarks import _meta_llm as module
+    except ModuleNotFoundError:
+        import _meta_llm as module
+    return module
+
 
 DEFAULT_SCENARIOS = ("demo", "paper", "paper-32000", "paper-128256", "real-32000-64", "real-128256-64",
                      "real-32000-510", "real-128256-510")
@@ -85,7 +96,8 @@ def scenario_spec(name: str) -> dict[str, Any]:
     if kind == "paper" and len(rest) == 1:
         return {"name": name, "preset": "paper", "vocab": int(rest[0]), "real": False, "image_size": (320, 180)}
     if kind in ("real", "llama1b") and len(rest) == 2:
-        from _meta_llm import LLAMA_3_2_1B, REAL_SIZE_IMAGE, REAL_SIZE_LLM
+        LLAMA_3_2_1B, REAL_SIZE_IMAGE, REAL_SIZE_LLM = (_meta_llm().LLAMA_3_2_1B, _meta_llm().REAL_SIZE_IMAGE,
+                                                        _meta_llm().REAL_SIZE_LLM)
 
         return {"name": name, "preset": "paper", "vocab": int(rest[0]), "caption_tokens": int(rest[1]),
                 "real": True, "image_size": REAL_SIZE_IMAGE,
@@ -100,7 +112,7 @@ def build_scenario(spec: dict[str, Any]) -> tuple[torch.nn.Module, MTA, dict[str
     extra: list[torch.Tensor] = []
     config = json.loads(json.dumps(MTA_CONFIG))
     if spec["real"]:
-        from _meta_llm import build_real_size_stack
+        build_real_size_stack = _meta_llm().build_real_size_stack
 
         words = spec["caption_tokens"] + 8  # longer than S: every row is truncated to exactly S tokens
         batch["gt_captions"] = [long_captions(len(caps), words) for caps in batch["gt_captions"]]

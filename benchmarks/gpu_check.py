@@ -52,10 +52,12 @@ os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuB
 import torch  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-
-from _ledger import parameter_bytes  # noqa: E402
-from bench_mta_overhead import MTA_CONFIG, make_batch, resize_vocabulary  # noqa: E402
+try:  # imported from the repository root (the tests: `benchmarks` is a package)
+    from benchmarks._ledger import parameter_bytes
+    from benchmarks.bench_mta_overhead import MTA_CONFIG, make_batch, resize_vocabulary
+except ModuleNotFoundError:  # run as a script: its folder is sys.path[0]
+    from _ledger import parameter_bytes
+    from bench_mta_overhead import MTA_CONFIG, make_batch, resize_vocabulary
 
 from mta_plugin import MTA, compare_to_bare  # noqa: E402
 from mta_plugin.reference import build_reference_stack  # noqa: E402

@@ -14,10 +14,10 @@ import json
 
 import pytest
 import torch
-from _ledger import RegionCost
-from _meta_llm import build_real_size_stack
-from bench_mta_flops import MTA_CONFIG, build_scenario, count_step, long_captions, scenario_spec
-from bench_mta_overhead import make_batch, resize_vocabulary
+from benchmarks._ledger import RegionCost
+from benchmarks._meta_llm import build_real_size_stack
+from benchmarks.bench_mta_flops import MTA_CONFIG, build_scenario, count_step, long_captions, scenario_spec
+from benchmarks.bench_mta_overhead import make_batch, resize_vocabulary
 
 from mta_plugin import MTA
 from mta_plugin.reference import build_reference_stack

@@ -13,8 +13,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gpu_check
 import pytest
+
+from benchmarks import gpu_check
 
 ROOT = Path(__file__).resolve().parents[2]
 CPU_SECTIONS = ["environment", "precision_bf16", "precision_fp16", "export", "overhead", "compile"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from _ledger import StepLedger, parameter_bytes, tensor_bytes
+from benchmarks._ledger import StepLedger, parameter_bytes, tensor_bytes
 from torch import nn
 
 N, A, B, C = 6, 5, 7, 3  # rows, MLP widths

@@ -17,8 +17,9 @@ def _user_configs(root: Path, module: str) -> Path:
     """conf/model/user.yaml and conf/data/user.yaml, as a user keeps them next to their code."""
     (root / "model").mkdir(parents=True)
     (root / "data").mkdir()
-    (root / "model" / "user.yaml").write_text(f"_target_: _user_lightning.{module}\nwidth: 8\nnum_classes: 3\n")
-    (root / "data" / "user.yaml").write_text("_target_: _user_lightning.TinyUserDataModule\nbatch_size: 5\n")
+    (root / "model" / "user.yaml").write_text(
+        f"_target_: tests.cli._user_lightning.{module}\nwidth: 8\nnum_classes: 3\n")
+    (root / "data" / "user.yaml").write_text("_target_: tests.cli._user_lightning.TinyUserDataModule\nbatch_size: 5\n")
     return root
 
 

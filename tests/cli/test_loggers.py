@@ -11,11 +11,11 @@ import struct
 from pathlib import Path
 
 import pytest
-from test_train_cli import TINY, _cfg, _strings
 
 from mta_plugin.cli._validate import validate_config
 from mta_plugin.cli.train import run_train
 from mta_plugin.errors import MTAConfigError
+from tests.cli.test_train_cli import TINY, _cfg, _strings
 
 FAST = ["export.enabled=false", "evaluate.bev_samples=0", "trainer.limit_train_batches=2"]
 MTA_SCALARS = ("train/mta/bla", "train/mta/dca", "train/mta/bla_cosine", "train/mta/dca_top1")

@@ -7,7 +7,8 @@ import subprocess
 import sys
 
 import pytest
-from test_train_cli import TINY
+
+from tests.cli.test_train_cli import TINY
 
 
 @pytest.mark.slow

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_train_cli import TINY
+
+from tests.cli.test_train_cli import TINY
 
 HERE = Path(__file__).resolve().parent
 
@@ -22,14 +23,15 @@ def _train(tmp_path: Path, run: str, extra: list[str]) -> subprocess.CompletedPr
            "trainer.max_steps=5", "callbacks.model_checkpoint.every_n_epochs=null",
            "+callbacks.model_checkpoint.every_n_train_steps=2", "evaluate.after_fit=false", "export.enabled=false",
            "trainer.enable_progress_bar=false", *extra]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE.parents[1]), os.environ.get("PYTHONPATH", "")]),
            "OMP_NUM_THREADS": "1"}
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
 
 
 @pytest.mark.slow
 def test_a_sigkilled_run_resumes_with_its_state(tmp_path):
-    killed = _train(tmp_path, "killed", ["+callbacks.kill._target_=_killer.KillAtStep", "+callbacks.kill.step=3"])
+    killed = _train(tmp_path, "killed",
+                    ["+callbacks.kill._target_=tests.cli._killer.KillAtStep", "+callbacks.kill.step=3"])
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     run1 = tmp_path / "killed"
     assert json.loads((run1 / "status.json").read_text())["status"] == "running"  # never marked completed

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from _killer import Interrupted
 from hydra import compose, initialize_config_module
 from omegaconf import open_dict
 
 from mta_plugin.cli.train import run_train
+from tests.cli._killer import Interrupted
 
 TINY = [
     "data.generate_if_missing.num_scenes=5",
@@ -76,7 +76,7 @@ def runs(tmp_path_factory) -> Path:
 def _interrupt_and_resume(tmp: Path) -> None:
     assert _run(tmp, "straight", [])["global_step"] == 6
     with pytest.raises(Interrupted):
-        _run(tmp, "interrupted", ["+callbacks.stop._target_=_killer.RaiseAtStep", "+callbacks.stop.step=4"])
+        _run(tmp, "interrupted", ["+callbacks.stop._target_=tests.cli._killer.RaiseAtStep", "+callbacks.stop.step=4"])
     middle = tmp / "interrupted" / "checkpoints" / "last.ckpt"
     assert torch.load(middle, weights_only=True)["global_step"] == 3
     assert _run(tmp, "resumed", [f"ckpt_path={middle}"])["global_step"] == 6

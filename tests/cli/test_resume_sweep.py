@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_train_cli import TINY
 
 from mta_plugin.cli._resume import config_differences, is_set_aside, previous_results
+from tests.cli.test_train_cli import TINY
 
 HERE = Path(__file__).resolve().parent
 

@@ -15,7 +15,6 @@ from importlib.resources import files
 import numpy as np
 import pytest
 import torch
-from _stacks import DictStack, HFStack, make_step_inputs, mta_config
 from omegaconf import OmegaConf
 from torch import nn
 
@@ -26,6 +25,7 @@ from mta_plugin.errors import MTAConfigError, MTAWarning, ShapeError
 from mta_plugin.heads import DCAHead, WeightRef, attention_entropy
 from mta_plugin.objectives.dca import resolve_output_embedding
 from mta_plugin.text import HashingTextEncoder
+from tests.core._stacks import DictStack, HFStack, make_step_inputs, mta_config
 
 transformers = pytest.importorskip("transformers")
 

@@ -240,11 +240,7 @@ def test_a_traceable_stack_reports_export_against_eager():
 def test_a_weight_outside_the_inference_outputs_is_compared_by_value():
     """A tapped captioner block is in the state_dict but not in the detection graph's outputs: a changed weight
     there leaves graph, keys, shapes and outputs equal, and must still fail the proof on the export path."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from _stacks import DictStack, make_step_inputs, mta_config
+    from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
     torch.manual_seed(0)
     model = DictStack()

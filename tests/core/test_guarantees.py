@@ -17,13 +17,13 @@ from pathlib import Path
 import lightning.pytorch as pl
 import pytest
 import torch
-from _stacks import DictStack, make_step_inputs, mta_config
 from lightning.pytorch.loggers import CSVLogger
 
 from mta_plugin import MTA, MTACallback, MTAMixin
 from mta_plugin.core import get_mta, optimizer_param_groups
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning, ShapeError, TapError
 from mta_plugin.text import HashingTextEncoder
+from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
 # ----------------------------------------------------------------------------- 1. exact baseline
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _pairing import BOX, TEXT_DIM, C, D, PairStack, V, mta_config, text_encoder
 
 from mta_plugin import MTA
 from mta_plugin.heads import BLAHead, DCAHead
+from tests.core._pairing import BOX, TEXT_DIM, C, D, PairStack, V, mta_config, text_encoder
 
 
 def _documented_heads(seed: int) -> dict[str, dict[str, torch.Tensor]]:

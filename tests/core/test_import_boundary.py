@@ -110,7 +110,8 @@ def test_the_core_dependencies_are_what_the_plugin_imports():
 # imported by the app, brought by what `[all]` installs (or, for two, named where they are needed)
 TRANSITIVE = {"tokenizers": "transformers", "typing_extensions": "torch, lightning", "yaml": "omegaconf",
               "mmengine": "the `mmengine` extra",
-              "mmcv": "mmcv-full 1.x, installed by the user's TOD3Cap environment (tests/mmcv1/run.sh builds one)", "nuscenes": "`pip install nuscenes-devkit` (write_official_splits)"}
+              "mmcv": "mmcv-full 1.x, installed by the user's TOD3Cap environment (tests/mmcv1/run.sh builds one)",
+              "nuscenes": "`pip install nuscenes-devkit` (write_official_splits)"}
 
 
 def test_what_the_readme_installs_brings_every_module_the_package_imports():

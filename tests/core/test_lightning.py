@@ -9,7 +9,6 @@ from pathlib import Path
 import lightning.pytorch as pl
 import pytest
 import torch
-from _stacks import DictStack, make_step_inputs, mta_config
 from lightning.pytorch.loggers import CSVLogger
 
 from mta_plugin import MTACallback, MTAMixin
@@ -17,6 +16,7 @@ from mta_plugin.core import get_mta
 from mta_plugin.errors import MTAError
 from mta_plugin.lightning.callback import save_inference_checkpoint
 from mta_plugin.text import HashingTextEncoder as HashTextEncoder
+from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
 
 class ToyData(torch.utils.data.Dataset):

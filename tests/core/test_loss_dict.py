@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import torch
-from _stacks import DictStack, make_step_inputs, mta_config
 
 from mta_plugin import MTA
 from mta_plugin.text import HashingTextEncoder
+from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
 
 def _compute(text_embeddings=None, **overrides):

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_lightning import LitStack, _cfg, _loader, _trainer
 from torch import nn
 
 from mta_plugin import MTACallback
@@ -17,6 +16,7 @@ from mta_plugin.config import MTAConfig
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.monitor import GradientMonitor, group_key
 from mta_plugin.text import HashingTextEncoder
+from tests.core.test_lightning import LitStack, _cfg, _loader, _trainer
 
 
 class Tiny(nn.Module):

@@ -6,13 +6,13 @@ import copy
 
 import pytest
 import torch
-from _stacks import BOX_DIM, NUM_CLASSES, VOCAB, DictStack, HFStack, TupleStack, make_step_inputs, mta_config
 
 from mta_plugin import MTA, compare_to_bare, export_program, inference_state_dict
 from mta_plugin.core import get_mta
 from mta_plugin.errors import MTAConfigError, MTAError, NonFiniteLossError, ShapeError, TapError
 from mta_plugin.export import graph_signature
 from mta_plugin.text import HashingTextEncoder as HashTextEncoder
+from tests.core._stacks import BOX_DIM, NUM_CLASSES, VOCAB, DictStack, HFStack, TupleStack, make_step_inputs, mta_config
 
 STACKS = [DictStack, TupleStack, HFStack]
 

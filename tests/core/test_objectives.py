@@ -14,7 +14,6 @@ from typing import Any
 import lightning.pytorch as pl
 import pytest
 import torch
-from _stacks import DictStack, make_step_inputs, mta_config
 from lightning.pytorch.loggers import CSVLogger
 from omegaconf import OmegaConf
 from torch import nn
@@ -34,6 +33,7 @@ from mta_plugin.objectives import (
 )
 from mta_plugin.taps import TapSpec
 from mta_plugin.text import HashingTextEncoder
+from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
 
 @dataclass

@@ -16,7 +16,10 @@ from __future__ import annotations
 import lightning.pytorch as pl
 import pytest
 import torch
-from _pairing import (
+from torch.utils.data import DataLoader, Dataset
+
+from mta_plugin import MTA, MTACallback, MTAMixin
+from tests.core._pairing import (
     BLA_WEIGHT,
     DCA_WEIGHT,
     EXCLUDED,
@@ -34,9 +37,6 @@ from _pairing import (
     relative_distance,
     text_encoder,
 )
-from torch.utils.data import DataLoader, Dataset
-
-from mta_plugin import MTA, MTACallback, MTAMixin
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*all-False `caption_mask` row")
 

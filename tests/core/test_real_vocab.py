@@ -183,8 +183,8 @@ def test_one_training_step_at_128k_fits_in_a_few_gb(tmp_path) -> None:
     script = tmp_path / "step.py"
     script.write_text(textwrap.dedent(f"""
         import json, resource, sys, torch
-        sys.path.insert(0, {str(__import__('pathlib').Path(__file__).parent)!r})
-        import test_real_vocab as t
+        sys.path.insert(0, {str(__import__('pathlib').Path(__file__).parents[2])!r})  # the repository root
+        from tests.core import test_real_vocab as t
         stack = t.build(128_256)
         mta = t.attach(stack, 128_256)
         qi, tokens, mask, captions = t.step_inputs(128_256)

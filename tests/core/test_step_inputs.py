@@ -6,12 +6,12 @@ import warnings
 
 import pytest
 import torch
-from _stacks import DictStack, make_step_inputs, mta_config
 from transformers import GPT2Config, GPT2LMHeadModel
 
 from mta_plugin import MTA, caption_mask_from_labels
 from mta_plugin.errors import MTAWarning, ShapeError
 from mta_plugin.text import HashingTextEncoder as HashTextEncoder
+from tests.core._stacks import DictStack, make_step_inputs, mta_config
 
 
 def test_mask_from_labels_selects_the_positions_of_hugging_faces_own_loss():

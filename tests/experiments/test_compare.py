@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _bootstrap_reference import exact_percentile_interval
 
 from mta_plugin.cli.compare import METRICS, RESAMPLES, bootstrap_ci, compare, main
 from mta_plugin.errors import DataFormatError, MTAError
+from tests.experiments._bootstrap_reference import exact_percentile_interval
 
 # (arm, seed) -> (mAP, CIDEr@0.5); NDS = mAP + 0.1 everywhere
 NUMBERS = {

@@ -7,9 +7,9 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from _bootstrap_reference import bootstrap_distribution, exact_percentile_interval, exact_quantile
 
 from mta_plugin.cli.compare import RESAMPLES, bootstrap_ci
+from tests.experiments._bootstrap_reference import bootstrap_distribution, exact_percentile_interval, exact_quantile
 
 SAMPLES = ([1.0, 2.0, 4.0, 8.0], [0.5, -0.2, 0.1, 0.9])
 LEVELS = (Fraction(95, 100), Fraction(80, 100))

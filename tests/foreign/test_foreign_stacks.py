@@ -16,7 +16,13 @@ from pathlib import Path
 import lightning.pytorch as pl
 import pytest
 import torch
-from _foreign_stacks import (
+from lightning.pytorch.loggers import CSVLogger
+
+from mta_plugin import MTA, MTACallback, compare_to_bare, get_mta, inference_state_dict
+from mta_plugin.core import optimizer_param_groups
+from mta_plugin.errors import TapError
+from mta_plugin.text import HashingTextEncoder
+from tests.foreign._foreign_stacks import (
     CONFIG_A,
     CONFIG_B,
     CONFIG_C,
@@ -26,12 +32,6 @@ from _foreign_stacks import (
     TupleGPT2Stack,
     step_inputs,
 )
-from lightning.pytorch.loggers import CSVLogger
-
-from mta_plugin import MTA, MTACallback, compare_to_bare, get_mta, inference_state_dict
-from mta_plugin.core import optimizer_param_groups
-from mta_plugin.errors import TapError
-from mta_plugin.text import HashingTextEncoder
 
 STEPS = 4
 LR = 3e-3

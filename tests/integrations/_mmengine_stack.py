@@ -152,7 +152,7 @@ def wrapper_config(mta: dict | None = None, model: dict | None = None) -> dict:
         "type": "MTAModel",
         "model": model if model is not None else {"type": "MTATinyStack"},
         "mta": mta if mta is not None else mta_config(),
-        "targets": "_mmengine_stack:tiny_targets",
+        "targets": "tests.integrations._mmengine_stack:tiny_targets",
         "text_encoder": {"kind": "hashing", "dim": 12},
     }
 

@@ -11,13 +11,13 @@ import torch
 
 pytest.importorskip("mmengine", reason="mmengine is not installed (pip install 'mta-plugin[mmengine]')")
 
-import _mmengine_stack as S  # noqa: E402
 from mmengine.optim import build_optim_wrapper  # noqa: E402
 from mmengine.registry import MODELS, DefaultScope  # noqa: E402
 from mmengine.runner import Runner, load_checkpoint  # noqa: E402
 
 from mta_plugin.errors import MTAConfigError, MTAError  # noqa: E402
 from mta_plugin.integrations.mmengine import MTAModel  # noqa: E402
+from tests.integrations import _mmengine_stack as S  # noqa: E402
 
 LOSS_KEYS = ("loss_det", "loss_lm", "loss_mta_bla", "loss_mta_dca")
 
@@ -259,7 +259,7 @@ def test_missing_dimensions_and_bad_targets_are_config_errors():
     with pytest.raises(MTAConfigError, match="package.module:function"):
         MODELS.build({**S.wrapper_config(), "targets": "no_colon_here"})
     with pytest.raises(MTAConfigError, match="importable"):
-        MODELS.build({**S.wrapper_config(), "targets": "_mmengine_stack:missing"})
+        MODELS.build({**S.wrapper_config(), "targets": "tests.integrations._mmengine_stack:missing"})
     bad = MTAModel(model={"type": "MTATinyStack"}, mta=S.mta_config(), targets=lambda *a: {"labels": 1},
                    text_encoder={"kind": "hashing", "dim": 12})
     data = bad.data_preprocessor(torch.utils.data.default_collate([S.TinyDataset()[0]]), True)

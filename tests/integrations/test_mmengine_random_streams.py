@@ -14,11 +14,12 @@ import torch
 
 pytest.importorskip("mmengine", reason="mmengine is not installed (pip install 'mta-plugin[mmengine]')")
 
-import _mmengine_stack as S  # noqa: E402
 from mmengine.hooks import Hook  # noqa: E402
 from mmengine.registry import HOOKS, MODELS  # noqa: E402
 from mmengine.runner import Runner  # noqa: E402
 from torch import nn  # noqa: E402
+
+from tests.integrations import _mmengine_stack as S  # noqa: E402
 
 
 @MODELS.register_module(name="MTATinyDropoutStack", force=True)

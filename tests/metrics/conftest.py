@@ -3,14 +3,8 @@
 from __future__ import annotations
 
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
-
-# benchmarks/_reference.py (the reference implementations run on this package's inputs) is shared with the
-# benchmarks and stays out of the wheel: importable here as `_reference`.
-sys.path.append(str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
 JAVA = shutil.which("java")
 

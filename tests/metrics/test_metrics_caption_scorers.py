@@ -7,7 +7,6 @@ import sys
 
 import numpy as np
 import pytest
-from _metrics_helpers import caption, coco_meteor_scores, short_sentence
 
 from mta_plugin.errors import MTAConfigError, MTAError
 from mta_plugin.metrics.functional import (
@@ -27,9 +26,10 @@ from mta_plugin.metrics.functional.meteor import (
     find_java,
 )
 from mta_plugin.metrics.functional.rouge import _match_masks, lcs_length
+from tests.metrics._metrics_helpers import caption, coco_meteor_scores, short_sentence
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
-from _reference import coco_caption_scores  # noqa: E402
+from benchmarks._reference import coco_caption_scores  # noqa: E402
 
 VOCAB = "a the car truck red blue is parked moving left right of ego near bus".split()
 

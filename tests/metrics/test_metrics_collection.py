@@ -10,11 +10,11 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
-from _metrics_helpers import caption_scene, random_scene
 from torchmetrics import MetricCollection
 
 from mta_plugin.metrics import DenseCaptioning, NuScenesDetection
 from mta_plugin.metrics.functional import dense_captioning, nuscenes_detection
+from tests.metrics._metrics_helpers import caption_scene, random_scene
 
 SCORERS = ("bleu", "cider", "rouge")
 _WORDS = "a red car white truck is parked moving left right of the ego lane".split()

@@ -8,7 +8,6 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from _metrics_helpers import caption, caption_scene, coco_meteor_scores, shapely_iou
 from scipy.optimize import linear_sum_assignment
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, MTAWarning
@@ -16,10 +15,11 @@ from mta_plugin.metrics import DenseCaptioning
 from mta_plugin.metrics.functional import box_iou_3d_pairwise, dense_captioning, ptb_tokenize
 from mta_plugin.metrics.functional.dense_captioning import match_dense_captions
 from mta_plugin.metrics.functional.meteor import MeteorUnavailableError
+from tests.metrics._metrics_helpers import caption, caption_scene, coco_meteor_scores, shapely_iou
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
 pytest.importorskip("shapely.geometry", reason="shapely is the IoU reference")
-from _reference import coco_caption_scores  # noqa: E402
+from benchmarks._reference import coco_caption_scores  # noqa: E402
 
 THRESHOLDS = (0.25, 0.5)
 NO_METEOR = ("bleu", "cider", "rouge")

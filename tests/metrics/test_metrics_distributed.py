@@ -13,10 +13,10 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from _metrics_helpers import caption, caption_scene, random_scene
 
 from mta_plugin.metrics import DenseCaptioning, GTBoxCaptioning, NuScenesDetection
 from mta_plugin.metrics.functional import dense_captioning, nuscenes_detection
+from tests.metrics._metrics_helpers import caption, caption_scene, random_scene
 
 SCORERS = ("bleu", "cider", "rouge")
 

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from _metrics_helpers import shapely_iou
 
 from mta_plugin.errors import ShapeError
 from mta_plugin.metrics.functional import box_iou_3d, box_iou_3d_pairwise, scale_iou
 from mta_plugin.metrics.functional.iou3d import bev_corners
+from tests.metrics._metrics_helpers import shapely_iou
 
 pytest.importorskip("shapely.geometry", reason="shapely is the polygon reference")
 

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from _exact_iou import exact_iou
 
 from mta_plugin.metrics.functional import box_iou_3d, box_iou_3d_pairwise
+from tests.metrics._exact_iou import exact_iou
 
 
 def _assert_exact(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:

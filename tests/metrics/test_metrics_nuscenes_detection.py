@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 import torch
-from _metrics_helpers import random_scene
 
 from mta_plugin.boxes import DETECTION_CLASSES
 from mta_plugin.errors import DataFormatError, MTAConfigError
 from mta_plugin.metrics import NuScenesDetection
 from mta_plugin.metrics.functional import class_groups, nuscenes_detection, scene_conditions
+from tests.metrics._metrics_helpers import random_scene
 
 pytest.importorskip("nuscenes.eval.detection.algo", reason="nuscenes-devkit 1.2.0 is the detection reference")
-from _reference import devkit_detection  # noqa: E402
+from benchmarks._reference import devkit_detection  # noqa: E402
 
 
 def _assert_same(ours: dict, ref: dict, tol: float = 1e-6) -> None:

@@ -8,7 +8,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from _metrics_helpers import caption, needs_java
 
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics.functional.tokenize import (
@@ -20,6 +19,7 @@ from mta_plugin.metrics.functional.tokenize import (
     tod3cap_tokenize,
     tokenize_all,
 )
+from tests.metrics._metrics_helpers import caption, needs_java
 
 
 def _jar_tokenize(lines: list[str]) -> list[str]:

@@ -17,9 +17,8 @@ import torch
 pytest.importorskip("mmcv.runner", reason="mmcv 1.x is not installed here: tests/mmcv1 run in their own "
                                           "environment, `bash tests/mmcv1/run.sh`")
 
-import _mmcv_stack as S  # noqa: E402
-
 from mta_plugin.integrations._mmcv_hooks import RNG_META_KEY  # noqa: E402
+from tests.mmcv1 import _mmcv_stack as S  # noqa: E402
 
 
 def _free_port() -> int:

@@ -20,7 +20,6 @@ import torch
 pytest.importorskip("mmcv.runner", reason="mmcv 1.x is not installed here: tests/mmcv1 run in their own "
                                           "environment, `bash tests/mmcv1/run.sh`")
 
-import _mmcv_stack as S  # noqa: E402
 import mmcv  # noqa: E402
 from mmcv.parallel import MMDataParallel, collate  # noqa: E402
 from mmcv.runner import LogBuffer, OptimizerHook, build_optimizer, load_checkpoint  # noqa: E402
@@ -28,6 +27,7 @@ from mmcv.runner import LogBuffer, OptimizerHook, build_optimizer, load_checkpoi
 from mta_plugin.errors import MTAWarning  # noqa: E402
 from mta_plugin.integrations.mmcv import MTAOptimizerHook, attach_mta  # noqa: E402
 from mta_plugin.selectors import Selector  # noqa: E402
+from tests.mmcv1 import _mmcv_stack as S  # noqa: E402
 
 MTA_LOG_KEYS = ("loss_mta", "mta_bla", "mta_dca", "mta_num_objects", "mta_grad_norm")
 

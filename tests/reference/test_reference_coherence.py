@@ -8,10 +8,10 @@ import warnings
 
 import pytest
 import torch
-from _reference_helpers import SMALL_HW, TINY, corpus_of, make_batch
 
 from mta_plugin.errors import MTAConfigError
 from mta_plugin.metrics import COHERENCE_METRICS, CaptionCoherence
+from tests.reference._reference_helpers import SMALL_HW, TINY, corpus_of, make_batch
 
 
 def _module(batch: dict, **metrics):

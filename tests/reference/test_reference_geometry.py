@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _reference_helpers import camera_rig
 
 from mta_plugin.reference import LiftBEVEncoder, bev_pillar_points, project_to_cameras
 from mta_plugin.reference.decoder import inverse_sigmoid
+from tests.reference._reference_helpers import camera_rig
 
 H, W, F = 90, 160, 100.0
 

@@ -13,15 +13,15 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from _reference_helpers import SMALL_HW, TINY, corpus_of, make_batch, tiny_model
 
 from mta_plugin.boxes import encode_boxes
 from mta_plugin.errors import DataFormatError, MTAConfigError
 from mta_plugin.metrics import GTBoxCaptioning
 from mta_plugin.metrics.functional import ptb_tokenize
+from tests.reference._reference_helpers import SMALL_HW, TINY, corpus_of, make_batch, tiny_model
 
 pytest.importorskip("pycocoevalcap", reason="pycocoevalcap is the caption-score reference")
-from _reference import coco_caption_scores  # noqa: E402
+from benchmarks._reference import coco_caption_scores  # noqa: E402
 
 SCORE_KEYS = ("GT-CIDEr", "GT-BLEU-4", "GT-ROUGE-L")
 

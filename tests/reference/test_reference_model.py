@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _reference_helpers import SMALL_HW, cams, corpus_of, make_batch, tiny_model
 
 from mta_plugin.boxes import encode_boxes
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
@@ -15,6 +14,7 @@ from mta_plugin.reference import (
     preset,
     save_reference_stack,
 )
+from tests.reference._reference_helpers import SMALL_HW, cams, corpus_of, make_batch, tiny_model
 
 
 def test_demo_preset_shapes_and_keys():

@@ -7,7 +7,6 @@ import math
 
 import pytest
 import torch
-from _reference_helpers import SMALL_HW, make_batch, tiny_model
 
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
 from mta_plugin.metrics import NuScenesDetection
@@ -20,6 +19,7 @@ from mta_plugin.reference import (
     save_reference_stack,
 )
 from mta_plugin.reference.detection_metric import ReferenceDetection
+from tests.reference._reference_helpers import SMALL_HW, make_batch, tiny_model
 
 
 def _by_hand(logits, codes, max_num, threshold, centre_range):
@@ -154,10 +154,9 @@ def test_docstring_examples(name):
 
 
 def test_the_lightning_module_scores_the_det_boxes(tmp_path):
-    from _reference_helpers import TINY, corpus_of
-
     from mta_plugin.reference import build_word_tokenizer
     from mta_plugin.reference.lit import ReferenceLitModule
+    from tests.reference._reference_helpers import TINY, corpus_of
 
     batch = make_batch(1, (2,), **SMALL_HW)
     build_word_tokenizer(corpus_of(batch), save_dir=tmp_path / "tok")

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import torch
-from _reference_helpers import SMALL_HW, make_batch, tiny_model
+
+from tests.reference._reference_helpers import SMALL_HW, make_batch, tiny_model
 
 
 def _optimiser(model, lr=3e-3):

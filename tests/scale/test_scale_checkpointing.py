@@ -21,13 +21,22 @@ import warnings
 import lightning.pytorch as pl
 import pytest
 import torch
-from _scale_helpers import DIM, ToyLit, ToyScenes, ToyStack, collate_toy, toy_losses, toy_mta_config, toy_sample
 from torch import nn
 from torch.utils.checkpoint import checkpoint, set_checkpoint_early_stop
 
 from mta_plugin import MTA, MTACallback
 from mta_plugin.errors import MTAWarning, TapError
 from mta_plugin.text import HashingTextEncoder
+from tests.scale._scale_helpers import (
+    DIM,
+    ToyLit,
+    ToyScenes,
+    ToyStack,
+    collate_toy,
+    toy_losses,
+    toy_mta_config,
+    toy_sample,
+)
 
 LAYER, BLOCKS, LR = 2, 3, 0.05
 

@@ -16,13 +16,13 @@ from contextlib import nullcontext
 
 import pytest
 import torch
-from _scale_helpers import ToyStack, collate_toy, forward_hook_count, toy_losses, toy_mta_config, toy_sample
 from torch import nn
 
 from mta_plugin import MTA, compare_to_bare, inference_state_dict
 from mta_plugin.errors import MTAError, MTAWarning
 from mta_plugin.export import export_program, graph_signature
 from mta_plugin.text import HashingTextEncoder
+from tests.scale._scale_helpers import ToyStack, collate_toy, forward_hook_count, toy_losses, toy_mta_config, toy_sample
 
 BACKEND = "aot_eager"
 

@@ -22,7 +22,6 @@ from pathlib import Path
 import lightning.pytorch as pl
 import pytest
 import torch
-from _scale_helpers import REFERENCE_TINY, RankSlice, ReferenceScenes, reference_mta_config
 from lightning.pytorch.strategies import DDPStrategy
 
 from mta_plugin import MTACallback
@@ -30,6 +29,7 @@ from mta_plugin.data import collate_caption_batch
 from mta_plugin.reference import build_word_tokenizer
 from mta_plugin.reference.evaluation import evaluate_module
 from mta_plugin.reference.lit import ReferenceLitModule
+from tests.scale._scale_helpers import REFERENCE_TINY, RankSlice, ReferenceScenes, reference_mta_config
 
 pytestmark = pytest.mark.slow
 

@@ -22,11 +22,11 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn.functional as F
-from _scale_helpers import ToyScenes, ToyStack, collate_toy, free_port, toy_losses, toy_mta_config
 
 from mta_plugin import MTA
 from mta_plugin.losses import clip_contrastive_loss
 from mta_plugin.text import HashingTextEncoder
+from tests.scale._scale_helpers import ToyScenes, ToyStack, collate_toy, free_port, toy_losses, toy_mta_config
 
 pytestmark = pytest.mark.slow
 

@@ -26,16 +26,6 @@ import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
-from _scale_helpers import (
-    REFERENCE_TINY,
-    ReferenceScenes,
-    ToyLit,
-    ToyScenes,
-    collate_toy,
-    forward_hook_count,
-    reference_mta_config,
-    toy_mta_config,
-)
 
 import mta_plugin
 from mta_plugin import MTACallback
@@ -46,6 +36,16 @@ from mta_plugin.data.nuscenes_tables import NuScenesTables
 from mta_plugin.data.synthetic import generate_synthetic_dataset
 from mta_plugin.errors import DataFormatError, MTAWarning, NonFiniteLossError
 from mta_plugin.text import HashingTextEncoder, PrecomputedTextEmbeddings
+from tests.scale._scale_helpers import (
+    REFERENCE_TINY,
+    ReferenceScenes,
+    ToyLit,
+    ToyScenes,
+    collate_toy,
+    forward_hook_count,
+    reference_mta_config,
+    toy_mta_config,
+)
 
 VERSION = "v1.0-trainval"
 

@@ -15,7 +15,12 @@ from __future__ import annotations
 import lightning.pytorch as pl
 import pytest
 import torch
-from _scale_helpers import (
+from torch import nn
+
+from mta_plugin import MTA, MTACallback
+from mta_plugin.heads import BLAHead, DCAHead
+from mta_plugin.text import HashingTextEncoder
+from tests.scale._scale_helpers import (
     ResumableLoader,
     ToyLit,
     ToyScenes,
@@ -25,11 +30,6 @@ from _scale_helpers import (
     toy_mta_config,
     toy_sample,
 )
-from torch import nn
-
-from mta_plugin import MTA, MTACallback
-from mta_plugin.heads import BLAHead, DCAHead
-from mta_plugin.text import HashingTextEncoder
 
 BF16 = torch.bfloat16
 

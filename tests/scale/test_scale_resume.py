@@ -26,11 +26,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from _scale_helpers import ResumableLoader, ToyLit, ToyScenes, toy_mta_config
 
 from mta_plugin import MTACallback
 from mta_plugin.errors import MTAWarning
 from mta_plugin.text import HashingTextEncoder
+from tests.scale._scale_helpers import ResumableLoader, ToyLit, ToyScenes, toy_mta_config
 
 pytestmark = pytest.mark.slow
 

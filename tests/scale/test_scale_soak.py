@@ -26,7 +26,10 @@ from typing import Any
 import lightning.pytorch as pl
 import pytest
 import torch
-from _scale_helpers import (
+
+from mta_plugin import MTACallback
+from mta_plugin.core import get_mta
+from tests.scale._scale_helpers import (
     ToyLit,
     ToyScenes,
     collate_toy,
@@ -35,9 +38,6 @@ from _scale_helpers import (
     toy_losses,
     toy_mta_config,
 )
-
-from mta_plugin import MTACallback
-from mta_plugin.core import get_mta
 
 pytestmark = pytest.mark.slow
 

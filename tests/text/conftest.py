@@ -5,7 +5,8 @@ from __future__ import annotations
 import socket
 
 import pytest
-from _text_helpers import save_tiny_clip
+
+from tests.text._text_helpers import save_tiny_clip
 
 
 @pytest.fixture(scope="session")

@@ -88,7 +88,7 @@ def test_a_killed_mta_cache_text_loses_at_most_one_chunk_and_a_rerun_continues(t
     chunk = 8
     cache = tmp_path / "cache"
     first_log, second_log = tmp_path / "killed.log", tmp_path / "rerun.log"
-    encoder = ["~mta.text_encoder.kind", "+mta.text_encoder._target_=_text_helpers.SlowLoggingEncoder",
+    encoder = ["~mta.text_encoder.kind", "+mta.text_encoder._target_=tests.text._text_helpers.SlowLoggingEncoder",
                f"chunk_size={chunk}", "progress=false"]
     every = set(datamodule.all_captions("train")) | set(datamodule.all_captions("val"))
     assert len(every) > chunk  # the premise: a second chunk exists, in flight when the process is killed
@@ -96,7 +96,7 @@ def test_a_killed_mta_cache_text_loses_at_most_one_chunk_and_a_rerun_continues(t
     command = [sys.executable, "-m", "mta_plugin.cli.cache_text", *DATA, f"data.data_root={dataset}",
                f"mta.text_cache_dir={cache}", *encoder, f"+mta.text_encoder.log={first_log}",
                f"+mta.text_encoder.hold_after={chunk}", f"hydra.run.dir={tmp_path / 'hydra'}"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), str(HERE)]), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), str(HERE.parents[1])]), "OMP_NUM_THREADS": "1"}
     child = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 240
 

@@ -7,10 +7,10 @@ import socket
 import pytest
 import torch
 import torch.nn.functional as F
-from _text_helpers import save_tiny_clip, tiny_clip_text_config, tiny_clip_vocab
 
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.text import HFCLIPTextEncoder, TextEncoder
+from tests.text._text_helpers import save_tiny_clip, tiny_clip_text_config, tiny_clip_vocab
 
 CAPTIONS = ["a red car", "the car is parked", "a bus 2 m ahead."]
 
