@@ -105,14 +105,14 @@ def test_recomputation_never_overwrites_the_forward_capture() -> None:
     batch = _batch()
     with mta.step(), set_checkpoint_early_stop(False):  # recompute the whole block, so its hook runs again
         base, _, _ = toy_losses(root.stack, batch)
+        tap = mta.taps["bla"]
+        forward_capture = tap.value  # read before MTA.compute, which releases the capture once the head read it
+        assert (tap.fired, tap.fired_without_grad) == (1, 0) and forward_capture.grad_fn is not None
         out = mta.compute(captions=batch["captions"], query_index=batch["query_index"],
                           caption_mask=batch["caption_mask"], valid=batch["valid"])
-        tap = mta.taps["bla"]
-        forward_capture = tap.value
-        assert (tap.fired, tap.fired_without_grad) == (1, 0) and forward_capture.grad_fn is not None
         (base + out.loss).backward()
         assert tap.fired == 2, "the recomputation during backward did not run the hook (test would be vacuous)"
-        assert tap.value is forward_capture
+        assert tap.recomputed == 1 and tap.calls == 1 and tap.value is None  # the recomputation captured nothing
     ref_root, ref_mta = _attach(None)
     with ref_mta.step():
         ref_base, _, _ = toy_losses(ref_root.stack, batch)

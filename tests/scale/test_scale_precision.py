@@ -37,11 +37,14 @@ BF16 = torch.bfloat16
 class RecordingLit(ToyLit):
     """ToyLit that records the dtype of every tap's capture and the autocast state in each step."""
 
+    def mta_loss(self, *args, **kwargs):
+        # read the captures before MTA.compute, which releases them once the heads have read them
+        self._tap_dtypes = {f"dtype_{t.name}": str(t.get().dtype) for t in self.mta_controller.taps}
+        return super().mta_loss(*args, **kwargs)
+
     def training_step(self, batch, batch_idx):
-        mta = self.mta_controller
         loss = super().training_step(batch, batch_idx)
-        self.history[-1].update({f"dtype_{t.name}": str(t.get().dtype) for t in mta.taps}, loss_dtype=str(loss.dtype),
-                                autocast=torch.is_autocast_enabled("cpu"))
+        self.history[-1].update(self._tap_dtypes, loss_dtype=str(loss.dtype), autocast=torch.is_autocast_enabled("cpu"))
         return loss
 
 

@@ -57,11 +57,11 @@ class SoakLit(ToyLit):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         base, _, _ = toy_losses(self.stack, batch)
-        mta = self.mta_loss(captions=batch["captions"], query_index=batch["query_index"],
-                            caption_mask=batch["caption_mask"], valid=batch["valid"], batch_size=len(batch["x"]))
-        taps = list(get_mta(self).taps)
+        taps = list(get_mta(self).taps)  # read before MTA.compute, which releases the captures once read
         self.captured = [weakref.ref(t.value) for t in taps]  # raises if a slot is empty (tap did not fire)
         self.capture_bytes = sum(t.value.untyped_storage().nbytes() for t in taps)
+        mta = self.mta_loss(captions=batch["captions"], query_index=batch["query_index"],
+                            caption_mask=batch["caption_mask"], valid=batch["valid"], batch_size=len(batch["x"]))
         return base + mta
 
 
