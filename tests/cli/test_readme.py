@@ -70,11 +70,17 @@ def test_the_readme_has_the_commands_the_issue_names():
     assert any('mta.bla.tap.module="stack.caption_head.visual_blocks.{layer_index}"' in c for c in commands)
 
 
-# Runs README lines one after the other in one process, each through its command's `main()` under its own argv.
+# Runs command lines one after the other in one process, each through its command's `main()` under its own argv
+# (and the environment its doc names: PYTHONPATH entries go on sys.path); prints LINE OK per line.
 RUNNER = """
-import importlib, json, sys
+import importlib, json, os, sys
 from hydra.core.global_hydra import GlobalHydra
-for module, argv in json.loads(sys.argv[1]):
+for module, argv, env in json.loads(sys.argv[1]):
+    for key, value in env.items():
+        if key == "PYTHONPATH":
+            sys.path.insert(0, value)
+        else:
+            os.environ[key] = value
     sys.argv = argv
     code = 0
     try:
@@ -122,8 +128,8 @@ def test_every_readme_command_runs(tmp_path):
         c for c in commands if any("<run>" in a for a in c)]
 
     def run(lines: list[tuple[str, list[str]]]) -> None:
-        out = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(lines)], capture_output=True,
-                             text=True, timeout=1500, cwd=tmp_path, env=env)
+        out = subprocess.run([sys.executable, "-c", RUNNER, json.dumps([(m, a, {}) for m, a in lines])],
+                             capture_output=True, text=True, timeout=1500, cwd=tmp_path, env=env)
         assert out.returncode == 0, out.stderr[-4000:]
         assert out.stdout.count("LINE OK") == len(lines), out.stdout[-2000:]
 
@@ -278,28 +284,6 @@ def test_the_docs_have_commands_and_the_checks_see_a_bad_one(tmp_path):
         check_doc_command(bad, tmp_path)
 
 
-DOC_RUNNER = """
-import importlib, json, os, sys
-from hydra.core.global_hydra import GlobalHydra
-for module, argv, env in json.loads(sys.argv[1]):
-    for key, value in env.items():
-        if key == "PYTHONPATH":
-            sys.path.insert(0, value)
-        else:
-            os.environ[key] = value
-    sys.argv = argv
-    code = 0
-    try:
-        importlib.import_module(module).main()
-    except SystemExit as exit:
-        code = exit.code or 0
-    finally:
-        GlobalHydra.instance().clear()
-    if code != 0:
-        print("LINE FAILED", argv, "exit", code, file=sys.stderr)
-        sys.exit(3)
-    print("LINE OK", json.dumps(argv), flush=True)
-"""
 
 
 @pytest.mark.slow
@@ -312,7 +296,7 @@ def test_every_doc_command_marked_to_run_runs(tmp_path):
         lines.append((module, [*argv, f"mta.text_cache_dir={tmp_path / 'cache'}"], env))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("MTA_DATA_ROOT", None)
-    out = subprocess.run([sys.executable, "-c", DOC_RUNNER, json.dumps(lines)], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(lines)], capture_output=True, text=True,
                          timeout=1500, cwd=tmp_path, env=env)
     assert out.returncode == 0, out.stderr[-4000:]
     assert out.stdout.count("LINE OK") == len(lines), out.stdout[-2000:]

@@ -77,3 +77,12 @@ def test_one_arm_and_the_sweep_run_at_tiny_size_and_the_criteria_fit_the_sweep(t
     assert "criteria:" in done.stdout
     table = list(csv.DictReader((sweep / "summary.csv").open()))
     assert {r["arm"] for r in table} == {f"arm={arm}" for arm in ARMS}
+    # the manipulation checks: MTA's heads read on the val split, in the runs that have them, and only there
+    def checks(arm: str) -> set[str]:
+        metrics = json.loads((sweep / f"arm={arm},seed=0" / "results.json").read_text())["metrics"]
+        return {k for k in metrics if k.startswith("mta/")}
+
+    assert checks("mta") == {"mta/bla", "mta/bla_cosine", "mta/dca", "mta/dca_top1", "mta/dca_top1_chance",
+                             "mta/dca_attention_entropy"}
+    assert checks("bla") == checks("bla_permuted") == {"mta/bla", "mta/bla_cosine"}
+    assert checks("baseline") == checks("oracle") == set()

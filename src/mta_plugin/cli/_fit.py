@@ -95,6 +95,9 @@ def _after_fit(cfg: DictConfig, model: Any, dm: Any, trainer: Any, logger: Any, 
         loader = dm.val_dataloader() if cfg.evaluate.split == "val" else dm.test_dataloader()
         evaluation = evaluate_module(model, loader, keep_samples=cfg.evaluate.bev_samples, plot_dir=out / "plots")
         results["metrics"] = evaluation.metrics
+        checks = getattr(model, "mta_manipulation_checks", None)
+        if callable(checks) and cfg.mta.get("enabled", True):  # val BLA cosine, DCA top-1 against chance, ...
+            results["metrics"].update(checks(loader))
         log_evaluation(trainer.loggers, evaluation.metrics, step=trainer.global_step, prefix=cfg.evaluate.split,
                        hparams=_hparams_for_logger(cfg))
         pictures = draw_samples(evaluation.samples, out / "bev", extent=float(dm.point_cloud_range[3]))

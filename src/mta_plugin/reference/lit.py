@@ -241,6 +241,49 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         return [*[g for g in groups if g["params"]],
                 {"params": list(adapter.parameters()), "lr": float(gate_lr), "weight_decay": 0.0}]
 
+    def mta_manipulation_checks(self, loader: Any) -> dict[str, float]:
+        """MTA's manipulation checks on ``loader`` (the val split) with the trained heads: ``mta/bla_cosine``,
+        ``mta/bla`` (the loss), ``mta/dca_top1`` beside its chance ``mta/dca_top1_chance`` (the mean of 1/M over
+        the batches), ``mta/dca_attention_entropy`` (ln N uniform, 0 collapsed) and ``mta/dca``, each averaged over
+        the batches weighted by their objects; ``{}`` without an enabled MTA.
+
+        Nothing of the model changes: the stack runs in eval mode (no BatchNorm statistics move), no backward
+        runs, the random streams and MTA's counters are restored afterwards.
+        """
+        mta = self.mta_controller
+        if mta is None or not mta.objectives:
+            return {}
+        counters, was_training = mta.stats.state_dict(), self.training
+        sums: dict[str, float] = {}
+        weight = chance = 0.0
+        self.eval()
+        try:
+            with torch.random.fork_rng(devices=[]), torch.enable_grad():  # the taps capture only with grad on
+                for batch in loader:
+                    batch = self.transfer_batch_to_device(batch, self.device, 0)
+                    with mta.step():
+                        t = self.stack.forward_train(batch).caption_targets
+                        out = mta.compute(captions=self.bla_texts(t["captions"]), query_index=t["query_index"],
+                                          caption_mask=t["caption_mask"], valid=t["valid"],
+                                          **self.mta_step_inputs(t))
+                    m = float(out.num_objects)
+                    if m == 0:
+                        continue
+                    values = {**{k: float(v) for k, v in out.terms.items()},
+                              **{k: float(v) for k, v in out.metrics.items() if v is not None}}
+                    for key, value in values.items():
+                        sums[key] = sums.get(key, 0.0) + m * value
+                    weight, chance = weight + m, chance + m * (1.0 / m)
+        finally:
+            mta.stats.load_state_dict(counters)
+            self.train(was_training)
+        if not weight:
+            return {}
+        checks = {f"mta/{k}": v / weight for k, v in sorted(sums.items())}
+        if "mta/dca_top1" in checks:
+            checks["mta/dca_top1_chance"] = chance / weight
+        return checks
+
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
         g, m = self.generation, self.metrics_cfg
         return self.stack.predict(dict(batch), max_new_tokens=g["max_new_tokens"], top_p=g["top_p"],
