@@ -49,6 +49,7 @@ def test_fact_readout_values_by_hand_and_merged_states_equal_one_pass():
     got = {k: float(v) for k, v in one.compute().items()}
     assert got["colour/accuracy"] == pytest.approx(2 / 3) and got["colour/named"] == pytest.approx(2 / 3)
     assert got["colour/forced_accuracy"] == pytest.approx(2 / 3)  # rows with a fact: 3, forced right: 2
+    assert got["colour/forced_top_share"] == pytest.approx(2 / 3)  # forced: red, red, yellow
     assert got["colour/nll"] == pytest.approx((0.25 + 2.0 + 0.5) / 3)
     assert got["colour/count"] == 3 and got["colour/forced_count"] == 3
     a, b = FactReadout(WORDS, name="colour"), FactReadout(WORDS, name="colour")
@@ -56,6 +57,17 @@ def test_fact_readout_values_by_hand_and_merged_states_equal_one_pass():
     b.update(preds[1:], targets[1:])
     a.merge_state(b)
     assert {k: float(v) for k, v in a.compute().items()} == got
+
+
+def test_a_captioner_that_says_one_colour_for_every_object_has_a_top_share_of_one():
+    # at chance either way, but only the constant one names one colour whatever it sees
+    targets = [{"captions": ["A red car.", "A blue car.", "A green car.", "A yellow car."], "meta": {}}]
+    for forced, top in (([1, 1, 1, 1], 1.0), ([1, 2, 3, 0], 0.25)):
+        metric = FactReadout(WORDS, name="colour")
+        metric.update([_pred(["A car."] * 4, [0, 1, 2, 3], forced, [1.0] * 4)], targets)
+        got = {k: float(v) for k, v in metric.compute().items()}
+        assert got["colour/forced_accuracy"] == pytest.approx(0.25 if top == 1.0 else 0.0)
+        assert got["colour/forced_top_share"] == pytest.approx(top)
 
 
 def test_linear_probe_on_separable_features_and_on_noise():

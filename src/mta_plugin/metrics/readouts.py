@@ -23,7 +23,8 @@ from mta_plugin.metrics.functional.readouts import (
     scene_fold,
 )
 
-FACT_KEYS = ("accuracy", "named", "forced_accuracy", "nll", "probe_accuracy", "count", "forced_count")
+FACT_KEYS = ("accuracy", "named", "forced_accuracy", "forced_top_share", "nll", "probe_accuracy", "count",
+             "forced_count")
 """The keys :class:`FactReadout` returns, each as ``<name>/<key>``."""
 
 
@@ -50,8 +51,8 @@ class FactReadout(TypedListStateMetric):
         ...               [{"captions": ["A red car.", "A blue car."], "meta": {"scene_token": "s"}}])
         >>> values = {k: round(float(v), 3) for k, v in metric.compute().items()}
         >>> values  # doctest: +NORMALIZE_WHITESPACE
-        {'colour/accuracy': 0.5, 'colour/named': 0.5, 'colour/forced_accuracy': 0.5, 'colour/nll': 1.0,
-         'colour/count': 2.0, 'colour/forced_count': 2.0}
+        {'colour/accuracy': 0.5, 'colour/named': 0.5, 'colour/forced_accuracy': 0.5, 'colour/forced_top_share': 1.0,
+         'colour/nll': 1.0, 'colour/count': 2.0, 'colour/forced_count': 2.0}
     """
 
     is_differentiable = False
@@ -72,6 +73,7 @@ class FactReadout(TypedListStateMetric):
         for state in ("total", "correct", "named", "forced_total", "forced_correct"):
             self.add_state(state, default=torch.zeros((), dtype=torch.int64), dist_reduce_fx="sum")
         self.add_state("nll_sum", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("forced_counts", default=torch.zeros(len(self.words), dtype=torch.int64), dist_reduce_fx="sum")
 
     def update(self, preds: Sequence[Mapping], targets: Sequence[Mapping]) -> None:
         """Count one batch (see the class docstring for the fields read)."""
@@ -93,6 +95,8 @@ class FactReadout(TypedListStateMetric):
             has = target_ids >= 0
             self.forced_total += int(has.sum())
             self.forced_correct += int((forced[has] == target_ids[has]).sum())
+            self.forced_counts += torch.bincount(forced[has], minlength=len(self.words))[: len(self.words)].to(
+                self.forced_counts.device)
             self.nll_sum += float(pred["gt_box_fact_nll"].double().cpu()[has].sum())
             if self.probe_dim:
                 features = pred["gt_box_probe"].float().cpu()
@@ -105,8 +109,10 @@ class FactReadout(TypedListStateMetric):
                 self.probe_folds.append(torch.full((int(has.sum()),), fold, dtype=torch.int64, device=self.device))
 
     def compute(self) -> dict[str, torch.Tensor]:
-        """``<name>/accuracy``, ``/named``, ``/forced_accuracy``, ``/nll``, ``/probe_accuracy``, ``/count``,
-        ``/forced_count`` as 0-d float64 tensors (NaN where nothing was counted)."""
+        """``<name>/accuracy``, ``/named``, ``/forced_accuracy``, ``/forced_top_share`` (the share of the forced
+        choices that are the most chosen word: 1 when the captioner says one word for every object, whatever it
+        sees), ``/nll``, ``/probe_accuracy``, ``/count``, ``/forced_count`` as 0-d float64 tensors (NaN where
+        nothing was counted)."""
         total, forced_total = int(self.total), int(self.forced_total)
         probe = math.nan
         if self.probe_dim:
@@ -119,6 +125,7 @@ class FactReadout(TypedListStateMetric):
             "accuracy": int(self.correct) / total if total else math.nan,
             "named": int(self.named) / total if total else math.nan,
             "forced_accuracy": int(self.forced_correct) / forced_total if forced_total else math.nan,
+            "forced_top_share": float(self.forced_counts.max()) / forced_total if forced_total else math.nan,
             "nll": float(self.nll_sum) / forced_total if forced_total else math.nan,
             "probe_accuracy": probe,
             "count": float(total),
