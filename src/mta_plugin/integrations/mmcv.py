@@ -42,7 +42,7 @@ from torch.nn import functional as F
 from mta_plugin.config import MTAConfig
 from mta_plugin.core import MTA, AlignmentOutput, get_mta
 from mta_plugin.errors import MTAConfigError, MTAWarning
-from mta_plugin.objectives import dimension_keys
+from mta_plugin.objectives import require_dimensions
 from mta_plugin.step_inputs import caption_mask_from_labels
 
 LOSS_KEY = "loss_mta"
@@ -121,20 +121,10 @@ def attach_mta(model: nn.Module, mta: Mapping[str, Any] | MTAConfig | None, text
     config = MTAConfig.from_dict(mta)
     if not config.active:
         return None
-    _check_dimensions(config)
+    require_dimensions(config, "the model config's `mta=dict(...)`")
     controller = MTA.attach(model, config, text_encoder=text_encoder)
     _guard_init_weights(model)
     return controller
-
-
-def _check_dimensions(config: MTAConfig) -> None:
-    needed = dimension_keys(config, unset_only=True)
-    if needed:
-        raise MTAConfigError(
-            f"Expected {', '.join(f'`{k}`' for k in needed)} to be set in the model config's `mta=dict(...)`: mmcv's "
-            "registry builds the detector before any data exists, so no probe forward can infer them. HINT: e.g. "
-            "`bla.in_dim` = the Q-Former width (TOD3Cap: 768), `dca.caption_dim` = the LM vocabulary (32000)."
-        )
 
 
 def _guard_init_weights(model: nn.Module) -> None:

@@ -61,7 +61,7 @@ from mta_plugin.core import MTA, AlignmentOutput
 from mta_plugin.errors import MTAConfigError, MTAError, MTAWarning
 from mta_plugin.export import inference_state_dict
 from mta_plugin.integrations._rng import rng_state, set_rng_state
-from mta_plugin.objectives import dimension_keys
+from mta_plugin.objectives import require_dimensions
 from mta_plugin.optim import split_parameters
 
 LOSS_PREFIX = "loss_mta"
@@ -116,7 +116,7 @@ class MTAModel(BaseModel):
     ) -> None:
         config = MTAConfig.from_dict(mta)
         if config.active:
-            _check_dimensions(config)
+            require_dimensions(config, "`model.mta` of MTAModel")
         targets_fn = _resolve_callable(targets, "targets")
         user = _build_model(model)
         if data_preprocessor is None:
@@ -387,18 +387,6 @@ def _mta_model(runner: Any) -> MTAModel:
             "HINT: model = dict(type='MTAModel', model=<your model config>, mta=..., targets=...)"
         )
     return model
-
-
-def _check_dimensions(config: MTAConfig) -> None:
-    """Raise unless every head dimension is set: a registry build cannot run a probe forward."""
-    needed = dimension_keys(config, unset_only=True)
-    if needed:
-        raise MTAConfigError(
-            f"Expected {', '.join(f'`{k}`' for k in needed)} to be set for MTAModel: the heads are built when "
-            "the runner builds the model (before the optimizer and DDP wrappers), where no probe forward can "
-            "infer them. HINT: set them in `model.mta` (e.g. `bla.in_dim` = the Q-Former width, `dca.caption_dim` "
-            "= the LM vocabulary size)."
-        )
 
 
 def _resolve_callable(value: Any, what: str) -> Callable[..., Any]:

@@ -15,6 +15,7 @@ from mta_plugin.objectives.registry import (
     enabled_objectives,
     register_objective,
     registered_objectives,
+    require_dimensions,
     unregister_objective,
 )
 
@@ -25,6 +26,7 @@ __all__ = [
     "ObjectiveTerm",
     "StepBatch",
     "dimension_keys",
+    "require_dimensions",
     "enabled_objectives",
     "expect_rows",
     "last_dim",

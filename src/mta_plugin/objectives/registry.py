@@ -97,3 +97,16 @@ def dimension_keys(config: MTAConfig, unset_only: bool = False) -> list[str]:
             if not unset_only or (section.enabled and getattr(section, key) is None):
                 keys.append(f"mta.{name}.{key}")
     return keys
+
+
+def require_dimensions(config: MTAConfig, where: str) -> None:
+    """Raise unless every enabled head width is set in ``config``: a model built by a registry (mmengine, mmcv
+    1.x) is built before any data exists, so no probe forward can infer the widths. ``where`` names the config
+    the user should set them in."""
+    needed = dimension_keys(config, unset_only=True)
+    if needed:
+        raise MTAConfigError(
+            f"Expected {', '.join(f'`{k}`' for k in needed)} to be set in {where}: the registry builds the model "
+            "before any data exists, so no probe forward can infer them. HINT: e.g. `bla.in_dim` = the Q-Former "
+            "width (TOD3Cap: 768), `dca.caption_dim` = the LM vocabulary (32000)."
+        )
