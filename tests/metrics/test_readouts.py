@@ -70,6 +70,13 @@ def test_a_captioner_that_says_one_colour_for_every_object_has_a_top_share_of_on
         assert got["colour/forced_top_share"] == pytest.approx(top)
 
 
+def test_a_forced_choice_outside_the_words_is_an_error_naming_it():
+    metric = FactReadout(WORDS, name="colour")
+    bad = _pred(["A car."], [0], [4], [1.0])  # 4 words: index 4 is none of them
+    with pytest.raises(DataFormatError, match=r"gt_box_fact_forced'\]` to index the 4 words, got \[4\]"):
+        metric.update([bad], [{"captions": ["A red car."], "meta": {}}])
+
+
 def test_linear_probe_on_separable_features_and_on_noise():
     g = torch.Generator().manual_seed(0)
     labels = torch.arange(200) % 4

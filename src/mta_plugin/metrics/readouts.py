@@ -95,8 +95,10 @@ class FactReadout(TypedListStateMetric):
             has = target_ids >= 0
             self.forced_total += int(has.sum())
             self.forced_correct += int((forced[has] == target_ids[has]).sum())
-            self.forced_counts += torch.bincount(forced[has], minlength=len(self.words))[: len(self.words)].to(
-                self.forced_counts.device)
+            if bool((forced[has] >= len(self.words)).any()) or bool((forced[has] < 0).any()):
+                raise DataFormatError(f"Expected `preds[{b}]['gt_box_fact_forced']` to index the {len(self.words)} "
+                                      f"words, got {forced[has].tolist()}")
+            self.forced_counts += torch.bincount(forced[has], minlength=len(self.words)).to(self.forced_counts.device)
             self.nll_sum += float(pred["gt_box_fact_nll"].double().cpu()[has].sum())
             if self.probe_dim:
                 features = pred["gt_box_probe"].float().cpu()

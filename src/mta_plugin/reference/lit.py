@@ -243,8 +243,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
 
     def mta_manipulation_checks(self, loader: Any) -> dict[str, float]:
         """MTA's manipulation checks on ``loader`` (the val split) with the trained heads: ``mta/bla_cosine``,
-        ``mta/bla`` (the loss), ``mta/dca_top1`` beside its chance ``mta/dca_top1_chance`` (the mean of 1/M over
-        the batches), ``mta/dca_attention_entropy`` (ln N uniform, 0 collapsed) and ``mta/dca``, each averaged over
+        ``mta/bla`` (the loss), ``mta/dca_top1`` beside its chance ``mta/dca_top1_chance`` (1/M per batch, weighted
+        like top-1), ``mta/dca_attention_entropy`` (ln N uniform, 0 collapsed) and ``mta/dca``, each averaged over
         the batches weighted by their objects; ``{}`` without an enabled MTA.
 
         Nothing of the model changes: the stack runs in eval mode (no BatchNorm statistics move), no backward
@@ -255,7 +255,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             return {}
         counters, was_training = mta.stats.state_dict(), self.training
         sums: dict[str, float] = {}
-        weight = chance = 0.0
+        weight, batches = 0.0, 0
         self.eval()
         try:
             with torch.random.fork_rng(devices=[]), torch.enable_grad():  # the taps capture only with grad on
@@ -273,7 +273,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
                               **{k: float(v) for k, v in out.metrics.items() if v is not None}}
                     for key, value in values.items():
                         sums[key] = sums.get(key, 0.0) + m * value
-                    weight, chance = weight + m, chance + m * (1.0 / m)
+                    weight, batches = weight + m, batches + 1  # chance 1/m, weighted by m: one per batch
         finally:
             mta.stats.load_state_dict(counters)
             self.train(was_training)
@@ -281,7 +281,7 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
             return {}
         checks = {f"mta/{k}": v / weight for k, v in sorted(sums.items())}
         if "mta/dca_top1" in checks:
-            checks["mta/dca_top1_chance"] = chance / weight
+            checks["mta/dca_top1_chance"] = batches / weight
         return checks
 
     def predict_batch(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
