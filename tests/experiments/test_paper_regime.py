@@ -131,7 +131,9 @@ def test_the_arms_settings_do_not_reach_the_detector_stage_key(tmp_path):
     key = detector_stage_key(_cfg(tmp_path, "a", ["mta=disabled", "seed=0"]), settings)
     # another arm, seed, length and console (a 40-step monitored run) share stage 1
     other = ["mta=default", "seed=4", "trainer.max_epochs=7", "trainer.max_steps=40", "trainer.log_every_n_steps=1",
-             "trainer.enable_progress_bar=false", "~callbacks.model_checkpoint", "model.metrics.coherence=false"]
+             "trainer.enable_progress_bar=false", "~callbacks.model_checkpoint", "model.metrics.coherence=false",
+             # the caption head's own build keys (stage 1 builds the preset's caption head, LM loss weight 0)
+             "+model.stack.qformer_depth=2", "+model.stack.box_input=gt", "+model.stack.num_visual_tokens=2"]
     assert detector_stage_key(_cfg(tmp_path, "b", other), settings) == key
     # what stage 1 trains does change it
     for changed in (["optimizer.lr=1e-2"], ["data.generate_if_missing.num_scenes=6"], ["torch_threads=1"]):

@@ -103,6 +103,102 @@ def test_object_token_adds_the_bev_feature_at_the_box_centre():
     torch.testing.assert_close(token, head.box_proj(codes) + head.object_bev_proj(got))
 
 
+def _one_camera(focal: float = 10.0, hw: tuple[int, int] = (20, 40)):
+    """One camera at the ego origin looking along ego +x (camera z = ego x, camera x = -ego y, camera y = -ego z)."""
+    intrinsics = torch.tensor([[focal, 0.0, hw[1] / 2], [0.0, focal, hw[0] / 2], [0.0, 0.0, 1.0]])
+    cam2ego = torch.eye(4)
+    cam2ego[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    return intrinsics, cam2ego
+
+
+def test_image_object_token_samples_the_cameras_at_the_box_centre_projection():
+    from mta_plugin.reference.caption_head import CaptionMap
+
+    torch.manual_seed(0)
+    model = build_reference_stack("demo", caption_corpus=CORPUS, object_token="box+image")
+    head = model.caption_head
+    channels = head.object_image_proj.in_features
+    assert head.object_bev_proj is None
+    assert channels == model.img_backbone.stages[0].out_channels  # the first stage's width
+    hw = (20, 40)
+    k, c2e = _one_camera(10.0, hw)
+    # two samples, two cameras each: camera 1 of sample 1 is camera 0 turned to look backwards (ego -x)
+    back = c2e.clone()
+    back[:3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0])) @ c2e[:3, :3]
+    intrinsics = k.expand(2, 2, 3, 3).clone()
+    cam2ego = torch.stack([torch.stack([c2e, c2e]), torch.stack([c2e, back])])
+    feats = torch.randn(2, 2, channels, hw[0], hw[1])  # one feature per pixel (stride 1 here)
+    views = CaptionMap(torch.zeros(2, 64, 32, 32), feats, intrinsics, cam2ego, hw)
+    codes = torch.zeros(3, 10)
+    # (x, y, z) = (10, 0, 0) projects to pixel (u, v) = (20, 10) (project_to_cameras: pixel i's centre at i), the
+    # feature at row 10, column 20; (10, -10.5, 0) to (30.5, 10): halfway between columns 30 and 31
+    codes[0, [0, 1, 4]] = torch.tensor([10.0, 0.0, 0.0])
+    codes[1, [0, 1, 4]] = torch.tensor([10.0, -10.5, 0.0])
+    codes[2, [0, 1, 4]] = torch.tensor([-10.0, 0.0, 0.0])  # behind sample 1's camera 0, ahead of its camera 1
+    sample = torch.tensor([0, 1, 1])
+    got = head.image_at_centres(views, codes, sample)
+    # sample 0: both cameras look ahead and see it: their mean
+    torch.testing.assert_close(got[0], 0.5 * (feats[0, 0, :, 10, 20] + feats[0, 1, :, 10, 20]))
+    # sample 1: only camera 0 sees a point ahead; only camera 1 (looking back) sees the point behind
+    torch.testing.assert_close(got[1], 0.5 * (feats[1, 0, :, 10, 30] + feats[1, 0, :, 10, 31]))
+    torch.testing.assert_close(got[2], feats[1, 1, :, 10, 20])
+    token = head.object_tokens(views, codes, sample, None)
+    torch.testing.assert_close(token, head.box_proj(codes) + head.object_image_proj(got))
+    with pytest.raises(Exception, match="CaptionMap"):
+        head.object_tokens(views.bev, codes, sample, None)
+
+
+def test_image_object_token_trains_and_evaluates_and_leaves_the_detector_bitwise():
+    torch.manual_seed(0)
+    plain = build_reference_stack("demo", caption_corpus=CORPUS)
+    torch.manual_seed(0)
+    model = build_reference_stack("demo", caption_corpus=CORPUS, object_token="box+image")
+    model.load_state_dict(plain.state_dict(), strict=False)
+    batch = probe_batch()
+    images = batch["images"]
+    out, first = model.img_backbone.forward_with_first_stage(images.flatten(0, 1))
+    assert torch.equal(out, model.img_backbone(images.flatten(0, 1)))
+    assert first.shape[-2:] == ((images.shape[-2] + 1) // 2, (images.shape[-1] + 1) // 2)
+    model.eval()
+    plain.eval()
+    with torch.no_grad():  # the inference graph does not read the caption head
+        bare = plain(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        mine = model(batch["images"], batch["intrinsics"], batch["cam2ego"])
+    assert all(torch.equal(bare[key], mine[key]) for key in bare)
+    model.train()
+    loss = model.forward_train(batch).losses["loss_lm"]
+    loss.backward()
+    assert float(model.caption_head.object_image_proj.weight.grad.abs().sum()) > 0
+    assert float(model.img_backbone.stages[0].weight.grad.abs().sum()) > 0  # the LM loss reaches the first stage
+    found = model.caption_gt_boxes(dict(batch), generate=True, max_new_tokens=4)
+    assert len(found.captions) == len(found.references) > 0
+
+
+def test_lift_and_image_object_token_adds_both():
+    from mta_plugin.reference.caption_head import CaptionMap
+
+    torch.manual_seed(0)
+    model = build_reference_stack("demo", caption_corpus=CORPUS, object_token="box+lift+image")
+    head = model.caption_head
+    lift = head.object_bev_proj.in_features
+    hw = (20, 40)
+    k, c2e = _one_camera(10.0, hw)
+    feats = torch.randn(1, 1, head.object_image_proj.in_features, *hw)
+    bev = torch.randn(1, 64 + lift, 32, 32)
+    views = CaptionMap(bev, feats, k.view(1, 1, 3, 3), c2e.view(1, 1, 4, 4), hw)
+    codes = torch.zeros(2, 10)
+    codes[:, [0, 1, 4]] = torch.tensor([[10.0, 0.0, 0.0], [20.0, 2.0, 1.0]])
+    sample = torch.zeros(2, dtype=torch.long)
+    token = head.object_tokens(views, codes, sample, None)
+    expected = (head.box_proj(codes) + head.object_image_proj(head.image_at_centres(views, codes, sample))
+                + head.object_bev_proj(head.bev_at_centres(bev[:, 64:], codes, sample)))
+    torch.testing.assert_close(token, expected)
+    model.train()
+    model.forward_train(probe_batch()).losses["loss_lm"].backward()
+    assert float(head.object_bev_proj.weight.grad.abs().sum()) > 0
+    assert float(head.object_image_proj.weight.grad.abs().sum()) > 0
+
+
 def test_oracle_colour_hands_the_caption_colour_as_a_fact():
     torch.manual_seed(0)
     model = build_reference_stack("demo", caption_corpus=CORPUS, oracle_colour=True)

@@ -79,3 +79,10 @@ class ImageBackbone(nn.Module):
             )
         x = (images - self.pixel_mean) / self.pixel_std
         return self.neck(self.stages(x))
+
+    def forward_with_first_stage(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward`'s output and the first stage's ``[N, channels[0], ceil(H / 2), ceil(W / 2)]`` (the
+        same modules in the same order: the output is :meth:`forward`'s, bitwise)."""
+        x = (images - self.pixel_mean) / self.pixel_std
+        first = self.stages[:6](x)
+        return self.neck(self.stages[6:](first)), first

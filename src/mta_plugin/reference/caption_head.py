@@ -15,7 +15,10 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
    detector's lift instead (its per-height image features before ``input_proj``, ``lift_channels``
    channels after the C BEV channels of the map the head gets), where an object's appearance is
    still linearly readable (the detector's BEV encoder, trained or not, leaves its paint colour at
-   chance: ``benchmarks/colour_path_probe.py``); ``num_facts > 0`` adds a
+   chance: ``benchmarks/colour_path_probe.py``); ``"box+image"`` samples the cameras instead: the
+   backbone's first-stage features (stride 2, where the colour survives best) at the box centre's
+   projection, averaged over the cameras that see it (the head then reads a :class:`CaptionMap`
+   that carries those features and the cameras), ``"box+lift+image"`` both; ``num_facts > 0`` adds a
    learned embedding of a fact index given per object (``fact_embed``; index 0 = unknown), the
    oracle arm that hands the captioner a fact (the paint colour) directly.
 3. ``visual_blocks``: ``qformer_depth`` pre-norm transformer blocks (timm ``Block`` layout,
@@ -38,7 +41,7 @@ Per captioned object (one row of the caption batch, ``R = B * M`` rows):
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -46,9 +49,36 @@ from torch import nn
 
 from mta_plugin.boxes import BOX_CODE_SIZE
 from mta_plugin.errors import MTAConfigError, ShapeError
+from mta_plugin.reference.bev_encoder import project_to_cameras
 from mta_plugin.reference.visual_adapter import VisualAdapter
 
-OBJECT_TOKENS = ("box", "box+bev", "box+lift")
+OBJECT_TOKENS = ("box", "box+bev", "box+lift", "box+image", "box+lift+image")
+LIFT_TOKENS = ("box+lift", "box+lift+image")
+"""Object tokens that read the lift's channels after the BEV's in the caption map."""
+IMAGE_TOKENS = ("box+image", "box+lift+image")
+"""Object tokens that read the cameras (the caption map is a :class:`CaptionMap`)."""
+
+
+class CaptionMap(NamedTuple):
+    """What the caption head reads with ``object_token="box+image"``: the BEV map and the cameras.
+
+    ``bev`` ``[B, C, H, W]``; ``image_features`` ``[B, N, C_img, h, w]`` (the backbone's first stage);
+    ``intrinsics`` ``[B, N, 3, 3]`` and ``cam2ego`` ``[B, N, 4, 4]`` of the ``image_hw`` images.
+    """
+
+    bev: torch.Tensor
+    image_features: torch.Tensor
+    intrinsics: torch.Tensor
+    cam2ego: torch.Tensor
+    image_hw: tuple[int, int]
+
+    @property
+    def device(self) -> torch.device:
+        return self.bev.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.bev.dtype
 VISUAL_INJECTIONS = ("prefix", "adapter")
 
 
@@ -93,9 +123,14 @@ class LLaMAAdapterCaptioner(nn.Module):
         bev_token_stride: stride of ``bev_proj`` (paper 5: 50x50 → 100 tokens).
         num_visual_tokens: Q-Former tokens handed to the LLM (paper 10).
         mlp_ratio: Q-Former MLP ratio.
-        object_token: ``"box"`` (TOD3Cap), ``"box+bev"`` (plus the BEV feature at the box centre) or ``"box+lift"``
-            (plus the lift's features at the box centre).
+        object_token: ``"box"`` (TOD3Cap), ``"box+bev"`` (plus the BEV feature at the box centre), ``"box+lift"``
+            (plus the lift's features at the box centre), ``"box+image"`` (plus the cameras' first-stage
+            features at the box centre's projection; the head then reads a :class:`CaptionMap`) or
+            ``"box+lift+image"`` (both).
         lift_channels: channels of the lift after the BEV's in the map given to the head (``"box+lift"``).
+        image_channels: channels of :attr:`CaptionMap.image_features` (``"box+image"``).
+        object_image_gradient: with ``"box+image"``, whether the caption head's losses reach the backbone through
+            the sampled image features (False: they are read detached, as fixed features).
         point_cloud_range: the BEV grid's ``(x_min, y_min, z_min, x_max, y_max, z_max)``, for ``"box+bev"``.
         num_facts: size of the oracle fact vocabulary (0: no fact embedding).
         visual_injection: ``"prefix"`` (visual tokens before the caption) or ``"adapter"`` (TOD3Cap's zero-init
@@ -121,6 +156,8 @@ class LLaMAAdapterCaptioner(nn.Module):
         visual_injection: str = "prefix",
         adapter_layers: int = 1,
         lift_channels: int = 0,
+        image_channels: int = 0,
+        object_image_gradient: bool = True,
     ) -> None:
         super().__init__()
         if visual_injection not in VISUAL_INJECTIONS:
@@ -134,9 +171,16 @@ class LLaMAAdapterCaptioner(nn.Module):
                 f"Expected `point_cloud_range` (6 numbers) with `object_token={object_token!r}`, got "
                 f"{point_cloud_range!r}"
             )
-        if object_token == "box+lift" and (isinstance(lift_channels, bool) or not isinstance(lift_channels, int)
+        if object_token in LIFT_TOKENS and (isinstance(lift_channels, bool) or not isinstance(lift_channels, int)
                                            or lift_channels < 1):
-            raise MTAConfigError(f"Expected `lift_channels` >= 1 with `object_token='box+lift'`, got {lift_channels!r}")
+            raise MTAConfigError(
+                f"Expected `lift_channels` >= 1 with `object_token={object_token!r}`, got {lift_channels!r}"
+            )
+        if object_token in IMAGE_TOKENS and (isinstance(image_channels, bool) or not isinstance(image_channels, int)
+                                             or image_channels < 1):
+            raise MTAConfigError(
+                f"Expected `image_channels` >= 1 with `object_token={object_token!r}`, got {image_channels!r}"
+            )
         if isinstance(num_facts, bool) or not isinstance(num_facts, int) or num_facts < 0:
             raise MTAConfigError(f"Expected `num_facts` to be an int >= 0, got {num_facts!r}")
         if bev_token_stride < 1 or qformer_depth < 1 or qformer_dim % qformer_heads:
@@ -171,9 +215,12 @@ class LLaMAAdapterCaptioner(nn.Module):
         self.object_token = object_token
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range) if point_cloud_range else None
         self.bev_dims = bev_dims
-        object_channels = {"box+bev": bev_dims, "box+lift": lift_channels}.get(object_token)
+        object_channels = {"box+bev": bev_dims, "box+lift": lift_channels, "box+lift+image": lift_channels}.get(
+            object_token)
         self.object_bev_proj = nn.Linear(object_channels, qformer_dim) if object_channels else None
         self.fact_embed = nn.Embedding(1 + num_facts, qformer_dim) if num_facts else None
+        self.object_image_gradient = bool(object_image_gradient)
+        self.object_image_proj = nn.Linear(image_channels, qformer_dim) if object_token in IMAGE_TOKENS else None
         self.visual_injection = visual_injection
         self.visual_adapter = VisualAdapter(llm, adapter_layers) if visual_injection == "adapter" else None
 
@@ -192,18 +239,47 @@ class LLaMAAdapterCaptioner(nn.Module):
             return call(embeds, mask)
 
     def object_tokens(
-        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor, facts: torch.Tensor | None
+        self, bev: torch.Tensor | CaptionMap, box_codes: torch.Tensor, sample_index: torch.Tensor,
+        facts: torch.Tensor | None,
     ) -> torch.Tensor:
-        """Token 0 of each row ``[R, qformer_dim]``: the box code's projection (+ BEV at its centre, + its fact)."""
+        """Token 0 of each row ``[R, qformer_dim]``: the box code's projection (+ what the object looks like at its
+        centre, + its fact)."""
+        views = bev if isinstance(bev, CaptionMap) else None
+        if views is not None:
+            bev = views.bev
         token = self.box_proj(box_codes)
+        if self.object_image_proj is not None:
+            if views is None:
+                raise ShapeError(f"Expected a `CaptionMap` (BEV and cameras) with `object_token={self.object_token!r}`, "
+                                 "got a tensor")
+            seen = self.image_at_centres(views, box_codes, sample_index)
+            token = token + self.object_image_proj(seen if self.object_image_gradient else seen.detach())
         if self.object_bev_proj is not None:
-            source = bev[:, self.bev_dims:] if self.object_token == "box+lift" else bev[:, : self.bev_dims]
+            source = bev[:, self.bev_dims:] if self.object_token in LIFT_TOKENS else bev[:, : self.bev_dims]
             token = token + self.object_bev_proj(self.bev_at_centres(source, box_codes, sample_index))
         if self.fact_embed is not None:
             if facts is None:
                 facts = torch.zeros(box_codes.shape[0], dtype=torch.long, device=box_codes.device)
             token = token + self.fact_embed(facts)
         return token
+
+    @staticmethod
+    def image_at_centres(views: CaptionMap, box_codes: torch.Tensor, sample_index: torch.Tensor) -> torch.Tensor:
+        """The image features ``[R, C_img]`` at each row's box centre ``(x, y, z)``: bilinearly sampled at its
+        projection in every camera of the row's sample that sees it, averaged over those (0 where none does; the
+        location carries no gradient)."""
+        feats = views.image_features
+        batch, cams, channels, feat_h, feat_w = feats.shape
+        rows = box_codes.shape[0]
+        centres = box_codes[:, [0, 1, 4]].detach()  # box code: x, y, log w, log l, z, ...
+        grid, valid = project_to_cameras(centres, views.intrinsics, views.cam2ego, views.image_hw)  # [B, N, R, ·]
+        sampled = F.grid_sample(feats.reshape(batch * cams, channels, feat_h, feat_w),
+                                grid.reshape(batch * cams, rows, 1, 2).to(feats.dtype), mode="bilinear",
+                                padding_mode="zeros", align_corners=False).view(batch, cams, channels, rows)
+        index = torch.arange(rows, device=box_codes.device)
+        per_row = sampled[sample_index, :, :, index]  # [R, N, C_img]: each row in its own sample's cameras
+        weight = valid[sample_index, :, index].to(per_row.dtype)  # [R, N]
+        return (per_row * weight[..., None]).sum(dim=1) / weight.sum(dim=1, keepdim=True).clamp_min(1.0)
 
     def bev_at_centres(self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor) -> torch.Tensor:
         """The BEV feature ``[R, C]`` bilinearly sampled at each row's box centre (the location carries no gradient).
@@ -220,20 +296,21 @@ class LLaMAAdapterCaptioner(nn.Module):
         return sampled.view(sampled.shape[0], -1)
 
     def encode_visual(
-        self, bev: torch.Tensor, box_codes: torch.Tensor, sample_index: torch.Tensor,
+        self, bev: torch.Tensor | CaptionMap, box_codes: torch.Tensor, sample_index: torch.Tensor,
         facts: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Visual prefix ``[R, num_visual_tokens, llm_dim]`` for ``R`` objects.
 
         Args:
-            bev: ``[B, C, H, W]``.
+            bev: ``[B, C, H, W]``, or a :class:`CaptionMap` (``object_token="box+image"``).
             box_codes: ``[R, 10]`` box code of each object.
             sample_index: ``[R]`` int64, the batch sample each object belongs to.
             facts: ``[R]`` int64 oracle fact of each object (``num_facts > 0`` only; None: unknown, 0).
         """
         if box_codes.dim() != 2 or box_codes.shape[-1] != BOX_CODE_SIZE:
             raise ShapeError(f"Expected `box_codes` to be [R, 10], got {tuple(box_codes.shape)}")
-        tokens = self.bev_proj(bev[:, : self.bev_dims]).flatten(2).transpose(1, 2)
+        bev_map = bev.bev if isinstance(bev, CaptionMap) else bev
+        tokens = self.bev_proj(bev_map[:, : self.bev_dims]).flatten(2).transpose(1, 2)
         tokens = self.bev_proj_norm(self.bev_token_proj(tokens))[sample_index]
         x = torch.cat([self.object_tokens(bev, box_codes, sample_index, facts).unsqueeze(1), tokens], dim=1)
         for block in self.visual_blocks:
@@ -242,7 +319,7 @@ class LLaMAAdapterCaptioner(nn.Module):
 
     def forward(
         self,
-        bev: torch.Tensor,
+        bev: torch.Tensor | CaptionMap,
         box_codes: torch.Tensor,
         sample_index: torch.Tensor,
         input_ids: torch.Tensor,
@@ -270,7 +347,7 @@ class LLaMAAdapterCaptioner(nn.Module):
     @torch.no_grad()
     def generate(
         self,
-        bev: torch.Tensor,
+        bev: torch.Tensor | CaptionMap,
         box_codes: torch.Tensor,
         sample_index: torch.Tensor,
         bos_token_id: int,

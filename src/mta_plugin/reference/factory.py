@@ -57,10 +57,12 @@ _DEMO: dict[str, Any] = {
     "bev_token_stride": 8,  # 4x4 BEV tokens
     "num_visual_tokens": 4,
     # not in TOD3Cap, for the positive control (experiment=positive_control): "box+bev" adds the BEV feature at
-    # the box centre to the object token, "box+lift" the lift's; oracle_colour hands the caption head each
+    # the box centre to the object token, "box+lift" the lift's, "box+image" the cameras' first-stage image features
+    # at the box centre's projection; oracle_colour hands the caption head each
     # object's paint colour
     "object_token": "box",
     "oracle_colour": False,
+    "object_image_gradient": True,  # "box+image": the caption losses reach the backbone through the sampled features
     # how the visual tokens reach the LLM: "prefix" (inputs_embeds before the caption) or "adapter" (TOD3Cap's
     # zero-init gated attention in the last adapter_layers layers; reference/visual_adapter.py)
     "visual_injection": "prefix",
@@ -252,6 +254,8 @@ def _build_caption_head(cfg: dict[str, Any], tokenizer: Any) -> LLaMAAdapterCapt
         visual_injection=cfg["visual_injection"],
         adapter_layers=cfg["adapter_layers"],
         lift_channels=cfg["num_points_in_pillar"] * cfg["embed_dims"],
+        image_channels=cfg["backbone_channels"][0],
+        object_image_gradient=cfg["object_image_gradient"],
     )
 
 

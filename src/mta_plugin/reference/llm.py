@@ -11,7 +11,10 @@
   proper: the adaption prompts and gates only; the right choice for a pretrained checkpoint) or
   ``"adapter+vocab"`` (also the token embeddings and ``lm_head``). The in-code small LLM has
   random weights and a vocabulary made for the caption corpus, so its vocabulary projections
-  must be learned; its transformer blocks stay frozen. Measured when overfitting one tiny
+  must be learned; its transformer blocks stay frozen. ``"all"`` trains every LLM weight (the
+  in-code LM learned jointly with the stack: the positive control's captioner, whose random
+  frozen blocks would otherwise mix a weak visual fact away before the ``lm_head`` sees it).
+  Measured when overfitting one tiny
   batch (3 captions, 64-d 2-layer LLM, 150 AdamW steps at lr 3e-3): ``"adapter"`` moved the LM
   loss only from 3.07 to 2.92 (teacher-forced token accuracy 0.10); ``"adapter+vocab"``
   reached 0.007 (accuracy 1.0).
@@ -25,7 +28,7 @@ from torch import nn
 
 from mta_plugin.errors import MTAConfigError
 
-LLM_TRAINABLE = ("adapter", "adapter+vocab")
+LLM_TRAINABLE = ("adapter", "adapter+vocab", "all")
 
 
 def build_small_llama(
@@ -138,7 +141,7 @@ def set_llm_trainable(peft_model: nn.Module, mode: str = "adapter") -> None:
 
     Args:
         peft_model: the output of :func:`apply_llama_adapter`.
-        mode: ``"adapter"`` or ``"adapter+vocab"``.
+        mode: ``"adapter"``, ``"adapter+vocab"`` or ``"all"``.
 
     Raises:
         MTAConfigError: for another ``mode``.
@@ -146,7 +149,7 @@ def set_llm_trainable(peft_model: nn.Module, mode: str = "adapter") -> None:
     if mode not in LLM_TRAINABLE:
         raise MTAConfigError(f"Expected `llm_trainable` to be one of {LLM_TRAINABLE}, got {mode!r}")
     for name, param in peft_model.named_parameters():
-        param.requires_grad_(name.split(".")[-1].startswith("adaption_"))
+        param.requires_grad_(mode == "all" or name.split(".")[-1].startswith("adaption_"))
     if mode == "adapter+vocab":
         base = peft_model.get_base_model()
         base.get_input_embeddings().weight.requires_grad_(True)

@@ -36,6 +36,7 @@ from torch import nn
 
 from mta_plugin.boxes import BOX_CODE_SIZE, DECODED_BOX_SIZE, encode_boxes
 from mta_plugin.errors import DataFormatError, MTAConfigError, ShapeError
+from mta_plugin.reference.caption_head import IMAGE_TOKENS, LIFT_TOKENS, CaptionMap
 from mta_plugin.reference.matching import Assignment
 from mta_plugin.reference.nms_free_coder import NMSFreeCoder
 
@@ -246,16 +247,27 @@ class TOD3CapLite(nn.Module):
         self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor, caption_map: bool = False
     ) -> dict[str, torch.Tensor | None]:
         """The detection head's output; with ``caption_map`` also the map the caption head reads (``"caption_map"``:
-        the BEV ``[B, C, H, W]``, with ``object_token="box+lift"`` the lift's channels after it)."""
+        the BEV ``[B, C, H, W]``, with ``object_token="box+lift"`` the lift's channels after it, with
+        ``"box+image"`` / ``"box+lift+image"`` a :class:`~mta_plugin.reference.caption_head.CaptionMap` of that and
+        the cameras)."""
         _check_cameras(images, intrinsics, cam2ego)
-        feats = self.extract_feat(images)
         hw = tuple(images.shape[-2:])
+        object_token = self.caption_head.object_token
+        if caption_map and object_token in IMAGE_TOKENS:
+            batch, cams = images.shape[:2]
+            feats, first = self.img_backbone.forward_with_first_stage(images.flatten(0, 1))
+            feats = feats.reshape(batch, cams, *feats.shape[1:])
+            first = first.reshape(batch, cams, *first.shape[1:])
+        else:
+            feats = self.extract_feat(images)
         det = self.pts_bbox_head(feats, intrinsics, cam2ego, hw)
         if caption_map:
             bev = self.bev_map(det["bev_embed"])
-            if self.caption_head.object_token == "box+lift":
+            if object_token in LIFT_TOKENS:
                 lifted = self.pts_bbox_head.transformer.encoder.lift(feats, intrinsics, cam2ego, hw)
                 bev = torch.cat([bev, lifted], dim=1)
+            if object_token in IMAGE_TOKENS:
+                bev = CaptionMap(bev, first, intrinsics, cam2ego, hw)
             det = {**det, "caption_map": bev}
         return det
 
@@ -597,7 +609,8 @@ class TOD3CapLite(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            if caption_map is None and (bev_embed is None or self.caption_head.object_token == "box+lift"):
+            # the BEV alone does not make the map of an object token that reads the lift or the cameras
+            if caption_map is None and (bev_embed is None or self.caption_head.object_token not in ("box", "box+bev")):
                 caption_map = self._detect(batch["images"], batch["intrinsics"], batch["cam2ego"],
                                            caption_map=True)["caption_map"]
             elif caption_map is None:
@@ -608,7 +621,7 @@ class TOD3CapLite(nn.Module):
             self.train(was_training)
 
     def _caption_gt_rows(
-        self, batch: dict[str, Any], bev: torch.Tensor, max_objects: int | None, generate: bool,
+        self, batch: dict[str, Any], bev: torch.Tensor | CaptionMap, max_objects: int | None, generate: bool,
         generation: tuple[int, float | None, float],
     ) -> GTBoxCaptions:
         device = bev.device
@@ -621,7 +634,7 @@ class TOD3CapLite(nn.Module):
         sample_index = torch.tensor(sample, dtype=torch.long, device=device)
         gt_index = torch.tensor(gt, dtype=torch.long, device=device)
         boxes = [boxes.to(device=device, dtype=bev.dtype) for boxes in batch["gt_boxes"]]
-        codes = _gt_box_codes(boxes, sample, gt, bev)
+        codes = _gt_box_codes(boxes, sample, gt, bev.bev if isinstance(bev, CaptionMap) else bev)
         texts: list[str] = []
         parts: dict[str, list[torch.Tensor]] = {}
         for lo in range(0, len(gt), GT_BOX_ROWS_PER_CALL):

@@ -308,8 +308,12 @@ def pretrain_caption_lm(
 
 
 # ------------------------------------------------------------------------------------------- stage 1
-CAPTIONER_ONLY_KEYS = ("object_token", "oracle_colour", "visual_injection", "llm_trainable")
-"""Build keys of the caption head alone, left out of stage 1 (a detector run with the LM loss weight 0)."""
+CAPTIONER_ONLY_KEYS = (
+    "object_token", "oracle_colour", "visual_injection", "llm_trainable",
+    "qformer_depth", "qformer_dim", "qformer_heads", "num_visual_tokens", "box_input", "object_image_gradient",
+)
+"""Build keys of the caption head alone, left out of stage 1 (a detector run with the LM loss weight 0: the
+caption head's size and its box input do not change what the detector learns; the stage builds the preset's head)."""
 
 
 def detector_stage_config(cfg: DictConfig, settings: Mapping[str, Any], folder: Path) -> DictConfig:

@@ -3,16 +3,20 @@
 # object's paint colour (4 colours, drawn independently of class, place and motion) shows in the cameras and is
 # named in its caption, but is in no box code; truck and construction vehicle share one size and motion and differ
 # only by the trim along their sides. A detector from its own stage-1 run (TOD3Cap's recipe), BLA targets from
-# MiniLM. NOT YET CALIBRATED: in every regime tried (docs/evaluating_mta.md, "Calibration record") the baseline's
-# captions name the colour at chance, so the sweep cannot show an effect yet. The LM here is the demo's (in-code
-# Llama, embeddings and lm_head trained): the caption-pretrained frozen LM of paper_regime did not say the colour
-# even when handed it (the oracle), whichever way the visual tokens reached it.
+# MiniLM. Calibrated on 2026-12-24 on the baseline and the oracle alone, before any MTA arm ran (docs/evaluating_mta.md,
+# "Calibration record"): the baseline names the colour 0.380 of the time (chance 0.25; the window 0.35-0.60), the
+# oracle 1.000. The LM here is the demo's (in-code Llama, embeddings and lm_head trained): the caption-pretrained
+# frozen LM of paper_regime did not say the colour even when handed it (the oracle), whichever way the visual
+# tokens reached it.
 #   mta-train experiment=positive_control                        # MTA (BLA + DCA), one arm
 #   mta-train experiment=positive_control arm=baseline           # the same run without MTA (arms: conf/arm/)
 # Readouts in results.json: colour/* (colour named in the GT-box captions, teacher-forced at the colour word, linear
 # probe on BLA's q_ℓ) and agreement/* (does a matched detection's caption name the detection's class).
-# The object token adds the lift's features at the box centre (model.stack.object_token=box+lift, not in TOD3Cap):
-# with TOD3Cap's token alone the strided BEV tokens keep one BEV cell in 64, and the BEV itself carries no colour.
+# The object token adds the lift's features at the box centre and the cameras' first-stage image features at its
+# projection (model.stack.object_token=box+lift+image, not in TOD3Cap): with TOD3Cap's token alone the strided BEV
+# tokens keep one BEV cell in 64, the BEV itself carries no colour, and the lift's 3.2 m cells keep too little of it
+# (its probe 0.53, the first-stage image features' 0.82) for the captions to leave chance; the lift carries the
+# class (with the image features alone the captioner named every object a car).
 defaults:
   - paper_regime
   - /arm: mta
@@ -30,8 +34,8 @@ stages:
 model:
   stack:
     llm_trainable: auto          # the in-code LM's embeddings and lm_head train (the demo's LM)
-    # the object token adds the lift at the box centre: the detector's BEV encoder leaves the colour at chance
-    object_token: box+lift
+    # the object token adds the lift at the box centre and the image features at its projection
+    object_token: box+lift+image
     visual_injection: prefix
   metrics:
     colour: true
