@@ -250,8 +250,8 @@ class LLaMAAdapterCaptioner(nn.Module):
         token = self.box_proj(box_codes)
         if self.object_image_proj is not None:
             if views is None:
-                raise ShapeError(f"Expected a `CaptionMap` (BEV and cameras) with `object_token={self.object_token!r}`, "
-                                 "got a tensor")
+                raise ShapeError(f"Expected a `CaptionMap` (BEV and cameras) with "
+                                 f"`object_token={self.object_token!r}`, got a tensor")
             seen = self.image_at_centres(views, box_codes, sample_index)
             token = token + self.object_image_proj(seen if self.object_image_gradient else seen.detach())
         if self.object_bev_proj is not None:
