@@ -30,7 +30,7 @@ def _compose(*overrides: str):
 
 def test_arms_differ_only_in_what_they_say():
     base = _compose("experiment=positive_control", "arm=baseline")
-    assert base.data.generate_if_missing.paint is True and base.model.stack.object_token == "box+lift"
+    assert base.data.generate_if_missing.paint is True and base.model.stack.object_token == "box+lift+image"
     assert base.model.metrics.colour and base.model.metrics.matched_captions
     expected = {
         "mta": {"mta.enabled": True, "mta.bla.enabled": True, "mta.dca.enabled": True},
