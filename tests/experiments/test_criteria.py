@@ -118,6 +118,19 @@ def test_a_metric_the_runs_name_without_a_number_is_no_data_not_an_error(tmp_pat
                 criteria=_criteria(tmp_path, [{**rules[0], "metric": "colour/probe_acc"}]))
 
 
+def test_a_partial_sweep_leaves_the_rules_of_arms_not_run_yet_as_no_data(tmp_path, capsys):
+    sweep = _sweep(tmp_path, arms=("disabled", "bla_only"))  # "permuted" has not run yet
+    rules = [{"arm": "mta=bla_only", "metric": "colour/accuracy", "min_diff": 0.1},
+             {"arm": "mta=permuted", "metric": "colour/accuracy", "expect": "fail", "min_diff": 0.1}]
+    with pytest.raises(MTAConfigError, match=r"matching no arm.*--allow-missing"):
+        compare(sweep, metrics=["colour/accuracy"], criteria=_criteria(tmp_path, rules))
+    main([str(sweep), "--metrics", "colour/accuracy", "--allow-missing", "--criteria", str(_criteria(tmp_path, rules))])
+    assert "criteria: 1/2 PASS (1 PASS, 2 NO DATA)" in capsys.readouterr().out
+    with pytest.raises(MTAConfigError, match="matching 2 arms"):  # an ambiguous arm is still an error
+        compare(sweep, metrics=["colour/accuracy"], allow_missing=True,
+                criteria=_criteria(tmp_path, [{**rules[0], "arm": "experiment=positive_control"}]))
+
+
 @pytest.mark.parametrize(("change", "message"), [
     ({"top": {"thresholds": 1}}, r"unknown \['thresholds'\]"),
     ({"rule": {"max_pp": 0.05}}, r"rule 1 of criteria file .*unknown \['max_pp'\]"),

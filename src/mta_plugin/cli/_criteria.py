@@ -29,8 +29,10 @@ The file is YAML, a mapping with ``rules`` (a list) and two optional keys::
 A rule *holds* when every check it lists holds; ``expect: pass`` (default) makes it PASS when it holds,
 ``expect: fail`` when it does not (negative controls). A rule whose (arm, metric) has no paired value (the
 metric is ``null`` / NaN in the runs, e.g. a probe whose scene fold is empty) is **NO DATA**, never a PASS, whatever
-it expects; a metric no run names at all is an error (a typo). The rule's direction: ``direction: higher | lower``, or
-else the sign of ``min_diff`` (``min_diff: -0.05`` means diff ≤ −0.05), or else none. Checks:
+it expects; a metric no run names at all is an error (a typo), and so is an arm no run has, except in a sweep
+read with ``--allow-missing`` (a sweep still running or resumed later), where its rules are NO DATA. The rule's
+direction: ``direction: higher | lower``, or else the sign of ``min_diff`` (``min_diff: -0.05`` means diff ≤ −0.05),
+or else none. Checks:
 
 * ``min_diff: x``: with ``direction``, ``x ≥ 0`` is the improvement needed in that direction
   (``direction · diff ≥ x``); without it, ``diff ≥ x`` for ``x ≥ 0`` and ``diff ≤ x`` for ``x < 0``;
@@ -86,8 +88,11 @@ class Criteria:
 
 # ------------------------------------------------------------------------------------------ reading
 def load_criteria(path: Path, arms: Mapping[str, Mapping[str, str]], baseline: str,
-                  metrics: Sequence[str]) -> Criteria:
+                  metrics: Sequence[str], allow_absent_arms: bool = False) -> Criteria:
     """Read and check ``path`` against the sweep: ``arms`` maps each arm label to its overrides.
+
+    With ``allow_absent_arms`` (a partial sweep), a rule whose arm matches no arm of the sweep is kept, under its
+    spec as the label, and is NO DATA; an arm matching several is still an error.
 
     Raises:
         MTAConfigError: the file is not YAML of the schema above, or names an arm, a metric or a key the sweep
@@ -112,7 +117,7 @@ def load_criteria(path: Path, arms: Mapping[str, Mapping[str, str]], baseline: s
     rules_raw = data["rules"]
     if not isinstance(rules_raw, list) or not rules_raw:
         raise MTAConfigError(f"Expected `rules` of {where} to be a non-empty list, got {rules_raw!r}")
-    rules = [_rule(i + 1, raw, arms, baseline, metrics, where) for i, raw in enumerate(rules_raw)]
+    rules = [_rule(i + 1, raw, arms, baseline, metrics, where, allow_absent_arms) for i, raw in enumerate(rules_raw)]
     description = data.get("description")
     return Criteria(path, hashlib.sha256(raw_text).hexdigest(), None if description is None else str(description),
                     None if wanted_base is None else str(wanted_base), rules)
@@ -126,7 +131,7 @@ def _known(mapping: Mapping[str, Any], known: Sequence[str], where: str) -> None
 
 
 def _rule(index: int, raw: Any, arms: Mapping[str, Mapping[str, str]], baseline: str, metrics: Sequence[str],
-          where: str) -> Rule:
+          where: str, allow_absent_arms: bool = False) -> Rule:
     here = f"rule {index} of {where}"
     if not isinstance(raw, Mapping):
         raise MTAConfigError(f"Expected {here} to be a mapping, got {raw!r}")
@@ -136,7 +141,7 @@ def _rule(index: int, raw: Any, arms: Mapping[str, Mapping[str, str]], baseline:
             raise MTAConfigError(f"Expected {here} to name its `{key}`, got none")
     if not any(key in raw for key in CHECK_KEYS):
         raise MTAConfigError(f"Expected {here} to hold at least one check of {list(CHECK_KEYS)}, got none")
-    arm = _resolve_arm(raw["arm"], arms, baseline, here)
+    arm = _resolve_arm(raw["arm"], arms, baseline, here, allow_absent_arms)
     metric = str(raw["metric"])
     if metric not in metrics:
         raise MTAConfigError(f"Expected `metric` of {here} to be a metric the runs report, got {metric!r}. "
@@ -197,18 +202,23 @@ def _direction(raw: Mapping[str, Any], here: str) -> int | None:
     return None
 
 
-def _resolve_arm(spec: Any, arms: Mapping[str, Mapping[str, str]], baseline: str, here: str) -> str:
-    """The one arm whose label is ``spec``, or whose overrides include every ``k=v`` of ``spec``."""
+def _resolve_arm(spec: Any, arms: Mapping[str, Mapping[str, str]], baseline: str, here: str,
+                 allow_absent: bool = False) -> str:
+    """The one arm whose label is ``spec``, or whose overrides include every ``k=v`` of ``spec`` (with
+    ``allow_absent``, the spec itself when no arm matches: a rule on an arm the sweep has not run yet)."""
     if isinstance(spec, str) and spec in arms:
         label = spec
     else:
         wanted = _pairs(spec, here)
         found = [lab for lab, overrides in arms.items()
                  if all(str(overrides.get(k)) == v for k, v in wanted.items())]
+        if not found and allow_absent:
+            return ",".join(f"{k}={v}" for k, v in wanted.items())
         if len(found) != 1:
             what = "no arm" if not found else f"{len(found)} arms ({found})"
+            hint = " (or pass --allow-missing for a sweep that has not run every arm yet)" if not found else ""
             raise MTAConfigError(f"Expected `arm` of {here} to name one arm of the sweep, got {spec!r} matching "
-                                 f"{what}. HINT: the arms are {list(arms)}")
+                                 f"{what}. HINT: the arms are {list(arms)}{hint}")
         label = found[0]
     if label == baseline:
         raise MTAConfigError(f"Expected `arm` of {here} to be an arm other than the baseline, got {spec!r}. "

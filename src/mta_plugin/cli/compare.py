@@ -515,7 +515,8 @@ def compare(sweep: Path, out: Path | None = None, metrics: Sequence[str] = METRI
 
         arm_overrides = {arm.label: next(iter(arm.runs.values())).overrides for arm in arms}
         named = [m for m in metrics if m in reported or any(m in run.without_value for run in runs)]
-        parsed = _criteria.load_criteria(Path(criteria), arm_overrides, base.label, named)
+        parsed = _criteria.load_criteria(Path(criteria), arm_overrides, base.label, named,
+                                         allow_absent_arms=allow_missing)
         verdicts = _criteria.evaluate(parsed, rows)
         extra = _criteria.markdown(parsed, verdicts)
     notes = [f"{len(runs)} runs in {len(arms)} arms, paired by `{pair_key}`; baseline: `{base.label}`.",
