@@ -453,7 +453,8 @@ def markdown(rows: Sequence[dict[str, Any]], notes: Sequence[str], extra: Sequen
 
 def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[str], path: Path) -> Path:
     """``summary.png``: per metric, the arms (bar = mean ± std, dots = seeds) above the paired differences
-    (mean with its bootstrap interval, zero line) of every arm against the baseline."""
+    (mean with its bootstrap interval, dots = the pairs, zero line) of every arm against the baseline (``arms[0]``),
+    each arm in one colour in both rows."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -466,14 +467,17 @@ def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[
         for i, arm in enumerate(arms):
             values = [run.metrics[metric] for run in arm.runs.values() if metric in run.metrics]
             mean, std = mean_std(values)
-            top.bar(i, mean, yerr=0.0 if math.isnan(std) else std, capsize=4, alpha=0.6)
+            top.bar(i, mean, yerr=0.0 if math.isnan(std) else std, capsize=4, alpha=0.6, color=f"C{i % 10}")
             top.scatter([i] * len(values), values, s=12, color="black", zorder=3)
         top.set_xticks(range(len(arms)), [arm.label for arm in arms], rotation=30, ha="right", fontsize=7)
         top.set_title(metric, fontsize=9)
         for i, arm in enumerate(others):
             row = cell[(arm.label, metric)]
             low, high = row["ci_low"] - row["diff_mean"], row["ci_high"] - row["diff_mean"]
-            bottom.errorbar(i, row["diff_mean"], yerr=[[-low], [high]], fmt="o", capsize=4)
+            colour = f"C{arms.index(arm) % 10}"
+            bottom.errorbar(i, row["diff_mean"], yerr=[[-low], [high]], fmt="o", capsize=4, color=colour)
+            pairs = paired_diffs(arm, arms[0], metric, allow_unpaired=True)
+            bottom.scatter([i + 0.18] * len(pairs), pairs, s=9, color="black", zorder=3)
         bottom.axhline(0.0, color="grey", linewidth=0.8)
         bottom.set_xticks(range(len(others)), [f"{arm.label} − base" for arm in others], rotation=30, ha="right",
                           fontsize=7)
