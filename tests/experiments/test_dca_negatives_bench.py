@@ -2,25 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import socket
-from pathlib import Path
 
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from mta_plugin.losses import clip_contrastive_loss
-
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_dca_negatives.py"
+from tests._scripts import load_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_dca_negatives", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/bench_dca_negatives.py")
 
 
 def _features(seed: int = 0) -> tuple[torch.nn.Linear, torch.Tensor, torch.Tensor]:

@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
 from mta_plugin.cli.compare import compare
+from tests._scripts import load_script
 from tests.experiments.test_criteria import _sweep
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "paired_table.py"
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("paired_table", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("tools/paired_table.py")
 
 
 def test_the_table_holds_the_paired_numbers(tmp_path):
