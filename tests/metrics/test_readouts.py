@@ -10,7 +10,13 @@ import torch
 
 from mta_plugin.errors import DataFormatError, MTAConfigError
 from mta_plugin.metrics import DetectionCaptionAgreement, FactReadout
-from mta_plugin.metrics.functional.readouts import fact_counts, fact_word, linear_probe_accuracy, scene_fold
+from mta_plugin.metrics.functional.readouts import (
+    class_variance_share,
+    fact_counts,
+    fact_word,
+    linear_probe_accuracy,
+    scene_fold,
+)
 
 WORDS = ("red", "blue", "green", "yellow")
 
@@ -89,6 +95,19 @@ def test_linear_probe_on_separable_features_and_on_noise():
     assert math.isnan(linear_probe_accuracy(features, labels, torch.zeros(200, dtype=torch.long), 4))
 
 
+def test_class_variance_share_by_hand():
+    # class 0 at (0, ±1), class 1 at (2, ±1), class 2 at (2, ±3): grand mean (4/3, 0); between:
+    # 2·(16/9) + 2·(4/9) + 2·(4/9) = 48/9; total: between + within (2·1 + 2·1 + 2·9 = 22)
+    x = torch.tensor([[0.0, 1.0], [0.0, -1.0], [2.0, 1.0], [2.0, -1.0], [2.0, 3.0], [2.0, -3.0]])
+    y = torch.tensor([0, 0, 1, 1, 2, 2])
+    assert class_variance_share(x, y, 3) == pytest.approx((48 / 9) / (48 / 9 + 22))
+    assert class_variance_share(x, y, 4) == pytest.approx((48 / 9) / (48 / 9 + 22))  # an absent class adds nothing
+    assert class_variance_share(x[:, 1:], y, 3) == 0.0  # the second coordinate does not tell the classes apart
+    assert math.isnan(class_variance_share(x[:0], y[:0], 3))
+    with pytest.raises(DataFormatError, match="labels"):
+        class_variance_share(x, y[:3], 3)
+
+
 def test_fact_readout_probe_folds_by_scene():
     g = torch.Generator().manual_seed(1)
     centres = torch.randn(4, 8, generator=g) * 3
@@ -102,7 +121,12 @@ def test_fact_readout_probe_folds_by_scene():
         targets.append({"captions": [f"A {WORDS[k]} car." for k in labels], "meta": {"scene_token": scene}})
     metric = FactReadout(WORDS, name="colour", probe_dim=8)
     metric.update(preds, targets)
-    assert float(metric.compute()["colour/probe_accuracy"]) == 1.0
+    out = metric.compute()
+    assert float(out["colour/probe_accuracy"]) == 1.0
+    features = torch.cat([p["gt_box_probe"] for p in preds])
+    labels = torch.cat([p["gt_box_fact_target"] for p in preds])
+    assert float(out["colour/probe_variance_share"]) == pytest.approx(class_variance_share(features, labels, 4))
+    assert 0.9 < float(out["colour/probe_variance_share"]) < 1.0  # centres 3 apart, noise 0.1
     bad = FactReadout(WORDS, name="colour", probe_dim=5)
     with pytest.raises(DataFormatError, match="gt_box_probe"):
         bad.update(preds, targets)

@@ -17,6 +17,7 @@ from mta_plugin.metrics._sync import TypedListStateMetric
 from mta_plugin.metrics.functional._arrays import scalar_tensors
 from mta_plugin.metrics.functional.coherence import parse_caption
 from mta_plugin.metrics.functional.readouts import (
+    class_variance_share,
     class_index,
     fact_counts,
     linear_probe_accuracy,
@@ -113,16 +114,18 @@ class FactReadout(TypedListStateMetric):
     def compute(self) -> dict[str, torch.Tensor]:
         """``<name>/accuracy``, ``/named``, ``/forced_accuracy``, ``/forced_top_share`` (the share of the forced
         choices that are the most chosen word: 1 when the captioner says one word for every object, whatever it
-        sees), ``/nll``, ``/probe_accuracy``, ``/count``, ``/forced_count`` as 0-d float64 tensors (NaN where
-        nothing was counted)."""
+        sees), ``/nll``, ``/probe_accuracy``, ``/probe_variance_share`` (the share of q_ℓ's variance between the
+        facts' means: how strongly the fact stands out, :func:`class_variance_share`), ``/count``, ``/forced_count``
+        as 0-d float64 tensors (NaN where nothing was counted)."""
         total, forced_total = int(self.total), int(self.forced_total)
-        probe = math.nan
+        probe = share = math.nan
         if self.probe_dim:
             features = _cat(self.probe_features, (0, self.probe_dim), torch.float32)
             labels = _cat(self.probe_labels, (0,), torch.int64)
             folds = _cat(self.probe_folds, (0,), torch.int64)
             if labels.numel():
                 probe = linear_probe_accuracy(features.cpu(), labels.cpu(), folds.cpu(), len(self.words), self.ridge)
+                share = class_variance_share(features.cpu(), labels.cpu(), len(self.words))
         values = {
             "accuracy": int(self.correct) / total if total else math.nan,
             "named": int(self.named) / total if total else math.nan,
@@ -130,11 +133,12 @@ class FactReadout(TypedListStateMetric):
             "forced_top_share": float(self.forced_counts.max()) / forced_total if forced_total else math.nan,
             "nll": float(self.nll_sum) / forced_total if forced_total else math.nan,
             "probe_accuracy": probe,
+            "probe_variance_share": share,
             "count": float(total),
             "forced_count": float(forced_total),
         }
         if not self.probe_dim:
-            del values["probe_accuracy"]
+            del values["probe_accuracy"], values["probe_variance_share"]
         return scalar_tensors({f"{self.name}/{k}": v for k, v in values.items()}, self.device)
 
 

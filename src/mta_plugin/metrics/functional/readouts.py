@@ -87,6 +87,29 @@ def scene_fold(scene_token: str) -> int:
     return zlib.crc32(str(scene_token).encode("utf-8")) % 2
 
 
+def class_variance_share(features: torch.Tensor, labels: torch.Tensor, num_classes: int) -> float:
+    """The share of the features' total variance that lies between the classes' means (0: the classes are not told
+    apart by any direction of their means; 1: every feature sits on its class mean): how strongly a fact stands out
+    in a feature, where a probe's accuracy says only whether it can be read at all. NaN without rows.
+
+    Example:
+        >>> x = torch.tensor([[0.0, 1.0], [0.0, -1.0], [2.0, 1.0], [2.0, -1.0]]); y = torch.tensor([0, 0, 1, 1])
+        >>> class_variance_share(x, y, 2)  # between: 4 · 1² = 4; total: 4 + 4 = 8
+        0.5
+    """
+    if features.dim() != 2 or labels.shape != features.shape[:1]:
+        raise DataFormatError(f"Expected features [N, D] and labels [N], got {tuple(features.shape)} and "
+                              f"{tuple(labels.shape)}")
+    if features.shape[0] == 0:
+        return math.nan
+    x, y = features.double(), labels.long()
+    mean = x.mean(0)
+    total = float(((x - mean) ** 2).sum())
+    between = sum(float(((x[y == c].mean(0) - mean) ** 2).sum()) * int((y == c).sum())
+                  for c in range(num_classes) if bool((y == c).any()))
+    return between / total if total > 0 else math.nan
+
+
 def linear_probe_accuracy(
     features: torch.Tensor, labels: torch.Tensor, folds: torch.Tensor, num_classes: int, ridge: float = 1.0
 ) -> float:
