@@ -17,8 +17,8 @@ from mta_plugin.metrics._sync import TypedListStateMetric
 from mta_plugin.metrics.functional._arrays import scalar_tensors
 from mta_plugin.metrics.functional.coherence import parse_caption
 from mta_plugin.metrics.functional.readouts import (
-    class_variance_share,
     class_index,
+    class_variance_share,
     fact_counts,
     linear_probe_accuracy,
     scene_fold,
