@@ -481,7 +481,7 @@ def plot(arms: Sequence[Arm], rows: Sequence[dict[str, Any]], metrics: Sequence[
         bottom.axhline(0.0, color="grey", linewidth=0.8)
         bottom.set_xticks(range(len(others)), [f"{arm.label} − base" for arm in others], rotation=30, ha="right",
                           fontsize=7)
-        bottom.set_title(f"{metric}: paired diff, 95 % CI", fontsize=8)
+        bottom.set_title(f"{metric}\npaired diff, 95 % CI", fontsize=8)
     fig.tight_layout()
     with atomic_open(path, "wb") as handle:
         fig.savefig(handle, format="png", dpi=110)
