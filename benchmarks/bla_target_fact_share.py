@@ -10,8 +10,12 @@ prints, per fact of the caption template (colour, class noun, direction sector, 
 * ``probe``: two-fold accuracy of a ridge probe of the fact from ``T`` (can a linear readout of the target tell
   the fact at all?), against chance ``1 / classes`` (the majority share in brackets).
 
+``--bla-targets`` embeds what an arm's ``model.bla_targets`` aligns with instead of the caption (the facts are
+still read from the caption): ``colour_and_caption`` is the dose check's target.
+
 Run:
     python benchmarks/bla_target_fact_share.py [--data-root data/synthetic_painted_100x4_160x90_seed0]
+        [--bla-targets caption | without_colour | colour | colour_and_caption]
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import torch
 
 from mta_plugin.data.synthetic.paint import caption_colour
 from mta_plugin.metrics.functional.readouts import linear_probe_accuracy
+from mta_plugin.reference.lit import BLA_TARGETS, bla_target_texts
 from mta_plugin.text.minilm import MiniLMTextEncoder
 
 _PATTERN = re.compile(r"^An? (?P<noun>.+?) about (?P<dist>\d+) meters away (?P<where>.+?), (?P<motion>.+)\.$")
@@ -59,6 +64,8 @@ def r_squared(targets: torch.Tensor, design: torch.Tensor) -> float:
 def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data-root", default="data/synthetic_painted_100x4_160x90_seed0")
+    parser.add_argument("--bla-targets", default="caption", choices=BLA_TARGETS,
+                        help="the text embedded for each caption, as model.bla_targets")
     parser.add_argument("--out", default=None, help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
     root = Path(args.data_root)
@@ -67,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parsed = [(c, facts_of(c)) for c in captions]
     parsed = [(c, f) for c, f in parsed if f is not None]
     encoder = MiniLMTextEncoder().load()
-    targets = encoder.encode([c for c, _ in parsed]).double()
+    targets = encoder.encode(bla_target_texts([c for c, _ in parsed], args.bla_targets)).double()
     folds = torch.arange(len(parsed)) % 2
     out: dict[str, dict[str, float]] = {}
     designs = []
@@ -81,7 +88,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
                      "probe": linear_probe_accuracy(targets.float(), labels, folds, len(names), ridge=1.0),
                      "chance": 1.0 / len(names), "majority": majority}
     out["all facts"] = {"r2": r_squared(targets, torch.cat(designs, 1))}
-    print(f"{len(parsed)} distinct captions (all splits) of {root}, MiniLM targets ({targets.shape[1]}-d)")
+    print(f"{len(parsed)} distinct captions (all splits) of {root}, MiniLM targets ({targets.shape[1]}-d) of "
+          f"bla_targets={args.bla_targets}")
     print(f"{'fact':<10} {'classes':>7} {'R²':>7} {'probe':>7} {'chance (majority)':>18}")
     for fact, row in out.items():
         if "classes" in row:

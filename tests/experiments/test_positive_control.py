@@ -39,6 +39,7 @@ def test_arms_differ_only_in_what_they_say():
         "bla_permuted": {"mta.dca.enabled": False, "mta.bla.control": "permuted_targets"},
         "bla_no_colour": {"mta.dca.enabled": False, "model.bla_targets": "without_colour"},
         "bla_ideal": {"mta.dca.enabled": False, "model.bla_targets": "colour"},
+        "bla_colour_caption": {"mta.dca.enabled": False, "model.bla_targets": "colour_and_caption"},
         "oracle": {"mta.enabled": False, "model.stack.oracle_colour": True},
     }
     from omegaconf import OmegaConf
@@ -51,6 +52,27 @@ def test_arms_differ_only_in_what_they_say():
         plain, bare = OmegaConf.to_container(cfg), OmegaConf.to_container(base)  # interpolations unresolved
         for section in ("data", "trainer", "optimizer", "loss_weights", "stages", "seed", "evaluate"):
             assert plain[section] == bare[section], (arm, section)
+
+
+def test_bla_targets_say_what_each_arm_claims():
+    from types import SimpleNamespace
+
+    from mta_plugin.errors import MTAConfigError
+    from mta_plugin.reference.lit import ReferenceLitModule, bla_target_texts
+
+    captions = ["A red parked car about 12 meters away in front, not moving.", "The object is ignored"]
+    assert bla_target_texts(captions) == captions
+    assert bla_target_texts(captions, "without_colour") == ["A parked car about 12 meters away in front, not moving.",
+                                                            captions[1]]
+    assert bla_target_texts(captions, "colour") == ["red", captions[1]]
+    assert bla_target_texts(captions, "colour_and_caption") == [f"red. {captions[0]}", captions[1]]
+    # the module embeds what its bla_targets names
+    module = SimpleNamespace(bla_targets="colour_and_caption")
+    assert ReferenceLitModule.bla_texts(module, captions) == [f"red. {captions[0]}", captions[1]]
+    with pytest.raises(MTAConfigError, match="bla_targets"):
+        bla_target_texts(captions, "colour+caption")
+    with pytest.raises(MTAConfigError, match="bla_targets"):
+        ReferenceLitModule(stack={}, bla_targets="colour+caption")
 
 
 @pytest.mark.slow

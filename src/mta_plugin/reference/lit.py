@@ -34,7 +34,27 @@ DEFAULT_GENERATION = {"max_new_tokens": 32, "top_p": None, "temperature": 1.0}
 DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "paper", "detection": True,
                    "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True, "colour": False,
                    "probe_layer": 4, "matched_captions": False, "agreement_classes": None}
-BLA_TARGETS = ("caption", "without_colour", "colour")
+BLA_TARGETS = ("caption", "without_colour", "colour", "colour_and_caption")
+
+
+def bla_target_texts(captions: Sequence[str], kind: str = "caption") -> list[str]:
+    """What BLA aligns each object with, per :data:`BLA_TARGETS` (the painted data's controls and checks).
+
+    ``caption`` the caption itself; ``without_colour`` without its paint word; ``colour`` the paint word alone;
+    ``colour_and_caption`` the paint word, then the caption ("red. A red parked car ..."). A caption naming no colour
+    stays itself.
+    """
+    if kind not in BLA_TARGETS:
+        raise MTAConfigError(f"Expected `bla_targets` to be one of {BLA_TARGETS}, got {kind!r}")
+    if kind == "caption":
+        return list(captions)
+    from mta_plugin.data.synthetic.paint import caption_colour, strip_colour
+
+    if kind == "without_colour":
+        return [strip_colour(c) for c in captions]
+    if kind == "colour_and_caption":
+        return [f"{colour}. {c}" if (colour := caption_colour(c)) else c for c in captions]
+    return [caption_colour(c) or c for c in captions]
 """What BLA's text encoder embeds per object: the GT caption (the paper), the caption without its paint words (a
 negative control: the fact removed), or the paint word alone (the plumbing check: an ideal target)."""
 
@@ -180,14 +200,8 @@ class ReferenceLitModule(MTAMixin, pl.LightningModule):
         return total
 
     def bla_texts(self, captions: Sequence[str]) -> list[str]:
-        """The text MTA embeds for each caption row (``bla_targets``); a caption naming no colour stays itself."""
-        if self.bla_targets == "caption":
-            return list(captions)
-        from mta_plugin.data.synthetic.paint import caption_colour, strip_colour
-
-        if self.bla_targets == "without_colour":
-            return [strip_colour(c) for c in captions]
-        return [caption_colour(c) or c for c in captions]
+        """The text MTA embeds for each caption row (``bla_targets``): :func:`bla_target_texts`."""
+        return bla_target_texts(captions, self.bla_targets)
 
     def mta_probe_forward(self) -> Any:
         """One training forward on a tiny synthetic batch, so MTA can read the head dimensions."""
