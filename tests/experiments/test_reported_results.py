@@ -62,3 +62,19 @@ def test_the_salience_table_is_the_runs(regenerated):
     for line in tool.table(rows).splitlines()[2:11]:  # the arms' rows, indented in the docs' list
         assert line in text, f"evaluating_mta.md lacks {line!r}"
 
+
+
+def test_the_dose_check_is_its_runs(tmp_path):
+    runs = RESULTS / "dose_check" / "runs"
+    result = compare(runs, out=tmp_path, metrics=METRICS, baseline="arm=baseline",
+                     criteria=ROOT / "docs" / "dose_check_criteria.yaml", allow_unpaired=True)
+    assert [rule["result"] for rule in result["criteria"]] == ["PASS"]
+    doc = (ROOT / "docs" / "evaluating_mta.md").read_text()
+    assert "**the rule PASSes** (1/1)" in doc
+    for line in load_script("tools/paired_table.py").table(tmp_path / "summary.csv", METRICS).splitlines()[2:]:
+        assert line in doc, f"evaluating_mta.md lacks the dose check's row {line!r}"
+    # the dose check's runs of the sweep's arms are the sweep's own
+    for copy in runs.glob("arm=b*/results.json"):
+        if copy.parent.name.startswith("arm=bla_colour_caption"):
+            continue
+        assert copy.read_bytes() == (RUNS / copy.parent.name / "results.json").read_bytes(), copy.parent.name
