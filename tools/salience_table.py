@@ -19,6 +19,8 @@ import math
 import re
 from pathlib import Path
 
+from mta_plugin.cli.compare import mean_std
+
 SHARE, PROBE, FORCED = "colour/probe_variance_share", "colour/probe_accuracy", "colour/forced_accuracy"
 
 
@@ -79,9 +81,9 @@ def collect(runs: Path, extra: list[Path] = ()) -> list[dict]:
 
 
 def _mean_std(values: list[float]) -> str:
-    mean = sum(values) / len(values)
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else 0.0
-    return f"{mean:.4f} ± {std:.4f}" if mean < 0.2 else f"{mean:.3f} ± {std:.3f}"
+    mean, std = mean_std(values)
+    digits = 4 if mean < 0.2 else 3  # the shares are ~0.01-0.1, accuracies ~0.3-1
+    return f"{mean:.{digits}f}" if math.isnan(std) else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def table(rows: list[dict], oracle: str = "oracle") -> str:

@@ -53,7 +53,7 @@ def test_the_reported_verdicts_are_the_rules_verdicts(regenerated):
         assert rows[number].split(" ")[0] == verdict, f"rule {number}: docs {rows[number]!r}, rules {verdict}"
 
 
-def test_the_salience_table_is_the_runs(regenerated):
+def test_the_salience_table_is_the_runs():
     tool = load_script("tools/salience_table.py")
     rows = tool.collect(RUNS, [RESULTS / "colour_salience_seeds01.json",
                                RESULTS / "colour_salience_baseline_seeds23.json"])

@@ -41,6 +41,6 @@ def test_collect_reads_results_and_benchmark_rows(tmp_path):
     rows = _tool().collect(runs, [extra])
     assert [(r["arm"], r["share"]) for r in rows] == [("baseline", 0.02), ("oracle", 0.12)]
     text = _tool().table(rows)
-    assert "| baseline | 1 | 0.0200 ± 0.0000 | 0.800 ± 0.000 | 0.400 ± 0.000 |" in text
+    assert "| baseline | 1 | 0.0200 | 0.800 | 0.400 |" in text  # one run: no spread
     with pytest.raises(SystemExit, match=r"arm=oracle,seed=0"):
         _tool().collect(runs)  # the oracle's run has no share and no row names it

@@ -35,6 +35,9 @@ DEFAULT_METRICS = {"iou_thresholds": [0.25, 0.5], "meteor": False, "mode": "pape
                    "gt_box_captions": True, "gt_box_max_objects": None, "coherence": True, "colour": False,
                    "probe_layer": 4, "matched_captions": False, "agreement_classes": None}
 BLA_TARGETS = ("caption", "without_colour", "colour", "colour_and_caption")
+"""What BLA's text encoder embeds per object: the GT caption (the paper), the caption without its paint words (a
+negative control: the fact removed), the paint word alone (the plumbing check: an ideal target), or the paint word
+before the caption (the dose check: the fact a larger share of the target)."""
 
 
 def bla_target_texts(captions: Sequence[str], kind: str = "caption") -> list[str]:
@@ -55,8 +58,6 @@ def bla_target_texts(captions: Sequence[str], kind: str = "caption") -> list[str
     if kind == "colour_and_caption":
         return [f"{colour}. {c}" if (colour := caption_colour(c)) else c for c in captions]
     return [caption_colour(c) or c for c in captions]
-"""What BLA's text encoder embeds per object: the GT caption (the paper), the caption without its paint words (a
-negative control: the fact removed), or the paint word alone (the plumbing check: an ideal target)."""
 
 
 def _merged(defaults: Mapping[str, Any], given: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
